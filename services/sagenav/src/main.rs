@@ -1,0 +1,47 @@
+//! `sagenav`: the SageNav command line.
+//!
+//! Run with: `cargo run --release --bin sagenav -- --help`
+
+mod bench;
+mod commands;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "sagenav", version, about = "SAGE-Nav object-goal navigation: simulator, evaluation and services")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Evaluate an agent on a benchmark's fixed episode list.
+    Eval(commands::EvalArgs),
+    /// Write the egocentric RGB image at a pose as PNG.
+    Render(commands::RenderArgs),
+    /// Write a labelled top-down map of a scene as SVG or PNG.
+    Map(commands::MapArgs),
+    /// Generate a benchmark split's episode list (JSONL on stdout, or --out).
+    Episodes(commands::EpisodesArgs),
+    /// Serve one service over gRPC.
+    Serve(commands::ServeArgs),
+    /// Measure throughput and latency.
+    Bench(bench::BenchArgs),
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Eval(a) => commands::eval(a),
+        Command::Render(a) => commands::render(a),
+        Command::Map(a) => commands::map(a),
+        Command::Episodes(a) => commands::episodes(a),
+        Command::Serve(a) => commands::serve(a),
+        Command::Bench(a) => bench::run(a),
+    }
+}

@@ -1,0 +1,155 @@
+//! Egocentric rendering by ray casting through rapier's query pipeline: one ray per pixel
+//! gives planar depth, instance id, category and a shaded colour; the frame is then
+//! reduced to the [`Features`] consumers need (detections, a 7×7 semantic grid).
+
+use domain::{Category, CellStats, Detection, Features, Frame, Pose, FEATURE_GRID};
+use rapier3d::prelude::*;
+
+use crate::world::{Camera, World, MAX_RAY, TAN_HALF_FOV};
+
+/// Renders a `res`×`res` frame from `pose`.
+pub fn render(world: &World, qp: &QueryPipeline<'_>, pose: &Pose, res: u32) -> Frame {
+    let cam = Camera::for_pose(pose);
+    let n = (res * res) as usize;
+    let mut frame = Frame {
+        width: res,
+        height: res,
+        depth: vec![f32::INFINITY; n],
+        instance: vec![0; n],
+        category: vec![u16::MAX; n],
+        rgb: vec![0; n * 3],
+    };
+    let light = Vector::new(0.35, 0.85, 0.4).normalize();
+    let inv = 2.0 * TAN_HALF_FOV / res as f32;
+    for py in 0..res {
+        let v = TAN_HALF_FOV - (py as f32 + 0.5) * inv;
+        let row = cam.forward + cam.up * v;
+        for px in 0..res {
+            let u = (px as f32 + 0.5) * inv - TAN_HALF_FOV;
+            let dir = row + cam.right * u;
+            let len = dir.length();
+            let dir = dir / len;
+            let k = (py * res + px) as usize;
+            let Some((id, toi, normal)) = world.cast(qp, cam.eye, dir, MAX_RAY) else {
+                continue;
+            };
+            let Some(obj) = world.spec.object(id) else { continue };
+            // `dir` has unit length and forward·dir_raw = 1, so planar depth = toi / |dir_raw|.
+            frame.depth[k] = toi / len;
+            frame.instance[k] = id;
+            frame.category[k] = obj.category.code();
+            let head = normal.dot(dir).abs();
+            let sun = normal.dot(light).max(0.0);
+            let mut shade = 0.3 + 0.45 * head + 0.3 * sun;
+            if obj.category == Category::Floor {
+                let p = cam.eye + dir * toi;
+                if ((p.x / 0.5).floor() as i32 + (p.z / 0.5).floor() as i32) & 1 == 1 {
+                    shade *= 0.93;
+                }
+            }
+            for c in 0..3 {
+                frame.rgb[k * 3 + c] = (obj.color[c] as f32 * shade).clamp(0.0, 255.0) as u8;
+            }
+        }
+    }
+    frame
+}
+
+#[derive(Default, Clone, Copy)]
+struct Acc {
+    pixels: u32,
+    bbox: [u16; 4],
+    sum: [f64; 3],
+    depth: f64,
+}
+
+/// Reduces a frame to features. `visible` is the state's success-test visible set.
+pub fn features(world: &World, frame: &Frame, pose: &Pose, visible: &[u32]) -> Features {
+    let cam = Camera::for_pose(pose);
+    let res = frame.width;
+    let inv = 2.0 * TAN_HALF_FOV / res as f32;
+    let mut acc = vec![Acc::default(); world.spec.objects.len() + 1];
+    let g = FEATURE_GRID;
+    let mut cell_counts: Vec<Vec<(u16, u32)>> = vec![Vec::new(); g * g];
+    let mut cell_depth = vec![(0.0f64, 0u32, f32::INFINITY); g * g];
+    for py in 0..res {
+        for px in 0..res {
+            let k = (py * res + px) as usize;
+            let id = frame.instance[k];
+            if id == 0 {
+                continue;
+            }
+            let depth = frame.depth[k];
+            let cell = (py as usize * g / res as usize) * g + px as usize * g / res as usize;
+            let code = frame.category[k];
+            match cell_counts[cell].iter_mut().find(|(c, _)| *c == code) {
+                Some(e) => e.1 += 1,
+                None => cell_counts[cell].push((code, 1)),
+            }
+            let cd = &mut cell_depth[cell];
+            cd.0 += depth as f64;
+            cd.1 += 1;
+            cd.2 = cd.2.min(depth);
+            let a = &mut acc[id as usize];
+            let (u, v) = ((px as f32 + 0.5) * inv - TAN_HALF_FOV, TAN_HALF_FOV - (py as f32 + 0.5) * inv);
+            // Back-projection of the pixel at its planar depth.
+            let p = cam.eye + (cam.forward + cam.right * u + cam.up * v) * depth;
+            if a.pixels == 0 {
+                a.bbox = [px as u16, py as u16, px as u16, py as u16];
+            } else {
+                a.bbox = [a.bbox[0].min(px as u16), a.bbox[1].min(py as u16), a.bbox[2].max(px as u16), a.bbox[3].max(py as u16)];
+            }
+            a.pixels += 1;
+            a.sum[0] += p.x as f64;
+            a.sum[1] += p.y as f64;
+            a.sum[2] += p.z as f64;
+            a.depth += depth as f64;
+        }
+    }
+    let detections = acc
+        .iter()
+        .enumerate()
+        .filter(|(_, a)| a.pixels > 0)
+        .filter_map(|(id, a)| {
+            let obj = world.spec.object(id as u32)?;
+            if obj.category.is_structure() {
+                return None;
+            }
+            let n = a.pixels as f64;
+            Some(Detection {
+                instance: id as u32,
+                category: obj.category,
+                pixels: a.pixels,
+                bbox: a.bbox,
+                centroid: [(a.sum[0] / n) as f32, (a.sum[1] / n) as f32, (a.sum[2] / n) as f32],
+                depth_mean: (a.depth / n) as f32,
+            })
+        })
+        .collect();
+    let cell_pixels = {
+        // Pixels per cell differ by at most one row/column when res is not a multiple of 7.
+        let mut counts = vec![0u32; g * g];
+        for py in 0..res as usize {
+            for px in 0..res as usize {
+                counts[(py * g / res as usize) * g + px * g / res as usize] += 1;
+            }
+        }
+        counts
+    };
+    let cells = (0..g * g)
+        .map(|c| {
+            let mut cov: Vec<(Category, f32)> = cell_counts[c]
+                .iter()
+                .filter_map(|&(code, n)| Some((Category::from_code(code)?, n as f32 / cell_pixels[c].max(1) as f32)))
+                .collect();
+            cov.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+            let (sum, n, min) = cell_depth[c];
+            CellStats {
+                coverage: cov,
+                depth_mean: if n > 0 { (sum / n as f64) as f32 } else { 0.0 },
+                depth_min: if n > 0 { min } else { 0.0 },
+            }
+        })
+        .collect();
+    Features { resolution: res, visible: visible.to_vec(), detections, cells }
+}
