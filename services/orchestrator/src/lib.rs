@@ -1,1 +1,17 @@
-//! placeholder
+//! The task and the harness around the services: success and termination, the paper's
+//! metrics, reference agents, fixed episode lists and the evaluation loop.
+//!
+//! Following habitat-lab's split, the simulator knows nothing of rewards or success; the
+//! [`Task`] owns both, and agents are separate from either.
+
+pub mod agents;
+pub mod episodes;
+pub mod eval;
+pub mod metrics;
+pub mod task;
+
+pub use agents::{Agent, OracleAgent, RandomAgent};
+pub use episodes::{generate_episodes, load_episodes, stratified_subset, DEFAULT_SEED, EPISODES_VERSION};
+pub use eval::{evaluate, EvalOptions, EvalReport};
+pub use metrics::{Bucket, EpisodeMetrics, Summary};
+pub use task::{Task, TaskError};

@@ -4,8 +4,12 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context};
 use clap::Args;
-use domain::Pose;
-use sim::{image, render as rendering, SceneStore};
+use domain::{Benchmark, Pose, Split};
+use orchestrator::{
+    evaluate, generate_episodes, load_episodes, stratified_subset, Agent, EvalOptions, OracleAgent, RandomAgent, DEFAULT_SEED,
+    EPISODES_VERSION,
+};
+use sim::{image, render as rendering, SceneStore, SimulatorService};
 
 #[derive(Args)]
 pub struct RenderArgs {
@@ -78,18 +82,175 @@ pub fn map(a: MapArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-#[derive(Args)]
-pub struct EvalArgs {}
-pub fn eval(_a: EvalArgs) -> anyhow::Result<()> {
-    bail!("not yet")
+/// The commit this binary was built from.
+pub const COMMIT: &str = env!("SAGENAV_COMMIT");
+
+fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
+    let pb = indicatif::ProgressBar::new(len);
+    pb.set_draw_target(indicatif::ProgressDrawTarget::stderr());
+    pb.set_style(
+        indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} ({elapsed}, eta {eta})")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    pb.set_message(what.to_string());
+    pb
 }
-#[derive(Args)]
-pub struct EpisodesArgs {}
-pub fn episodes(_a: EpisodesArgs) -> anyhow::Result<()> {
-    bail!("not yet")
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub enum AgentKind {
+    Random,
+    Oracle,
 }
+
 #[derive(Args)]
-pub struct ServeArgs {}
-pub fn serve(_a: ServeArgs) -> anyhow::Result<()> {
-    bail!("not yet")
+pub struct EvalArgs {
+    #[arg(long, default_value = "ithor")]
+    pub benchmark: Benchmark,
+    #[arg(long, default_value = "test")]
+    pub split: Split,
+    #[arg(long, value_enum, default_value = "oracle")]
+    pub agent: AgentKind,
+    /// Evaluate a stratified, deterministic subset of this many episodes.
+    #[arg(long)]
+    pub episodes: Option<usize>,
+    /// Evaluate a fresh episode list generated with this seed (also seeds the agent).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Keep only episodes whose target is one of the six zero-shot unseen categories.
+    #[arg(long)]
+    pub zero_shot: bool,
+    /// Print one JSON object on stdout instead of the table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
+    let seed = a.seed.unwrap_or(DEFAULT_SEED);
+    let service = SimulatorService::default();
+    let mut episodes = load_episodes_with_progress(service.scenes_store(), a.benchmark, a.split, seed)?;
+    if a.zero_shot {
+        episodes.retain(|e| e.unseen);
+    }
+    if let Some(n) = a.episodes {
+        episodes = stratified_subset(&episodes, n);
+    }
+    if episodes.is_empty() {
+        bail!("no episodes selected");
+    }
+    let mut agent: Box<dyn Agent> = match a.agent {
+        AgentKind::Random => Box::new(RandomAgent::new(seed)),
+        AgentKind::Oracle => Box::new(OracleAgent),
+    };
+    let options = EvalOptions {
+        benchmark: a.benchmark.to_string(),
+        split: a.split.to_string(),
+        seed,
+        zero_shot: a.zero_shot,
+        commit: COMMIT.to_string(),
+        episodes_version: EPISODES_VERSION.to_string(),
+        // The reference agents read no detections; noise applies once perception exists.
+        noise: "off".to_string(),
+    };
+    let pb = progress_bar(episodes.len() as u64, "eval");
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let report = rt.block_on(evaluate(&service, agent.as_mut(), &episodes, options, |done, _| pb.set_position(done as u64)))?;
+    pb.finish_and_clear();
+    if a.json {
+        println!("{}", serde_json::to_string(&report.to_json())?);
+    } else {
+        print!("{}", report.to_table());
+    }
+    Ok(())
+}
+
+fn load_episodes_with_progress(store: &SceneStore, b: Benchmark, s: Split, seed: u64) -> anyhow::Result<Vec<domain::Episode>> {
+    if seed == DEFAULT_SEED && !matches!(s, Split::Train) {
+        return Ok(load_episodes(store, b, s, seed)?);
+    }
+    let pb = progress_bar(sim::split_scenes(b, s).len() as u64, "generating episodes");
+    let eps = generate_episodes(store, b, s, seed, |done, _| pb.set_position(done as u64))?;
+    pb.finish_and_clear();
+    Ok(eps)
+}
+
+#[derive(Args)]
+pub struct EpisodesArgs {
+    #[arg(long)]
+    pub benchmark: Benchmark,
+    #[arg(long)]
+    pub split: Split,
+    #[arg(long, default_value_t = DEFAULT_SEED)]
+    pub seed: u64,
+    /// Write here instead of stdout.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+pub fn episodes(a: EpisodesArgs) -> anyhow::Result<()> {
+    let store = SceneStore::new();
+    let pb = progress_bar(sim::split_scenes(a.benchmark, a.split).len() as u64, "generating episodes");
+    let eps = generate_episodes(&store, a.benchmark, a.split, a.seed, |done, _| pb.set_position(done as u64))?;
+    pb.finish_and_clear();
+    let text = orchestrator::episodes::to_jsonl(&eps);
+    match a.out {
+        Some(p) => {
+            std::fs::write(&p, text).with_context(|| format!("writing {}", p.display()))?;
+            eprintln!("wrote {} episodes to {}", eps.len(), p.display());
+        }
+        None => print!("{text}"),
+    }
+    Ok(())
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub enum ServiceKind {
+    Simulator,
+}
+
+#[derive(Args)]
+pub struct ServeArgs {
+    /// Which service to serve.
+    #[arg(value_enum)]
+    pub service: ServiceKind,
+    /// Address to listen on.
+    #[arg(long, default_value = "127.0.0.1:50051", env = "SAGENAV__SERVE__ADDR")]
+    pub addr: String,
+    /// Observation-feature cache entries (0 disables).
+    #[arg(long, default_value_t = 65_536, env = "SAGENAV__SIMULATOR__CACHE_CAPACITY")]
+    pub cache_capacity: usize,
+}
+
+pub fn serve(a: ServeArgs) -> anyhow::Result<()> {
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    rt.block_on(async move {
+        let listener = tokio::net::TcpListener::bind(&a.addr).await.with_context(|| format!("binding {}", a.addr))?;
+        let addr = listener.local_addr()?;
+        match a.service {
+            ServiceKind::Simulator => {
+                let config = sim::SimulatorConfig { cache_capacity: a.cache_capacity, ..Default::default() };
+                let service = std::sync::Arc::new(SimulatorService::new(config));
+                tracing::info!(%addr, "simulator serving (gRPC, health, reflection)");
+                sim::grpc::serve(listener, service, shutdown_signal()).await?;
+            }
+        }
+        tracing::info!("shut down");
+        anyhow::Ok(())
+    })
+}
+
+/// Resolves on SIGINT or SIGTERM.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        if let Ok(mut s) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            s.recv().await;
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! { _ = ctrl_c => {}, _ = term => {} }
 }

@@ -14,6 +14,7 @@ pub mod render;
 pub mod image;
 mod store;
 mod service;
+pub mod grpc;
 
 pub use catalog::{all_scenes, parse_scene, split_scenes, SceneKind};
 pub use generate::{fnv1a, generate, WALL_HEIGHT};

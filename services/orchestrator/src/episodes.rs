@@ -1,0 +1,186 @@
+//! Fixed, seeded episode lists per benchmark and split (DESIGN.md §3). The default seed's
+//! lists for val and test are committed under `episodes/v1/` and embedded in the binary;
+//! `generate_episodes` reproduces them byte for byte, and another seed gives a fresh list
+//! over the same scenes.
+
+use std::collections::HashSet;
+
+use domain::{Benchmark, Category, Episode, RoomType, ServiceError, Split};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use sim::oracle::largest_component;
+use sim::{split_scenes, Scene, SceneStore, State};
+
+/// Version of the committed episode lists (the directory under `episodes/`).
+pub const EPISODES_VERSION: &str = "v1";
+/// Seed of the committed lists.
+pub const DEFAULT_SEED: u64 = 1;
+
+const ITHOR_VAL: &str = include_str!("../../../episodes/v1/ithor-val.jsonl");
+const ITHOR_TEST: &str = include_str!("../../../episodes/v1/ithor-test.jsonl");
+const ROBOTHOR_VAL: &str = include_str!("../../../episodes/v1/robothor-val.jsonl");
+const ROBOTHOR_TEST: &str = include_str!("../../../episodes/v1/robothor-test.jsonl");
+
+/// Episodes per scene: iTHOR 250 per room type spread over its scenes, RoboTHOR 100 per apartment.
+fn per_scene(benchmark: Benchmark, split: Split) -> usize {
+    match benchmark {
+        Benchmark::Ithor => 250 / split_scenes(benchmark, split).len().div_ceil(4).max(1),
+        Benchmark::Robothor => 100,
+    }
+}
+
+/// RoboTHOR-like episodes start at least this many actions from the target, as
+/// RoboTHOR's cross-room episodes do (DESIGN.md §3: paths ≈5.5× iTHOR's).
+pub const ROBOTHOR_MIN_ACTIONS: u32 = 22;
+
+/// T_max: 200 steps in iTHOR living rooms, 100 in other iTHOR rooms, 500 in RoboTHOR.
+pub fn t_max(benchmark: Benchmark, room: RoomType) -> u32 {
+    match (benchmark, room) {
+        (Benchmark::Robothor, _) => 500,
+        (Benchmark::Ithor, RoomType::LivingRoom) => 200,
+        (Benchmark::Ithor, _) => 100,
+    }
+}
+
+/// Parses a JSONL episode list.
+pub fn parse_episodes(text: &str) -> Result<Vec<Episode>, ServiceError> {
+    text.lines()
+        .filter(|l| !l.trim().is_empty())
+        .enumerate()
+        .map(|(i, l)| serde_json::from_str(l).map_err(|e| ServiceError::invalid(format!("episodes[{i}]"), e.to_string())))
+        .collect()
+}
+
+/// Serialises episodes as JSONL, one per line.
+pub fn to_jsonl(episodes: &[Episode]) -> String {
+    let mut s = String::new();
+    for e in episodes {
+        s.push_str(&serde_json::to_string(e).expect("episodes serialise"));
+        s.push('\n');
+    }
+    s
+}
+
+/// The committed list of a split, or a freshly generated one for another seed.
+pub fn load_episodes(store: &SceneStore, benchmark: Benchmark, split: Split, seed: u64) -> Result<Vec<Episode>, ServiceError> {
+    let committed = match (benchmark, split) {
+        (Benchmark::Ithor, Split::Val) => Some(ITHOR_VAL),
+        (Benchmark::Ithor, Split::Test) => Some(ITHOR_TEST),
+        (Benchmark::Robothor, Split::Val) => Some(ROBOTHOR_VAL),
+        (Benchmark::Robothor, Split::Test) => Some(ROBOTHOR_TEST),
+        _ => None,
+    };
+    match committed {
+        Some(text) if seed == DEFAULT_SEED && !text.trim().is_empty() => parse_episodes(text),
+        _ => generate_episodes(store, benchmark, split, seed, |_, _| {}),
+    }
+}
+
+/// Generates a split's episodes; `progress(done, total)` is called after each scene.
+pub fn generate_episodes(
+    store: &SceneStore,
+    benchmark: Benchmark,
+    split: Split,
+    seed: u64,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<Vec<Episode>, ServiceError> {
+    let scenes = split_scenes(benchmark, split);
+    let n = per_scene(benchmark, split);
+    let mut out = Vec::with_capacity(scenes.len() * n);
+    for (k, name) in scenes.iter().enumerate() {
+        let scene = store.get(name)?;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ sim::fnv1a(format!("{benchmark}/{split}/{name}").as_bytes()));
+        for ep in scene_episodes(&scene, benchmark, n, &mut rng) {
+            let id = format!("{benchmark}-{split}-{:04}", out.len());
+            out.push(Episode { id, ..ep });
+        }
+        progress(k + 1, scenes.len());
+    }
+    Ok(out)
+}
+
+fn scene_episodes(scene: &Scene, benchmark: Benchmark, n: usize, rng: &mut ChaCha8Rng) -> Vec<Episode> {
+    let spec = &scene.world.spec;
+    let grid = &scene.world.grid;
+    let component = largest_component(&scene.world);
+    let in_component: HashSet<u32> = component.iter().copied().collect();
+    // Targets: every category the scene's rooms call for that is present and can be seen
+    // from somewhere the agent can get to.
+    let mut targets: Vec<Category> = spec.rooms.iter().flat_map(|r| r.room_type.targets().iter().copied()).collect();
+    targets.sort();
+    targets.dedup();
+    targets.retain(|&c| {
+        let f = scene.field(c);
+        component.iter().any(|&cell| (0..32).any(|k| f.actions[cell as usize * 32 + k] == 0))
+    });
+    let mut out = Vec::with_capacity(n);
+    if targets.is_empty() {
+        return out;
+    }
+    let mut attempts = 0;
+    while out.len() < n && attempts < n * 200 {
+        attempts += 1;
+        let target = targets[rng.random_range(0..targets.len())];
+        let cell = component[rng.random_range(0..component.len())];
+        let yaw = rng.random_range(0..8u8);
+        let pitch = if rng.random_bool(0.5) { 1 } else { 2 }; // pitch 0 or 30
+        let state = State { cell, yaw, pitch };
+        let field = scene.field(target);
+        let Some(d) = field.distance(state) else { continue };
+        if d == 0 || !in_component.contains(&cell) {
+            continue;
+        }
+        let pose = grid.pose(state);
+        let room = spec.room_at(pose.x, pose.z).unwrap_or(0);
+        // RoboTHOR: start in a room without the target, far from it (relaxed only if a
+        // scene cannot supply enough such starts).
+        if benchmark == Benchmark::Robothor && attempts < n * 100 {
+            let target_here = spec.objects.iter().any(|o| o.category == target && o.room == room);
+            if target_here || d < ROBOTHOR_MIN_ACTIONS {
+                continue;
+            }
+        }
+        let room_type = spec.rooms[room].room_type;
+        out.push(Episode {
+            id: String::new(),
+            scene: spec.name.clone(),
+            room_type,
+            target,
+            start: pose,
+            t_max: t_max(benchmark, if benchmark == Benchmark::Ithor { spec.rooms[0].room_type } else { room_type }),
+            optimal_actions: d,
+            geodesic_m: field.metres[cell as usize],
+            unseen: target.is_zero_shot_unseen(),
+        });
+    }
+    out
+}
+
+/// The stratum an episode is balanced over: its room type in iTHOR, its apartment in RoboTHOR.
+pub fn stratum(e: &Episode) -> String {
+    if e.scene.starts_with("FloorPlan_") { e.scene.clone() } else { e.room_type.name().to_string() }
+}
+
+/// A deterministic subset of `n` episodes with an equal share per stratum (the first
+/// strata take one more when `n` does not divide evenly), each stratum's in list order.
+pub fn stratified_subset(episodes: &[Episode], n: usize) -> Vec<Episode> {
+    if n >= episodes.len() {
+        return episodes.to_vec();
+    }
+    let mut strata: Vec<String> = Vec::new();
+    for e in episodes {
+        let s = stratum(e);
+        if !strata.contains(&s) {
+            strata.push(s);
+        }
+    }
+    let g = strata.len();
+    let mut out = Vec::with_capacity(n);
+    for (k, s) in strata.iter().enumerate() {
+        let quota = n / g + usize::from(k < n % g);
+        out.extend(episodes.iter().filter(|e| &stratum(e) == s).take(quota).cloned());
+    }
+    // Keep the list's own order.
+    let ids: HashSet<&str> = out.iter().map(|e| e.id.as_str()).collect();
+    episodes.iter().filter(|e| ids.contains(e.id.as_str())).cloned().collect()
+}

@@ -1,0 +1,129 @@
+//! The evaluation loop: runs an agent over a list of episodes through the task and
+//! reports the paper's summaries. Everything outside `timing` is a pure function of
+//! the inputs; wall-clock figures live only in `timing`.
+
+use std::time::Instant;
+
+use domain::{Episode, Simulator};
+use serde::Serialize;
+use serde_json::{json, Value};
+
+use crate::agents::Agent;
+use crate::metrics::{Bucket, EpisodeMetrics, Summary};
+use crate::task::{Task, TaskError};
+
+/// What identifies an evaluation run in its report.
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalOptions {
+    pub benchmark: String,
+    pub split: String,
+    pub seed: u64,
+    pub zero_shot: bool,
+    pub commit: String,
+    pub episodes_version: String,
+    pub noise: String,
+}
+
+/// The result of an evaluation.
+#[derive(Debug, Clone)]
+pub struct EvalReport {
+    pub options: EvalOptions,
+    pub agent: String,
+    pub metrics: Vec<EpisodeMetrics>,
+    pub wall_s: f64,
+    pub step_latency_ms: Vec<f64>,
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted[i]
+}
+
+impl EvalReport {
+    pub fn summary(&self, bucket: Bucket) -> Summary {
+        Summary::of(&self.metrics, bucket)
+    }
+
+    /// The report as the CLI's `--json` prints it.
+    pub fn to_json(&self) -> Value {
+        let mut lat = self.step_latency_ms.clone();
+        lat.sort_by(f64::total_cmp);
+        let steps: u64 = self.metrics.iter().map(|m| m.steps as u64).sum();
+        json!({
+            "benchmark": self.options.benchmark,
+            "split": self.options.split,
+            "agent": self.agent,
+            "episodes": self.metrics.len(),
+            "seed": self.options.seed,
+            "zero_shot": self.options.zero_shot,
+            "all": self.summary(Bucket::All),
+            "long": self.summary(Bucket::Long),
+            "long_m": self.summary(Bucket::LongM),
+            "provenance": {
+                "commit": self.options.commit,
+                "episodes_version": self.options.episodes_version,
+                "noise": self.options.noise,
+            },
+            "timing": {
+                "wall_s": (self.wall_s * 1000.0).round() / 1000.0,
+                "steps": steps,
+                "steps_per_sec": if self.wall_s > 0.0 { (steps as f64 / self.wall_s).round() } else { 0.0 },
+                "step_latency_ms": { "p50": percentile(&lat, 0.5), "p99": percentile(&lat, 0.99) },
+            },
+        })
+    }
+
+    /// A table in the paper's layout: SR, SPL, DTS for ALL, L≥5 and L≥5m.
+    pub fn to_table(&self) -> String {
+        let (a, l, m) = (self.summary(Bucket::All), self.summary(Bucket::Long), self.summary(Bucket::LongM));
+        let mut s = String::new();
+        s.push_str(&format!(
+            "{} {} — {} episodes, agent {}{}\n\n",
+            self.options.benchmark,
+            self.options.split,
+            self.metrics.len(),
+            self.agent,
+            if self.options.zero_shot { " (zero-shot: unseen targets)" } else { "" }
+        ));
+        s.push_str("| Method | ALL SR(%) | ALL SPL(%) | ALL DTS(m) | L≥5 SR(%) | L≥5 SPL(%) | L≥5 DTS(m) | L≥5m SR(%) | L≥5m SPL(%) | L≥5m DTS(m) |\n");
+        s.push_str("|---|---|---|---|---|---|---|---|---|---|\n");
+        s.push_str(&format!(
+            "| {} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} |\n",
+            self.agent, a.sr, a.spl, a.dts, l.sr, l.spl, l.dts, m.sr, m.spl, m.dts
+        ));
+        s.push_str(&format!(
+            "\nmetric SPL {:.2}%; mean optimal steps {:.2}, mean steps {:.2}; L≥5: {} episodes, L≥5m: {}\n",
+            a.spl_metric, a.optimal_steps_mean, a.steps_mean, l.episodes, m.episodes
+        ));
+        s
+    }
+}
+
+/// Runs `agent` over `episodes`; `progress(done, total)` after each episode.
+pub async fn evaluate(
+    sim: &dyn Simulator,
+    agent: &mut dyn Agent,
+    episodes: &[Episode],
+    options: EvalOptions,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<EvalReport, TaskError> {
+    let started = Instant::now();
+    let mut metrics = Vec::with_capacity(episodes.len());
+    let mut lat = Vec::new();
+    for (k, ep) in episodes.iter().enumerate() {
+        agent.reset(ep);
+        let mut task = Task::start(sim, ep.clone()).await?;
+        while !task.is_over() {
+            let t = Instant::now();
+            let action = agent.act(sim, task.session(), ep).await?;
+            task.step(action).await?;
+            lat.push(t.elapsed().as_secs_f64() * 1000.0);
+        }
+        metrics.push(task.finish().await?.0);
+        progress(k + 1, episodes.len());
+    }
+    Ok(EvalReport { options, agent: agent.name().to_string(), metrics, wall_s: started.elapsed().as_secs_f64(), step_latency_ms: lat })
+}

@@ -1,0 +1,414 @@
+//! The simulator over gRPC: a server that validates, converts and calls
+//! [`SimulatorService`], and a client that implements the same [`Simulator`] trait, so
+//! the episode runner has one code path for both transports.
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Duration;
+
+use async_trait::async_trait;
+use domain::{
+    Action, Benchmark, Category, CellStats, Detection, Features, Frame, Observation, ObserveOptions, PathInfo, Pose,
+    Result, RoomType, SceneInfo, ServiceError, SessionId, Simulator, StepResult,
+};
+use proto::sim as pb;
+use proto::sim::simulator_client::SimulatorClient as RawClient;
+use proto::sim::simulator_server::{Simulator as SimulatorRpc, SimulatorServer};
+use tokio_stream::wrappers::TcpListenerStream;
+use tonic::transport::{Channel, Endpoint};
+use tonic::{Code, Request, Response, Status};
+
+use crate::service::SimulatorService;
+
+/// Largest request the server decodes (requests are small; this bounds abuse).
+pub const MAX_REQUEST_BYTES: usize = 64 * 1024;
+/// Largest response the server encodes (a 1024² frame is ≈ 14 MB).
+pub const MAX_RESPONSE_BYTES: usize = 32 * 1024 * 1024;
+/// Server-side limit on any one call.
+pub const CALL_TIMEOUT: Duration = Duration::from_secs(30);
+
+/// Maps every service error onto its gRPC status.
+pub fn to_status(e: ServiceError) -> Status {
+    match e {
+        ServiceError::InvalidArgument { .. } => Status::invalid_argument(e.to_string()),
+        ServiceError::NotFound { .. } => Status::not_found(e.to_string()),
+        ServiceError::FailedPrecondition(_) => Status::failed_precondition(e.to_string()),
+        ServiceError::Unavailable(_) => Status::unavailable(e.to_string()),
+        ServiceError::DeadlineExceeded(_) => Status::deadline_exceeded(e.to_string()),
+        ServiceError::Internal(m) => {
+            tracing::error!(error = %m, "internal error");
+            Status::internal("internal error")
+        }
+    }
+}
+
+/// Maps a gRPC status back onto a service error.
+pub fn from_status(s: Status) -> ServiceError {
+    let msg = s.message().to_string();
+    match s.code() {
+        Code::InvalidArgument => {
+            // The server's message reads "invalid argument `field`: …".
+            let field = msg.split('`').nth(1).unwrap_or("request").to_string();
+            ServiceError::InvalidArgument { field, message: msg }
+        }
+        Code::NotFound => ServiceError::NotFound { kind: "resource", name: msg },
+        Code::FailedPrecondition => ServiceError::FailedPrecondition(msg),
+        Code::Unavailable | Code::Cancelled | Code::Unknown => ServiceError::Unavailable(msg),
+        Code::DeadlineExceeded => ServiceError::DeadlineExceeded(msg),
+        _ => ServiceError::Internal(format!("{:?}: {msg}", s.code())),
+    }
+}
+
+// ------------------------------------------------------------- conversions
+
+fn pose_from_wire(p: Option<pb::Pose>, field: &str) -> Result<Pose> {
+    let p = p.ok_or_else(|| ServiceError::invalid(field, "missing"))?;
+    let yaw = u16::try_from(p.yaw).map_err(|_| ServiceError::invalid(format!("{field}.yaw"), format!("{} is not one of 0, 45, …, 315", p.yaw)))?;
+    let pitch = i16::try_from(p.pitch).map_err(|_| ServiceError::invalid(format!("{field}.pitch"), format!("{} is not one of -30, 0, 30, 60", p.pitch)))?;
+    let pose = Pose { x: p.x, z: p.z, yaw, pitch };
+    pose.validate().map_err(|e| match e {
+        ServiceError::InvalidArgument { field: f, message } => ServiceError::InvalidArgument { field: f.replacen("pose", field, 1), message },
+        other => other,
+    })?;
+    Ok(pose)
+}
+
+fn pose_to_wire(p: Pose) -> pb::Pose {
+    pb::Pose { x: p.x, z: p.z, yaw: p.yaw as i32, pitch: p.pitch as i32 }
+}
+
+fn action_from_wire(a: i32) -> Result<Action> {
+    match pb::Action::try_from(a) {
+        Ok(pb::Action::MoveAhead) => Ok(Action::MoveAhead),
+        Ok(pb::Action::RotateLeft) => Ok(Action::RotateLeft),
+        Ok(pb::Action::RotateRight) => Ok(Action::RotateRight),
+        Ok(pb::Action::LookUp) => Ok(Action::LookUp),
+        Ok(pb::Action::LookDown) => Ok(Action::LookDown),
+        Ok(pb::Action::Done) => Ok(Action::Done),
+        Ok(pb::Action::Unspecified) | Err(_) => Err(ServiceError::invalid("action", format!("{a} is not a valid action"))),
+    }
+}
+
+fn action_to_wire(a: Action) -> pb::Action {
+    match a {
+        Action::MoveAhead => pb::Action::MoveAhead,
+        Action::RotateLeft => pb::Action::RotateLeft,
+        Action::RotateRight => pb::Action::RotateRight,
+        Action::LookUp => pb::Action::LookUp,
+        Action::LookDown => pb::Action::LookDown,
+        Action::Done => pb::Action::Done,
+    }
+}
+
+fn features_to_wire(f: &Features) -> pb::Features {
+    pb::Features {
+        resolution: f.resolution,
+        visible: f.visible.clone(),
+        detections: f
+            .detections
+            .iter()
+            .map(|d| pb::Detection {
+                instance: d.instance,
+                category: d.category.name().to_string(),
+                pixels: d.pixels,
+                bbox: d.bbox.iter().map(|&v| v as u32).collect(),
+                centroid: d.centroid.to_vec(),
+                depth_mean: d.depth_mean,
+            })
+            .collect(),
+        cells: f
+            .cells
+            .iter()
+            .map(|c| pb::CellStats {
+                coverage: c.coverage.iter().map(|(cat, fr)| pb::CategoryCoverage { category: cat.name().to_string(), fraction: *fr }).collect(),
+                depth_mean: c.depth_mean,
+                depth_min: c.depth_min,
+            })
+            .collect(),
+    }
+}
+
+fn features_from_wire(f: pb::Features) -> Result<Features> {
+    let detections = f
+        .detections
+        .into_iter()
+        .map(|d| {
+            let bbox: [u16; 4] = d.bbox.iter().map(|&v| v as u16).collect::<Vec<_>>().try_into().map_err(|_| ServiceError::invalid("features.detections.bbox", "expected 4 values"))?;
+            let centroid: [f32; 3] = d.centroid.try_into().map_err(|_| ServiceError::invalid("features.detections.centroid", "expected 3 values"))?;
+            Ok(Detection { instance: d.instance, category: d.category.parse()?, pixels: d.pixels, bbox, centroid, depth_mean: d.depth_mean })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let cells = f
+        .cells
+        .into_iter()
+        .map(|c| {
+            Ok(CellStats {
+                coverage: c.coverage.into_iter().map(|cv| Ok((cv.category.parse::<Category>()?, cv.fraction))).collect::<Result<Vec<_>>>()?,
+                depth_mean: c.depth_mean,
+                depth_min: c.depth_min,
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok(Features { resolution: f.resolution, visible: f.visible, detections, cells })
+}
+
+fn frame_to_wire(f: &Frame) -> pb::Frame {
+    pb::Frame {
+        width: f.width,
+        height: f.height,
+        depth: f.depth.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        instance: f.instance.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        category: f.category.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        rgb: f.rgb.clone(),
+    }
+}
+
+fn frame_from_wire(f: pb::Frame) -> Result<Frame> {
+    let n = (f.width * f.height) as usize;
+    if f.depth.len() != n * 4 || f.instance.len() != n * 4 || f.category.len() != n * 2 || f.rgb.len() != n * 3 {
+        return Err(ServiceError::invalid("frame", "buffer sizes do not match width × height"));
+    }
+    Ok(Frame {
+        width: f.width,
+        height: f.height,
+        depth: f.depth.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect(),
+        instance: f.instance.chunks_exact(4).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect(),
+        category: f.category.chunks_exact(2).map(|b| u16::from_le_bytes([b[0], b[1]])).collect(),
+        rgb: f.rgb,
+    })
+}
+
+fn parse_target(s: &str) -> Result<Category> {
+    s.parse::<Category>().map_err(|_| ServiceError::invalid("target", format!("unknown category {s:?}")))
+}
+
+// ------------------------------------------------------------------ server
+
+/// The tonic service wrapping an in-process simulator.
+#[derive(Clone)]
+pub struct SimulatorGrpc {
+    inner: Arc<SimulatorService>,
+}
+
+impl SimulatorGrpc {
+    pub fn new(inner: Arc<SimulatorService>) -> Self {
+        SimulatorGrpc { inner }
+    }
+}
+
+#[tonic::async_trait]
+impl SimulatorRpc for SimulatorGrpc {
+    async fn list_scenes(&self, _r: Request<pb::ListScenesRequest>) -> Result<Response<pb::ListScenesResponse>, Status> {
+        let scenes = self.inner.scenes().await.map_err(to_status)?;
+        Ok(Response::new(pb::ListScenesResponse {
+            scenes: scenes
+                .into_iter()
+                .map(|s| pb::SceneInfo {
+                    name: s.name,
+                    benchmark: s.benchmark.name().to_string(),
+                    rooms: s.rooms.iter().map(|r| r.name().to_string()).collect(),
+                    size_x: s.size[0],
+                    size_z: s.size[1],
+                })
+                .collect(),
+        }))
+    }
+
+    async fn open_session(&self, r: Request<pb::OpenSessionRequest>) -> Result<Response<pb::OpenSessionResponse>, Status> {
+        let r = r.into_inner();
+        let pose = pose_from_wire(r.pose, "pose").map_err(to_status)?;
+        let id = self.inner.open(&r.scene, pose).await.map_err(to_status)?;
+        Ok(Response::new(pb::OpenSessionResponse { session_id: id }))
+    }
+
+    async fn reset(&self, r: Request<pb::ResetRequest>) -> Result<Response<pb::ResetResponse>, Status> {
+        let r = r.into_inner();
+        let pose = pose_from_wire(r.pose, "pose").map_err(to_status)?;
+        self.inner.reset(r.session_id, &r.scene, pose).await.map_err(to_status)?;
+        Ok(Response::new(pb::ResetResponse {}))
+    }
+
+    async fn step(&self, r: Request<pb::StepRequest>) -> Result<Response<pb::StepResponse>, Status> {
+        let r = r.into_inner();
+        let action = action_from_wire(r.action).map_err(to_status)?;
+        let s = self.inner.step(r.session_id, action).await.map_err(to_status)?;
+        Ok(Response::new(pb::StepResponse { pose: Some(pose_to_wire(s.pose)), action_succeeded: s.action_succeeded }))
+    }
+
+    async fn observe(&self, r: Request<pb::ObserveRequest>) -> Result<Response<pb::ObserveResponse>, Status> {
+        let r = r.into_inner();
+        let resolution = if r.resolution == 0 { ObserveOptions::default().resolution } else { r.resolution };
+        let obs = self.inner.observe(r.session_id, ObserveOptions { resolution, frame: r.include_frame }).await.map_err(to_status)?;
+        Ok(Response::new(pb::ObserveResponse {
+            pose: Some(pose_to_wire(obs.pose)),
+            features: Some(features_to_wire(&obs.features)),
+            frame: obs.frame.as_ref().map(frame_to_wire),
+        }))
+    }
+
+    async fn shortest_path(&self, r: Request<pb::ShortestPathRequest>) -> Result<Response<pb::ShortestPathResponse>, Status> {
+        let r = r.into_inner();
+        let target = parse_target(&r.target).map_err(to_status)?;
+        let p = self.inner.shortest_path(r.session_id, target).await.map_err(to_status)?;
+        Ok(Response::new(pb::ShortestPathResponse {
+            reachable: p.optimal_actions.is_some(),
+            optimal_actions: p.optimal_actions.unwrap_or(0),
+            geodesic_m: p.geodesic_m.unwrap_or(0.0),
+            next_action: p.next_action.map(action_to_wire).unwrap_or(pb::Action::Unspecified) as i32,
+        }))
+    }
+
+    async fn close_session(&self, r: Request<pb::CloseSessionRequest>) -> Result<Response<pb::CloseSessionResponse>, Status> {
+        self.inner.close(r.into_inner().session_id).await.map_err(to_status)?;
+        Ok(Response::new(pb::CloseSessionResponse {}))
+    }
+}
+
+/// Serves the simulator, with health and reflection, on an already bound listener until
+/// `shutdown` resolves.
+pub async fn serve(
+    listener: tokio::net::TcpListener,
+    service: Arc<SimulatorService>,
+    shutdown: impl std::future::Future<Output = ()> + Send,
+) -> Result<(), tonic::transport::Error> {
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health.set_serving::<SimulatorServer<SimulatorGrpc>>().await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .expect("the embedded descriptor set is valid");
+    let sim = SimulatorServer::new(SimulatorGrpc::new(service))
+        .max_decoding_message_size(MAX_REQUEST_BYTES)
+        .max_encoding_message_size(MAX_RESPONSE_BYTES);
+    tonic::transport::Server::builder()
+        .timeout(CALL_TIMEOUT)
+        .tcp_nodelay(true)
+        .add_service(health_service)
+        .add_service(reflection)
+        .add_service(sim)
+        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
+        .await
+}
+
+// ------------------------------------------------------------------ client
+
+/// A remote simulator; every call carries a deadline.
+#[derive(Clone)]
+pub struct SimulatorClient {
+    inner: RawClient<Channel>,
+    deadline: Duration,
+}
+
+impl SimulatorClient {
+    /// Connects to `grpc://host:port` (or `http://…`).
+    pub async fn connect(addr: &str, deadline: Duration) -> Result<SimulatorClient> {
+        let uri = addr.replacen("grpc://", "http://", 1);
+        let endpoint = Endpoint::from_shared(uri.clone())
+            .map_err(|e| ServiceError::invalid("addr", format!("{addr:?}: {e}")))?
+            .connect_timeout(Duration::from_secs(5))
+            .tcp_nodelay(true);
+        let channel = endpoint.connect().await.map_err(|e| ServiceError::Unavailable(format!("simulator at {addr}: {e}")))?;
+        let inner = RawClient::new(channel).max_decoding_message_size(MAX_RESPONSE_BYTES);
+        Ok(SimulatorClient { inner, deadline })
+    }
+
+    /// Connects to a server listening on `addr`.
+    pub async fn connect_addr(addr: SocketAddr) -> Result<SimulatorClient> {
+        Self::connect(&format!("http://{addr}"), Duration::from_secs(30)).await
+    }
+
+    fn req<T>(&self, msg: T) -> Request<T> {
+        let mut r = Request::new(msg);
+        r.set_timeout(self.deadline);
+        r
+    }
+}
+
+#[async_trait]
+impl Simulator for SimulatorClient {
+    async fn scenes(&self) -> Result<Vec<SceneInfo>> {
+        let r = self.inner.clone().list_scenes(self.req(pb::ListScenesRequest {})).await.map_err(from_status)?;
+        r.into_inner()
+            .scenes
+            .into_iter()
+            .map(|s| {
+                let rooms = s
+                    .rooms
+                    .iter()
+                    .map(|r| {
+                        RoomType::ALL.into_iter().find(|t| t.name() == r).ok_or_else(|| ServiceError::invalid("scenes.rooms", format!("unknown room type {r:?}")))
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                Ok(SceneInfo { name: s.name, benchmark: s.benchmark.parse::<Benchmark>()?, rooms, size: [s.size_x, s.size_z] })
+            })
+            .collect()
+    }
+
+    async fn open(&self, scene: &str, pose: Pose) -> Result<SessionId> {
+        let r = self
+            .inner
+            .clone()
+            .open_session(self.req(pb::OpenSessionRequest { scene: scene.to_string(), pose: Some(pose_to_wire(pose)) }))
+            .await
+            .map_err(from_status)?;
+        Ok(r.into_inner().session_id)
+    }
+
+    async fn reset(&self, session: SessionId, scene: &str, pose: Pose) -> Result<()> {
+        self.inner
+            .clone()
+            .reset(self.req(pb::ResetRequest { session_id: session, scene: scene.to_string(), pose: Some(pose_to_wire(pose)) }))
+            .await
+            .map_err(from_status)?;
+        Ok(())
+    }
+
+    async fn step(&self, session: SessionId, action: Action) -> Result<StepResult> {
+        let r = self
+            .inner
+            .clone()
+            .step(self.req(pb::StepRequest { session_id: session, action: action_to_wire(action) as i32 }))
+            .await
+            .map_err(from_status)?
+            .into_inner();
+        Ok(StepResult { pose: pose_from_wire(r.pose, "pose")?, action_succeeded: r.action_succeeded })
+    }
+
+    async fn observe(&self, session: SessionId, options: ObserveOptions) -> Result<Observation> {
+        let r = self
+            .inner
+            .clone()
+            .observe(self.req(pb::ObserveRequest { session_id: session, resolution: options.resolution, include_frame: options.frame }))
+            .await
+            .map_err(from_status)?
+            .into_inner();
+        Ok(Observation {
+            pose: pose_from_wire(r.pose, "pose")?,
+            features: Arc::new(features_from_wire(r.features.ok_or_else(|| ServiceError::invalid("features", "missing"))?)?),
+            frame: r.frame.map(frame_from_wire).transpose()?,
+        })
+    }
+
+    async fn shortest_path(&self, session: SessionId, target: Category) -> Result<PathInfo> {
+        let r = self
+            .inner
+            .clone()
+            .shortest_path(self.req(pb::ShortestPathRequest { session_id: session, target: target.name().to_string() }))
+            .await
+            .map_err(from_status)?
+            .into_inner();
+        if !r.reachable {
+            return Ok(PathInfo { optimal_actions: None, geodesic_m: None, next_action: None });
+        }
+        Ok(PathInfo {
+            optimal_actions: Some(r.optimal_actions),
+            geodesic_m: Some(r.geodesic_m),
+            next_action: action_from_wire(r.next_action).ok(),
+        })
+    }
+
+    async fn close(&self, session: SessionId) -> Result<()> {
+        self.inner.clone().close_session(self.req(pb::CloseSessionRequest { session_id: session })).await.map_err(from_status)?;
+        Ok(())
+    }
+}
