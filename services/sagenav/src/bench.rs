@@ -1,7 +1,151 @@
-//! `sagenav bench …`: throughput and latency measurements.
-use clap::Args;
+//! `sagenav bench …`: throughput and latency measurements, printed as a table or JSON.
+
+use std::time::{Duration, Instant};
+
+use clap::{Args, Subcommand};
+use domain::{Action, ObserveOptions, Simulator};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde_json::json;
+use sim::{SimulatorConfig, SimulatorService};
+
 #[derive(Args)]
-pub struct BenchArgs {}
-pub fn run(_a: BenchArgs) -> anyhow::Result<()> {
-    anyhow::bail!("not yet")
+pub struct BenchArgs {
+    #[command(subcommand)]
+    pub what: BenchKind,
+}
+
+#[derive(Subcommand)]
+pub enum BenchKind {
+    /// Simulator steps per second with a full observation per step, on one thread.
+    Sim(SimBenchArgs),
+}
+
+#[derive(Args)]
+pub struct SimBenchArgs {
+    /// Scene to walk in.
+    #[arg(long, default_value = "FloorPlan26")]
+    pub scene: String,
+    /// Seconds to measure each configuration.
+    #[arg(long, default_value_t = 3.0)]
+    pub seconds: f64,
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn run(a: BenchArgs) -> anyhow::Result<()> {
+    match a.what {
+        BenchKind::Sim(s) => sim_bench(s),
+    }
+}
+
+/// A deterministic random walk of movement actions (no Done).
+fn walk(n: usize, seed: u64) -> Vec<Action> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..n)
+        .map(|_| match rng.random_range(0..10) {
+            0..=4 => Action::MoveAhead,
+            5 | 6 => Action::RotateLeft,
+            7 => Action::RotateRight,
+            8 => Action::LookUp,
+            _ => Action::LookDown,
+        })
+        .collect()
+}
+
+fn sim_bench(a: SimBenchArgs) -> anyhow::Result<()> {
+    let rt = tokio::runtime::Builder::new_current_thread().build()?;
+    let budget = Duration::from_secs_f64(a.seconds);
+    let mut rows = Vec::new();
+    for res in [64u32, 128] {
+        // Rapier's own rate on the same scene: one bare cast_ray per pixel, no shading.
+        let raw = raw_cast_rate(&a.scene, res, budget)?;
+        for cached in [false, true] {
+            let config = SimulatorConfig { cache_capacity: if cached { 1 << 20 } else { 0 }, ..Default::default() };
+            let service = SimulatorService::new(config);
+            let scene = service.scenes_store().get(&a.scene)?;
+            let start = crate::commands::default_pose(&scene);
+            scene.visibility(); // built once per scene; not part of a step
+            let options = ObserveOptions { resolution: res, frame: !cached };
+            let actions = walk(4_000, 7);
+            let (steps, elapsed) = rt.block_on(async {
+                let s = service.open(&a.scene, start).await?;
+                if cached {
+                    // Warm: the measured pass revisits exactly these states.
+                    for &act in &actions {
+                        service.step(s, act).await?;
+                        service.observe(s, options).await?;
+                    }
+                    service.reset(s, &a.scene, start).await?;
+                }
+                let t = Instant::now();
+                let mut steps = 0u64;
+                while t.elapsed() < budget {
+                    for &act in &actions {
+                        service.step(s, act).await?;
+                        let obs = service.observe(s, options).await?;
+                        std::hint::black_box(&obs);
+                        steps += 1;
+                    }
+                    if cached {
+                        service.reset(s, &a.scene, start).await?;
+                    }
+                }
+                anyhow::Ok((steps, t.elapsed().as_secs_f64()))
+            })?;
+            let sps = steps as f64 / elapsed;
+            let rays = if cached { 0.0 } else { sps * (res * res) as f64 };
+            let stats = service.cache_stats();
+            rows.push(json!({
+                "resolution": res,
+                "cached": cached,
+                "steps_per_sec": sps.round(),
+                "rays_per_sec": rays.round(),
+                "raw_cast_ray_per_sec": raw.round(),
+                "cache_hit_rate": if stats.hits + stats.misses > 0 { (stats.hits as f64 / (stats.hits + stats.misses) as f64 * 1e4).round() / 1e4 } else { 0.0 },
+            }));
+        }
+    }
+    if a.json {
+        println!("{}", serde_json::to_string(&rows)?);
+    } else {
+        println!("scene {} — one thread, a full observation (depth + segmentation + RGB) per uncached step;", a.scene);
+        println!("cached steps return the state's features from the LRU cache (frames are never cached)\n");
+        println!("| resolution | cached | steps/s | rays/s | raw cast_ray/s |");
+        println!("|---|---|---|---|---|");
+        for r in &rows {
+            println!("| {} | {} | {} | {} | {} |", r["resolution"], r["cached"], r["steps_per_sec"], r["rays_per_sec"], r["raw_cast_ray_per_sec"]);
+        }
+    }
+    Ok(())
+}
+
+/// Bare `cast_ray` calls per second over the camera rays of poses along the walk.
+fn raw_cast_rate(scene: &str, res: u32, budget: Duration) -> anyhow::Result<f64> {
+    let store = sim::SceneStore::new();
+    let scene = store.get(scene)?;
+    let world = &scene.world;
+    let qp = world.query();
+    let poses: Vec<domain::Pose> = (0..world.grid.cells.len() as u32).step_by(7).map(|c| world.grid.pose(sim::State { cell: c, yaw: (c % 8) as u8, pitch: 1 })).collect();
+    let t = Instant::now();
+    let mut rays = 0u64;
+    let mut hits = 0u64;
+    while t.elapsed() < budget {
+        for p in &poses {
+            let cam = sim::Camera::for_pose(p);
+            for py in 0..res {
+                let v = 1.0 - (py as f32 + 0.5) * 2.0 / res as f32;
+                for px in 0..res {
+                    let u = (px as f32 + 0.5) * 2.0 / res as f32 - 1.0;
+                    let dir = (cam.forward + cam.up * v + cam.right * u).normalize();
+                    if world.cast_id(&qp, cam.eye, dir, 40.0).is_some() {
+                        hits += 1;
+                    }
+                    rays += 1;
+                }
+            }
+        }
+    }
+    std::hint::black_box(hits);
+    Ok(rays as f64 / t.elapsed().as_secs_f64())
 }

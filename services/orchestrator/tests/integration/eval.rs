@@ -1,0 +1,47 @@
+//! The reference agents bound the benchmark: the oracle scores SR = SPL = 100 (so the
+//! oracles and metrics agree), random stays near the paper's Random row, and an
+//! evaluation is a pure function of its inputs outside `timing`.
+
+use domain::{Benchmark, Split};
+use orchestrator::{evaluate, load_episodes, stratified_subset, EvalOptions, OracleAgent, RandomAgent, DEFAULT_SEED};
+use sim::SimulatorService;
+
+fn options(b: Benchmark) -> EvalOptions {
+    EvalOptions { benchmark: b.to_string(), split: "test".into(), seed: DEFAULT_SEED, zero_shot: false, commit: "test".into(), episodes_version: "v1".into(), noise: "off".into() }
+}
+
+#[tokio::test]
+async fn the_oracle_is_perfect_on_both_test_sets() {
+    let sim = SimulatorService::default();
+    for b in [Benchmark::Ithor, Benchmark::Robothor] {
+        let eps = load_episodes(sim.scenes_store(), b, Split::Test, DEFAULT_SEED).unwrap();
+        let r = evaluate(&sim, &mut OracleAgent, &eps, options(b), |_, _| {}).await.unwrap();
+        let all = r.to_json()["all"].clone();
+        assert_eq!((all["sr"].as_f64(), all["spl"].as_f64(), all["dts"].as_f64()), (Some(100.0), Some(100.0), Some(0.0)), "{b}");
+        assert_eq!(r.metrics.len(), 1000);
+    }
+}
+
+#[tokio::test]
+async fn random_rarely_succeeds() {
+    let sim = SimulatorService::default();
+    let eps = load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Test, DEFAULT_SEED).unwrap();
+    let r = evaluate(&sim, &mut RandomAgent::new(DEFAULT_SEED), &eps, options(Benchmark::Ithor), |_, _| {}).await.unwrap();
+    let sr = r.to_json()["all"]["sr"].as_f64().unwrap();
+    assert!(sr < 10.0 && sr > 0.0, "random SR {sr}");
+}
+
+#[tokio::test]
+async fn two_runs_agree_outside_timing() {
+    let sim = SimulatorService::default();
+    let eps = stratified_subset(&load_episodes(sim.scenes_store(), Benchmark::Robothor, Split::Test, DEFAULT_SEED).unwrap(), 50);
+    let mut runs = Vec::new();
+    for _ in 0..2 {
+        let r = evaluate(&sim, &mut RandomAgent::new(3), &eps, options(Benchmark::Robothor), |_, _| {}).await.unwrap();
+        let mut j = r.to_json();
+        assert!(j["timing"]["step_latency_ms"]["p99"].is_number());
+        j.as_object_mut().unwrap().remove("timing");
+        runs.push(j);
+    }
+    assert_eq!(runs[0], runs[1]);
+}

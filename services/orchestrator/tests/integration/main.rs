@@ -1,0 +1,5 @@
+//! Orchestrator integration tests, one binary.
+
+mod episodes;
+mod eval;
+mod task;

@@ -1,0 +1,97 @@
+//! The `sagenav` binary as a user runs it: deterministic JSON, seeds that change the
+//! episodes, pictures written, and clear errors for bad input.
+
+use std::process::{Command, Output};
+
+use serde_json::Value;
+
+fn sagenav(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_sagenav")).args(args).output().expect("run sagenav")
+}
+
+fn json(args: &[&str]) -> Value {
+    let out = sagenav(args);
+    assert!(out.status.success(), "{args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).expect("one JSON object on stdout")
+}
+
+fn without_timing(mut v: Value) -> Value {
+    v.as_object_mut().unwrap().remove("timing");
+    v
+}
+
+#[test]
+fn eval_json_is_identical_between_runs_outside_timing() {
+    let args = ["eval", "--benchmark", "ithor", "--split", "test", "--agent", "random", "--episodes", "80", "--json"];
+    let (a, b) = (json(&args), json(&args));
+    for key in ["benchmark", "split", "agent", "episodes", "seed", "all", "long", "long_m", "provenance", "timing"] {
+        assert!(a.get(key).is_some(), "missing {key}");
+    }
+    for key in ["sr", "spl", "spl_metric", "dts", "optimal_steps_mean", "steps_mean"] {
+        assert!(a["all"][key].is_number(), "all.{key}");
+    }
+    assert_eq!(a["episodes"], 80);
+    assert_eq!(without_timing(a), without_timing(b));
+}
+
+#[test]
+fn a_seed_changes_the_episodes() {
+    let base = ["eval", "--benchmark", "ithor", "--split", "val", "--agent", "oracle", "--episodes", "40", "--json"];
+    let a = json(&base);
+    let mut seeded = base.to_vec();
+    seeded.extend(["--seed", "9"]);
+    let b = json(&seeded);
+    assert_eq!(b["seed"], 9);
+    assert_eq!(b["all"]["sr"], 100.0);
+    assert_ne!(a["all"]["optimal_steps_mean"], b["all"]["optimal_steps_mean"]);
+}
+
+#[test]
+fn zero_shot_keeps_only_unseen_targets() {
+    let v = json(&["eval", "--benchmark", "ithor", "--split", "test", "--agent", "oracle", "--zero-shot", "--json"]);
+    let committed = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../episodes/v1/ithor-test.jsonl")).unwrap();
+    let unseen = committed.lines().filter(|l| l.contains("\"unseen\":true")).count();
+    assert_eq!(v["episodes"].as_u64().unwrap() as usize, unseen);
+    assert_eq!(v["zero_shot"], true);
+}
+
+#[test]
+fn episodes_command_reproduces_the_committed_file() {
+    let out = sagenav(&["episodes", "--benchmark", "robothor", "--split", "val"]);
+    assert!(out.status.success());
+    let committed = std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/../../episodes/v1/robothor-val.jsonl")).unwrap();
+    assert!(out.stdout == committed, "stdout differs from episodes/v1/robothor-val.jsonl");
+}
+
+#[test]
+fn render_and_map_write_pictures() {
+    let dir = std::env::temp_dir().join(format!("sagenav-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let png = dir.join("view.png");
+    let out = sagenav(&["render", "--scene", "FloorPlan5", "--resolution", "96", "--out", png.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let bytes = std::fs::read(&png).unwrap();
+    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+    let svg = dir.join("map.svg");
+    assert!(sagenav(&["map", "--scene", "FloorPlan5", "--out", svg.to_str().unwrap()]).status.success());
+    let text = std::fs::read_to_string(&svg).unwrap();
+    assert!(text.starts_with("<svg") && text.contains(">Fridge<") && text.contains(">kitchen<"));
+    let map_png = dir.join("map.png");
+    assert!(sagenav(&["map", "--scene", "FloorPlan_Val2_1", "--out", map_png.to_str().unwrap()]).status.success());
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn bad_input_fails_clearly() {
+    let out = sagenav(&["render", "--scene", "FloorPlan999", "--out", "/tmp/never.png"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("scene not found: FloorPlan999"));
+    let out = sagenav(&["render", "--scene", "FloorPlan5", "--pose", "nan,1,0,0", "--out", "/tmp/never.png"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("`pose.x`"), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = sagenav(&["eval", "--benchmark", "habitat"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("benchmark"));
+    let out = sagenav(&["map", "--scene", "FloorPlan5", "--out", "/tmp/map.gif"]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains(".svg or .png"));
+}

@@ -1,0 +1,142 @@
+//! The simulator over real loopback gRPC behaves like the in-process one: same
+//! observations, per-client sessions, INVALID_ARGUMENT naming the field for bad input,
+//! health and reflection served, graceful shutdown.
+
+use std::sync::Arc;
+
+use domain::{Action, Category, ObserveOptions, Pose, ServiceError, Simulator};
+use proto::sim as pb;
+use sim::grpc::{serve, SimulatorClient};
+use sim::SimulatorService;
+use tokio::sync::oneshot;
+
+struct Server {
+    addr: std::net::SocketAddr,
+    stop: Option<oneshot::Sender<()>>,
+    handle: tokio::task::JoinHandle<()>,
+    service: Arc<SimulatorService>,
+}
+
+async fn start() -> Server {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let service = Arc::new(SimulatorService::default());
+    let (tx, rx) = oneshot::channel();
+    let svc = service.clone();
+    let handle = tokio::spawn(async move {
+        serve(listener, svc, async {
+            let _ = rx.await;
+        })
+        .await
+        .unwrap();
+    });
+    Server { addr, stop: Some(tx), handle, service }
+}
+
+impl Server {
+    async fn shutdown(mut self) {
+        self.stop.take().unwrap().send(()).unwrap();
+        self.handle.await.unwrap();
+    }
+}
+
+fn start_pose(service: &SimulatorService, scene: &str) -> Pose {
+    let s = service.scenes_store().get(scene).unwrap();
+    s.world.grid.pose(sim::State { cell: (s.world.grid.cells.len() / 3) as u32, yaw: 1, pitch: 1 })
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_remote_episode_matches_the_in_process_one() {
+    let server = start().await;
+    let client = SimulatorClient::connect_addr(server.addr).await.unwrap();
+    let local = SimulatorService::default();
+    let pose = start_pose(&local, "FloorPlan27");
+    let (r, l) = (client.open("FloorPlan27", pose).await.unwrap(), local.open("FloorPlan27", pose).await.unwrap());
+    for a in [Action::MoveAhead, Action::RotateRight, Action::MoveAhead, Action::LookDown, Action::MoveAhead] {
+        assert_eq!(client.step(r, a).await.unwrap(), local.step(l, a).await.unwrap());
+    }
+    let opts = ObserveOptions { resolution: 32, frame: true };
+    let (ro, lo) = (client.observe(r, opts).await.unwrap(), local.observe(l, opts).await.unwrap());
+    assert_eq!(ro.pose, lo.pose);
+    assert_eq!(*ro.features, *lo.features);
+    assert_eq!(ro.frame, lo.frame);
+    assert_eq!(client.shortest_path(r, Category::Fridge).await.unwrap(), local.shortest_path(l, Category::Fridge).await.unwrap());
+    client.close(r).await.unwrap();
+    server.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn concurrent_clients_have_independent_sessions() {
+    let server = start().await;
+    let pose = start_pose(&server.service, "FloorPlan210");
+    let a = SimulatorClient::connect_addr(server.addr).await.unwrap();
+    let b = SimulatorClient::connect_addr(server.addr).await.unwrap();
+    let (sa, sb) = (a.open("FloorPlan210", pose).await.unwrap(), b.open("FloorPlan210", pose).await.unwrap());
+    assert_ne!(sa, sb);
+    let (ra, rb) = tokio::join!(
+        async {
+            for _ in 0..4 {
+                a.step(sa, Action::RotateLeft).await.unwrap();
+            }
+            a.observe(sa, ObserveOptions::default()).await.unwrap().pose
+        },
+        async { b.observe(sb, ObserveOptions::default()).await.unwrap().pose }
+    );
+    assert_eq!(ra.yaw, (pose.yaw + 360 - 180) % 360);
+    assert_eq!(rb, pose, "b's session is untouched by a's actions");
+    server.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn malformed_requests_get_invalid_argument_naming_the_field() {
+    let server = start().await;
+    let mut raw = pb::simulator_client::SimulatorClient::connect(format!("http://{}", server.addr)).await.unwrap();
+    let nan = pb::OpenSessionRequest { scene: "FloorPlan1".into(), pose: Some(pb::Pose { x: f32::NAN, z: 1.0, yaw: 0, pitch: 0 }) };
+    let e = raw.open_session(nan).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    assert!(e.message().contains("`pose.x`"), "{}", e.message());
+
+    let e = raw.open_session(pb::OpenSessionRequest { scene: "FloorPlan1".into(), pose: None }).await.unwrap_err();
+    assert!(e.code() == tonic::Code::InvalidArgument && e.message().contains("`pose`"), "{}", e.message());
+
+    let e = raw.open_session(pb::OpenSessionRequest { scene: "Atlantis".into(), pose: Some(pb::Pose { x: 1.0, z: 1.0, yaw: 0, pitch: 0 }) }).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::NotFound);
+
+    let pose = start_pose(&server.service, "FloorPlan1");
+    let id = raw.open_session(pb::OpenSessionRequest { scene: "FloorPlan1".into(), pose: Some(pb::Pose { x: pose.x, z: pose.z, yaw: 0, pitch: 0 }) }).await.unwrap().into_inner().session_id;
+    for bad in [0, 42, -1] {
+        let e = raw.step(pb::StepRequest { session_id: id, action: bad }).await.unwrap_err();
+        assert!(e.code() == tonic::Code::InvalidArgument && e.message().contains("`action`"), "{}", e.message());
+    }
+    let e = raw.shortest_path(pb::ShortestPathRequest { session_id: id, target: "Unicorn".into() }).await.unwrap_err();
+    assert!(e.code() == tonic::Code::InvalidArgument && e.message().contains("`target`"));
+    // An oversized request is refused without reaching the service.
+    let huge = pb::ShortestPathRequest { session_id: id, target: "x".repeat(200_000) };
+    assert_eq!(raw.shortest_path(huge).await.unwrap_err().code(), tonic::Code::OutOfRange);
+
+    // Errors map back into the domain on the typed client.
+    let client = SimulatorClient::connect_addr(server.addr).await.unwrap();
+    let e = client.open("FloorPlan1", Pose { x: 0.3, z: 1.0, yaw: 0, pitch: 0 }).await.unwrap_err();
+    assert!(matches!(e, ServiceError::InvalidArgument { ref field, .. } if field == "pose.x"), "{e:?}");
+    server.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn health_and_reflection_are_served() {
+    use tonic_health::pb::{health_check_response::ServingStatus, health_client::HealthClient, HealthCheckRequest};
+    use tonic_reflection::pb::v1::{server_reflection_client::ServerReflectionClient, server_reflection_request::MessageRequest, server_reflection_response::MessageResponse, ServerReflectionRequest};
+
+    let server = start().await;
+    let url = format!("http://{}", server.addr);
+    let mut health = HealthClient::connect(url.clone()).await.unwrap();
+    let status = health.check(HealthCheckRequest { service: "sagenav.sim.v1.Simulator".into() }).await.unwrap().into_inner().status;
+    assert_eq!(status, ServingStatus::Serving as i32);
+
+    let mut refl = ServerReflectionClient::connect(url).await.unwrap();
+    let req = ServerReflectionRequest { host: String::new(), message_request: Some(MessageRequest::ListServices(String::new())) };
+    let mut stream = refl.server_reflection_info(tokio_stream::iter(vec![req])).await.unwrap().into_inner();
+    let resp = stream.message().await.unwrap().unwrap();
+    let Some(MessageResponse::ListServicesResponse(list)) = resp.message_response else { panic!("unexpected reflection reply") };
+    assert!(list.service.iter().any(|s| s.name == "sagenav.sim.v1.Simulator"), "{:?}", list.service);
+    server.shutdown().await;
+}
