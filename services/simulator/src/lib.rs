@@ -19,6 +19,6 @@ pub mod grpc;
 pub use catalog::{all_scenes, parse_scene, split_scenes, SceneKind};
 pub use generate::{fnv1a, generate, WALL_HEIGHT};
 pub use scene::{Object, Part, Rect, Room, SceneSpec, Shape};
-pub use world::{Camera, NavGrid, State, World, AGENT_RADIUS, CAMERA_HEIGHT, HEADING_DELTA};
+pub use world::{Camera, NavGrid, RoomView, State, World, AGENT_RADIUS, CAMERA_HEIGHT, HEADING_DELTA};
 pub use store::{Scene, SceneStore};
 pub use service::{CacheStats, SimulatorConfig, SimulatorService, MAX_RESOLUTION};

@@ -19,6 +19,7 @@ pub fn render(world: &World, qp: &QueryPipeline<'_>, pose: &Pose, res: u32) -> F
         category: vec![u16::MAX; n],
         rgb: vec![0; n * 3],
     };
+    let room = world.room_view(pose.x, pose.z);
     let light = Vector::new(0.35, 0.85, 0.4).normalize();
     let inv = 2.0 * TAN_HALF_FOV / res as f32;
     for py in 0..res {
@@ -30,7 +31,7 @@ pub fn render(world: &World, qp: &QueryPipeline<'_>, pose: &Pose, res: u32) -> F
             let len = dir.length();
             let dir = dir / len;
             let k = (py * res + px) as usize;
-            let Some((id, toi, normal)) = world.cast(qp, cam.eye, dir, MAX_RAY) else {
+            let Some((id, toi, normal)) = world.cast(qp, room.as_ref(), cam.eye, dir, MAX_RAY) else {
                 continue;
             };
             let Some(obj) = world.spec.object(id) else { continue };

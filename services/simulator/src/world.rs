@@ -2,7 +2,7 @@
 //! grid and legal moves (tested with rapier shape queries), the camera, ray casting and
 //! the visibility test that defines success (DESIGN.md §3).
 
-use domain::{Pose, GRID_STEP, PITCHES, YAWS};
+use domain::{Category, Pose, GRID_STEP, PITCHES, YAWS};
 use rapier3d::prelude::*;
 
 use crate::scene::{SceneSpec, Shape as PartShape};
@@ -17,6 +17,9 @@ pub const VISIBILITY_DISTANCE: f32 = 1.5;
 pub const TAN_HALF_FOV: f32 = 1.0;
 /// Farthest distance a camera ray travels, metres.
 pub const MAX_RAY: f32 = 40.0;
+
+/// Floors reach under half an interior wall on each side of their room.
+const INNER_WALL_SLACK: f32 = 0.05;
 
 /// Grid offsets of MoveAhead per heading index (yaw 0 faces +z, yaw 90 faces +x).
 pub const HEADING_DELTA: [(i32, i32); 8] = [(0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1), (-1, 0), (-1, 1)];
@@ -128,10 +131,103 @@ impl Camera {
     }
 }
 
+/// One collider's part, for hit normals without asking rapier for them.
+#[derive(Debug, Clone, Copy)]
+struct PartInfo {
+    object: u32,
+    center: Vector,
+    half: Vector,
+    cylinder: bool,
+}
+
+impl PartInfo {
+    /// Outward normal of the part's surface at a point on it.
+    fn normal_at(&self, p: Vector) -> Vector {
+        let l = p - self.center;
+        if self.cylinder {
+            let r = self.half.x.min(self.half.z).max(1e-6);
+            let radial = (l.x * l.x + l.z * l.z).sqrt() / r;
+            if (l.y / self.half.y.max(1e-6)).abs() >= radial {
+                return Vector::new(0.0, l.y.signum(), 0.0);
+            }
+            return Vector::new(l.x, 0.0, l.z).normalize_or_zero();
+        }
+        let r = Vector::new(l.x / self.half.x.max(1e-6), l.y / self.half.y.max(1e-6), l.z / self.half.z.max(1e-6));
+        let (ax, ay, az) = (r.x.abs(), r.y.abs(), r.z.abs());
+        if ax >= ay && ax >= az {
+            Vector::new(r.x.signum(), 0.0, 0.0)
+        } else if ay >= az {
+            Vector::new(0.0, r.y.signum(), 0.0)
+        } else {
+            Vector::new(0.0, 0.0, r.z.signum())
+        }
+    }
+}
+
+/// The building's enclosing box — floor, ceiling and outer walls — intersected in closed
+/// form. Every camera ray ends on it, and its huge boxes would otherwise sit at the top of
+/// rapier's BVH and be tested by every ray. It can never occlude one interior point from
+/// another (the box is convex), so visibility and collision queries do not need it.
+#[derive(Debug, Clone)]
+struct Shell {
+    bounds: crate::scene::Rect,
+    height: f32,
+    /// Floor object per room rectangle.
+    floors: Vec<(crate::scene::Rect, u32)>,
+    /// Outer wall ids at x0, x1, z0, z1.
+    walls: [u32; 4],
+    ceiling: u32,
+}
+
+impl Shell {
+    /// Where a ray from inside the box leaves it: distance, object id and inward normal.
+    fn exit(&self, o: Vector, d: Vector) -> (f32, u32, Vector) {
+        let b = &self.bounds;
+        let mut best = (f32::INFINITY, 0, Vector::ZERO);
+        let mut consider = |t: f32, id: u32, n: Vector| {
+            if t > 0.0 && t < best.0 {
+                best = (t, id, n);
+            }
+        };
+        if d.x > 0.0 {
+            consider((b.x1 - o.x) / d.x, self.walls[1], Vector::new(-1.0, 0.0, 0.0));
+        } else if d.x < 0.0 {
+            consider((b.x0 - o.x) / d.x, self.walls[0], Vector::new(1.0, 0.0, 0.0));
+        }
+        if d.z > 0.0 {
+            consider((b.z1 - o.z) / d.z, self.walls[3], Vector::new(0.0, 0.0, -1.0));
+        } else if d.z < 0.0 {
+            consider((b.z0 - o.z) / d.z, self.walls[2], Vector::new(0.0, 0.0, 1.0));
+        }
+        if d.y > 0.0 {
+            consider((self.height - o.y) / d.y, self.ceiling, Vector::new(0.0, -1.0, 0.0));
+        } else if d.y < 0.0 {
+            let t = -o.y / d.y;
+            let (x, z) = (o.x + d.x * t, o.z + d.z * t);
+            let floor = self.floors.iter().find(|(r, _)| r.contains(x, z)).or(self.floors.first()).map_or(0, |f| f.1);
+            consider(t, floor, Vector::new(0.0, 1.0, 0.0));
+        }
+        best
+    }
+}
+
+/// Queries restricted to one room of a multi-room scene (see [`World::cast`]).
+pub struct RoomView<'a> {
+    qp: QueryPipeline<'a>,
+    closure: crate::scene::Rect,
+}
+
 /// A scene's physics world plus its navigation grid.
 pub struct World {
     pub spec: SceneSpec,
     physics: PhysicsWorld,
+    /// Tight, bulk-built (binned SAH) tree over the static colliders; the broad phase's
+    /// incrementally built one has prediction margins and worse quality.
+    bvh: rapier3d::parry::partitioning::Bvh,
+    /// Per room of a multi-room scene: a tree over that room's objects and every wall.
+    room_bvh: Vec<rapier3d::parry::partitioning::Bvh>,
+    parts: Vec<PartInfo>,
+    shell: Shell,
     pub grid: NavGrid,
     /// Per object (index = id − 1): the visibility sample points (centroid + 8 corners).
     samples: Vec<[Vector; 9]>,
@@ -141,7 +237,28 @@ impl World {
     /// Builds colliders for every part and computes the navigable grid.
     pub fn build(spec: SceneSpec) -> World {
         let mut physics = PhysicsWorld::new();
+        let mut parts = Vec::new();
+        let b = spec.bounds;
+        let mut shell = Shell { bounds: b, height: crate::WALL_HEIGHT, floors: vec![], walls: [0; 4], ceiling: 0 };
         for o in &spec.objects {
+            let (lo, hi) = o.bounds();
+            match o.category {
+                Category::Floor => {
+                    let r = spec.rooms.get(o.room).map_or(b, |r| r.rect);
+                    // Room rectangles stop at interior walls' faces; the slab covers the seam.
+                    shell.floors.push((r.expand(INNER_WALL_SLACK), o.id));
+                    continue;
+                }
+                Category::Ceiling => {
+                    shell.ceiling = o.id;
+                    continue;
+                }
+                Category::Wall if hi[0] <= b.x0 + 1e-4 => { shell.walls[0] = o.id; continue; }
+                Category::Wall if lo[0] >= b.x1 - 1e-4 => { shell.walls[1] = o.id; continue; }
+                Category::Wall if hi[2] <= b.z0 + 1e-4 => { shell.walls[2] = o.id; continue; }
+                Category::Wall if lo[2] >= b.z1 - 1e-4 => { shell.walls[3] = o.id; continue; }
+                _ => {}
+            }
             for p in &o.parts {
                 let [hx, hy, hz] = p.half();
                 let c = p.center();
@@ -149,11 +266,29 @@ impl World {
                     PartShape::Cuboid => ColliderBuilder::cuboid(hx.max(1e-3), hy.max(1e-3), hz.max(1e-3)),
                     PartShape::Cylinder => ColliderBuilder::cylinder(hy.max(1e-3), hx.min(hz).max(1e-3)),
                 };
-                physics.insert_collider(builder.translation(Vector::new(c[0], c[1], c[2])).user_data(o.id as u128), None);
+                let center = Vector::new(c[0], c[1], c[2]);
+                physics.insert_collider(builder.translation(center).user_data(parts.len() as u128), None);
+                parts.push(PartInfo { object: o.id, center, half: Vector::new(hx, hy, hz), cylinder: p.shape == PartShape::Cylinder });
             }
         }
-        // Without this the BVH is empty and every query silently misses (FACTS.md).
-        physics.detect_collisions(&(), &());
+        use rapier3d::parry::partitioning::{Bvh, BvhBuildStrategy};
+        let bvh = Bvh::from_iter(BvhBuildStrategy::Binned, physics.colliders.iter().map(|(h, c)| (h.into_raw_parts().0 as usize, c.compute_aabb())));
+        let room_bvh = if spec.rooms.len() < 2 {
+            vec![]
+        } else {
+            (0..spec.rooms.len())
+                .map(|r| {
+                    let near = spec.rooms[r].rect.expand(0.1);
+                    let leaves = physics.colliders.iter().filter(|(_, c)| {
+                        let o = &spec.objects[parts[c.user_data as usize].object as usize - 1];
+                        let a = c.compute_aabb();
+                        let touches = crate::scene::Rect::new(a.mins.x, a.mins.z, a.maxs.x, a.maxs.z).overlaps(&near);
+                        (o.room == r && !o.category.is_structure()) || (o.category.is_structure() && touches)
+                    });
+                    Bvh::from_iter(BvhBuildStrategy::Binned, leaves.map(|(h, c)| (h.into_raw_parts().0 as usize, c.compute_aabb())))
+                })
+                .collect()
+        };
         let samples = spec
             .objects
             .iter()
@@ -169,7 +304,7 @@ impl World {
                 s
             })
             .collect();
-        let mut world = World { spec, physics, grid: NavGrid { i0: 0, j0: 0, ni: 0, nj: 0, lookup: vec![], cells: vec![], moves: vec![] }, samples };
+        let mut world = World { spec, physics, bvh, room_bvh, parts, shell, grid: NavGrid { i0: 0, j0: 0, ni: 0, nj: 0, lookup: vec![], cells: vec![], moves: vec![] }, samples };
         world.grid = world.build_grid();
         world
     }
@@ -179,7 +314,7 @@ impl World {
         // A cylinder from 4 cm above the floor to just above the camera.
         let body = Cylinder::new(0.74, AGENT_RADIUS);
         let pos = rapier3d::math::Pose::from_translation(Vector::new(x, 0.78, z));
-        self.physics.query_pipeline().intersect_shape(pos, &body).next().is_some()
+        self.query().intersect_shape(pos, &body).next().is_some()
     }
 
     fn build_grid(&self) -> NavGrid {
@@ -223,22 +358,78 @@ impl World {
         grid
     }
 
-    /// First hit along a ray: object id, distance and surface normal.
-    pub fn cast(&self, qp: &QueryPipeline<'_>, origin: Vector, dir: Vector, max: f32) -> Option<(u32, f32, Vector)> {
+    /// First hit of a camera ray from inside the building: object id, distance and
+    /// surface normal. Rapier's BVH answers for everything inside; the ray is clipped at
+    /// the shell, which answers if rapier finds nothing nearer.
+    ///
+    /// With a [`RoomView`] the room's own tree answers first. Rooms are convex and hold
+    /// only their own objects, so a first hit inside the room's closure is the true first
+    /// hit; rays that leave through a doorway fall back to the whole scene.
+    pub fn cast(&self, qp: &QueryPipeline<'_>, room: Option<&RoomView<'_>>, origin: Vector, dir: Vector, max: f32) -> Option<(u32, f32, Vector)> {
+        let (t_shell, shell_id, shell_n) = self.shell.exit(origin, dir);
         let ray = Ray::new(origin, dir);
-        qp.cast_ray_and_get_normal(&ray, max, true)
-            .map(|(h, hit)| (self.physics.colliders[h].user_data as u32, hit.time_of_impact, hit.normal))
+        let max = max.min(t_shell);
+        if let Some(view) = room {
+            let (t, hit) = match view.qp.cast_ray(&ray, max, true) {
+                Some((h, toi)) => (toi, Some(h)),
+                None => (t_shell, None),
+            };
+            let p = origin + dir * t;
+            if view.closure.contains(p.x, p.z) {
+                return match hit {
+                    Some(h) => {
+                        let part = &self.parts[self.physics.colliders[h].user_data as usize];
+                        Some((part.object, t, part.normal_at(p)))
+                    }
+                    None if t_shell <= max && shell_id != 0 => Some((shell_id, t_shell, shell_n)),
+                    None => None,
+                };
+            }
+        }
+        match qp.cast_ray(&ray, max, true) {
+            Some((h, toi)) => {
+                let part = &self.parts[self.physics.colliders[h].user_data as usize];
+                Some((part.object, toi, part.normal_at(origin + dir * toi)))
+            }
+            None if t_shell <= max && shell_id != 0 => Some((shell_id, t_shell, shell_n)),
+            None => None,
+        }
     }
 
-    /// First hit along a ray, without the normal.
+    /// First hit along a ray among the colliders inside the shell (furniture, objects,
+    /// interior walls): what can occlude one interior point from another.
     pub fn cast_id(&self, qp: &QueryPipeline<'_>, origin: Vector, dir: Vector, max: f32) -> Option<(u32, f32)> {
         let ray = Ray::new(origin, dir);
-        qp.cast_ray(&ray, max, true).map(|(h, toi)| (self.physics.colliders[h].user_data as u32, toi))
+        qp.cast_ray(&ray, max, true).map(|(h, toi)| (self.parts[self.physics.colliders[h].user_data as usize].object, toi))
     }
 
-    /// A query pipeline over the scene. Not `Sync`: make one per thread (FACTS.md).
+    /// The room-local view for a camera at `(x, z)`, in multi-room scenes.
+    pub fn room_view(&self, x: f32, z: f32) -> Option<RoomView<'_>> {
+        let r = self.spec.room_at(x, z)?;
+        let bvh = self.room_bvh.get(r)?;
+        Some(RoomView {
+            qp: QueryPipeline {
+                dispatcher: self.physics.narrow_phase.query_dispatcher(),
+                bvh,
+                bodies: &self.physics.bodies,
+                colliders: &self.physics.colliders,
+                filter: QueryFilter::default(),
+            },
+            // The room and half of each wall around it (walls are 8 cm thick).
+            closure: self.spec.rooms[r].rect.expand(0.045),
+        })
+    }
+
+    /// A query pipeline over the scene's colliders and our BVH. Cheap to make; not `Sync`,
+    /// so make one per thread (FACTS.md).
     pub fn query(&self) -> QueryPipeline<'_> {
-        self.physics.query_pipeline()
+        QueryPipeline {
+            dispatcher: self.physics.narrow_phase.query_dispatcher(),
+            bvh: &self.bvh,
+            bodies: &self.physics.bodies,
+            colliders: &self.physics.colliders,
+            filter: QueryFilter::default(),
+        }
     }
 
     /// Whether object `id` passes the success test from `cam`: horizontally within 1.5 m

@@ -89,6 +89,8 @@ pub enum SurfaceKind {
     Burner,
     HighShelf,
     FridgeTop,
+    /// Top of an upper cabinet: a last resort, above eye level.
+    CabinetTop,
     Table,
     CoffeeTable,
     SideTable,
@@ -199,14 +201,29 @@ impl<'a> RoomBuilder<'a> {
         None
     }
 
-    /// Places a small object of size `w`×`h`×`d` on a random surface of one of `kinds`.
+    /// Places a small object of size `w`×`h`×`d` on a surface of one of `kinds`, chosen
+    /// with probability proportional to its area.
     pub fn place_small(&mut self, category: Category, kinds: &[SurfaceKind], size: [f32; 3], shape: Shape) -> Option<u32> {
-        let candidates: Vec<usize> = (0..self.surfaces.len()).filter(|&i| kinds.contains(&self.surfaces[i].kind)).collect();
+        let candidates: Vec<usize> = (0..self.surfaces.len())
+            .filter(|&i| {
+                let r = &self.surfaces[i].rect;
+                kinds.contains(&self.surfaces[i].kind) && r.width().max(r.depth()) >= size[0].max(size[2]) + 0.02 && r.width().min(r.depth()) >= size[0].min(size[2]) + 0.02
+            })
+            .collect();
         if candidates.is_empty() {
             return None;
         }
-        for _ in 0..40 {
-            let si = candidates[self.rng.random_range(0..candidates.len())];
+        let total: f32 = candidates.iter().map(|&i| self.surfaces[i].rect.area()).sum();
+        for _ in 0..120 {
+            let mut pick = self.range(0.0, total);
+            let mut si = candidates[candidates.len() - 1];
+            for &i in &candidates {
+                pick -= self.surfaces[i].rect.area();
+                if pick <= 0.0 {
+                    si = i;
+                    break;
+                }
+            }
             let (mut w, h, mut d) = (size[0], size[1], size[2]);
             if self.chance(0.5) {
                 std::mem::swap(&mut w, &mut d);

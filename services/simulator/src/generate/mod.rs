@@ -24,7 +24,7 @@ const INNER_WALL: f32 = 0.08;
 /// Doorway width, metres.
 const DOOR_WIDTH: f32 = 1.0;
 /// Smallest side of an apartment room, metres.
-const MIN_ROOM_SIDE: f32 = 2.25;
+const MIN_ROOM_SIDE: f32 = 2.75;
 
 /// 64-bit FNV-1a: a stable hash for seeding (std's hasher is not guaranteed stable).
 pub fn fnv1a(bytes: &[u8]) -> u64 {
@@ -129,46 +129,16 @@ fn apartment(name: &str, rng: &mut ChaCha8Rng) -> SceneSpec {
     let w = snap(rng.random_range(6.5..9.0));
     let d = snap(rng.random_range(5.5..7.5));
     let bounds = Rect::new(0.0, 0.0, w, d);
-    let n_rooms = ((w * d / 11.0).round() as i32 + rng.random_range(-1..=1)).clamp(3, 6) as usize;
-    let mut regions = vec![bounds];
-    let mut cuts: Vec<Cut> = Vec::new();
-    'split: while regions.len() < n_rooms {
-        let mut order: Vec<usize> = (0..regions.len()).collect();
-        order.sort_by(|&a, &b| regions[b].area().total_cmp(&regions[a].area()));
-        for &i in &order {
-            let r = regions[i];
-            let along_z = r.width() >= r.depth(); // cut the longer side
-            let (lo, hi) = if along_z { (r.x0, r.x1) } else { (r.z0, r.z1) };
-            if hi - lo < 2.0 * MIN_ROOM_SIDE {
-                continue;
-            }
-            for _ in 0..20 {
-                let at = snap(lo + (hi - lo) * rng.random_range(0.35..0.65));
-                if at - lo < MIN_ROOM_SIDE || hi - at < MIN_ROOM_SIDE {
-                    continue;
-                }
-                // Never run a wall through an earlier doorway.
-                let blocks_door = cuts.iter().any(|c| {
-                    c.along_z != along_z && c.gap0 - 0.5 < at && at < c.gap0 + DOOR_WIDTH + 0.5
-                        && if along_z { (c.at - r.z0).abs() < 0.01 || (c.at - r.z1).abs() < 0.01 } else { (c.at - r.x0).abs() < 0.01 || (c.at - r.x1).abs() < 0.01 }
-                });
-                if blocks_door {
-                    continue;
-                }
-                let (from, to) = if along_z { (r.z0, r.z1) } else { (r.x0, r.x1) };
-                let gap0 = snap(rng.random_range(from + 0.25..to - DOOR_WIDTH - 0.25));
-                cuts.push(Cut { along_z, at, from, to, gap0 });
-                let (a, b) = if along_z {
-                    (Rect::new(r.x0, r.z0, at, r.z1), Rect::new(at, r.z0, r.x1, r.z1))
-                } else {
-                    (Rect::new(r.x0, r.z0, r.x1, at), Rect::new(r.x0, at, r.x1, r.z1))
-                };
-                regions[i] = a;
-                regions.push(b);
-                continue 'split;
-            }
+    let n_rooms = ((w * d / 12.5).round() as i32 + rng.random_range(-1..=1)).clamp(3, 6) as usize;
+    // Binary space partitioning; a draw whose cuts box themselves in is redrawn, and
+    // after many failures one room fewer is asked for (never fewer than three).
+    let (mut regions, mut cuts) = (vec![bounds], Vec::new());
+    for attempt in 0..60 {
+        let want = if attempt < 30 { n_rooms } else { n_rooms.saturating_sub(1).max(3) };
+        (regions, cuts) = bsp(bounds, want, rng);
+        if regions.len() >= want {
+            break;
         }
-        break; // nothing left that can be cut
     }
     // Room types: the largest is the living room, then the kitchen, the smallest the bathroom.
     let mut by_area: Vec<usize> = (0..regions.len()).collect();
@@ -256,4 +226,53 @@ fn apartment(name: &str, rng: &mut ChaCha8Rng) -> SceneSpec {
         rooms::furnish(&mut b);
     }
     SceneSpec { name: name.to_string(), benchmark: Benchmark::Robothor, bounds, rooms, objects }
+}
+
+/// One draw of the binary space partition into `n_rooms` regions.
+fn bsp(bounds: Rect, n_rooms: usize, rng: &mut ChaCha8Rng) -> (Vec<Rect>, Vec<Cut>) {
+    let mut regions = vec![bounds];
+    let mut cuts: Vec<Cut> = Vec::new();
+    'split: while regions.len() < n_rooms {
+        let mut order: Vec<usize> = (0..regions.len()).collect();
+        order.sort_by(|&a, &b| regions[b].area().total_cmp(&regions[a].area()));
+        // Largest region first, its longer side first; the shorter side if that fails.
+        let tries: Vec<(usize, bool)> = order.iter().flat_map(|&i| {
+            let long = regions[i].width() >= regions[i].depth();
+            [(i, long), (i, !long)]
+        }).collect();
+        for (i, along_z) in tries {
+            let r = regions[i];
+            let (lo, hi) = if along_z { (r.x0, r.x1) } else { (r.z0, r.z1) };
+            if hi - lo < 2.0 * MIN_ROOM_SIDE {
+                continue;
+            }
+            for _ in 0..40 {
+                let at = snap(lo + (hi - lo) * rng.random_range(0.3..0.7));
+                if at - lo < MIN_ROOM_SIDE || hi - at < MIN_ROOM_SIDE {
+                    continue;
+                }
+                // Never run a wall through an earlier doorway.
+                let blocks_door = cuts.iter().any(|c| {
+                    c.along_z != along_z && c.gap0 - 0.5 < at && at < c.gap0 + DOOR_WIDTH + 0.5
+                        && if along_z { (c.at - r.z0).abs() < 0.01 || (c.at - r.z1).abs() < 0.01 } else { (c.at - r.x0).abs() < 0.01 || (c.at - r.x1).abs() < 0.01 }
+                });
+                if blocks_door {
+                    continue;
+                }
+                let (from, to) = if along_z { (r.z0, r.z1) } else { (r.x0, r.x1) };
+                let gap0 = snap(rng.random_range(from + 0.25..to - DOOR_WIDTH - 0.25));
+                cuts.push(Cut { along_z, at, from, to, gap0 });
+                let (a, b) = if along_z {
+                    (Rect::new(r.x0, r.z0, at, r.z1), Rect::new(at, r.z0, r.x1, r.z1))
+                } else {
+                    (Rect::new(r.x0, r.z0, r.x1, at), Rect::new(r.x0, at, r.x1, r.z1))
+                };
+                regions[i] = a;
+                regions.push(b);
+                continue 'split;
+            }
+        }
+        break; // nothing left that can be cut
+    }
+    (regions, cuts)
 }

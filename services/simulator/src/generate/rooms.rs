@@ -30,6 +30,7 @@ fn counter_module(b: &mut RoomBuilder<'_>, f: &Frame, w: f32, upper: bool) {
     if upper {
         if b.chance(0.6) {
             b.add(C::Cabinet, vec![f.part(0.0, w, 1.45, 2.15, 0.0, 0.35, B)]);
+            b.add_surface(f.rect(0.03, 0.03, w - 0.03, 0.32), 2.15, K::CabinetTop);
         } else {
             // An open shelf above eye level: what stands on it needs LookUp from close by.
             b.add(C::Shelf, vec![f.part(0.0, w, 1.85, 1.88, 0.0, 0.3, B)]);
@@ -50,7 +51,7 @@ fn stove_module(b: &mut RoomBuilder<'_>, f: &Frame) {
     b.add(C::Oven, vec![f.part(0.0, w, 0.0, 0.88, 0.0, 0.62, B)]);
     for (u, v) in [(0.2, 0.18), (0.56, 0.18), (0.2, 0.44), (0.56, 0.44)] {
         b.add(C::StoveBurner, vec![f.part(u - 0.09, u + 0.09, 0.88, 0.9, v - 0.09, v + 0.09, Cyl)]);
-        b.add_surface(f.rect(u - 0.12, v - 0.12, u + 0.12, v + 0.12), 0.9, K::Burner);
+        b.add_surface(f.rect(u - 0.15, v - 0.15, u + 0.15, v + 0.15), 0.9, K::Burner);
     }
     if b.chance(0.5) {
         b.add(C::Microwave, vec![f.part(0.13, 0.63, 1.45, 1.75, 0.0, 0.36, B)]);
@@ -64,6 +65,10 @@ fn fridge_module(b: &mut RoomBuilder<'_>, f: &Frame) {
 
 /// A run of counter modules along one wall; returns whether it was placed.
 fn counter_run(b: &mut RoomBuilder<'_>, sides: &[Side], modules: &[&str]) -> bool {
+    counter_run_with_front(b, sides, modules, 0.7)
+}
+
+fn counter_run_with_front(b: &mut RoomBuilder<'_>, sides: &[Side], modules: &[&str], front: f32) -> bool {
     let widths: Vec<f32> = modules
         .iter()
         .map(|m| match *m {
@@ -74,7 +79,7 @@ fn counter_run(b: &mut RoomBuilder<'_>, sides: &[Side], modules: &[&str]) -> boo
         })
         .collect();
     let total: f32 = widths.iter().sum();
-    let Some((f, _, fp)) = b.wall_slot(sides, total, 0.72, 0.7) else { return false };
+    let Some((f, _, fp)) = b.wall_slot(sides, total, 0.72, front) else { return false };
     b.blocked.push(fp);
     b.keep_clear.push(f.rect(0.0, 0.72, total, 1.3));
     let mut u = 0.0;
@@ -109,13 +114,25 @@ fn kitchen(b: &mut RoomBuilder<'_>) {
         run.reverse();
     }
     if !counter_run(b, &main_sides, &run) {
-        // Small kitchens: split the run over two walls.
-        counter_run(b, &sides, &["fridge", "counter", "stove"]);
+        // Small kitchens: split the run over two walls, the sink's first.
         counter_run(b, &sides, &["counter", "sink"]);
+        counter_run(b, &sides, &["fridge", "counter", "stove"]);
     } else if b.chance(0.6) {
         let extra = ["counter", "counter", "counter"];
         let n = 2 + usize::from(b.chance(0.5));
         counter_run(b, &sides, &extra[..n]);
+    }
+    // Small kitchens can lose a module to a crowded wall: give each its own slot.
+    for (cat, module) in [(C::Sink, "sink"), (C::Oven, "stove"), (C::Fridge, "fridge")] {
+        if !b.has(cat) && !counter_run(b, &sides, &[module]) {
+            counter_run_with_front(b, &sides, &[module], 0.0);
+        }
+    }
+    if !b.has(C::Fridge) {
+        if let Some(r) = b.free_slot(0.8, 0.72, 0.3) {
+            b.blocked.push(r);
+            fridge_module(b, &Frame::at(r.x0, r.z0));
+        }
     }
     // Dining table with chairs.
     let (tw, td) = if b.chance(0.5) { (1.2, 0.8) } else { (0.9, 0.9) };
@@ -126,18 +143,19 @@ fn kitchen(b: &mut RoomBuilder<'_>) {
         floor_item(b, C::HousePlant, 0.35, 0.35, 0.8, Cyl);
     }
 
-    small(b, C::CoffeeMachine, &[K::Counter], [0.24, 0.36, 0.3], B);
-    small(b, C::Toaster, &[K::Counter], [0.28, 0.2, 0.17], B);
-    if !b.objects.iter().any(|o| o.room == b.room && o.category == C::Microwave) {
-        small(b, C::Microwave, &[K::Counter], [0.5, 0.3, 0.36], B);
+    // Largest first, so the counters still have room for them.
+    if !b.has(C::Microwave) {
+        small(b, C::Microwave, &[K::Counter], [0.48, 0.3, 0.34], B);
     }
     small(b, C::Pot, &[K::Burner, K::Counter], [0.24, 0.16, 0.24], Cyl);
-    small(b, C::Pan, &[K::Burner, K::Counter], [0.26, 0.05, 0.26], Cyl);
+    small(b, C::Pan, &[K::Burner, K::Counter], [0.24, 0.05, 0.24], Cyl);
     small(b, C::Kettle, &[K::Burner, K::Counter], [0.2, 0.24, 0.2], Cyl);
+    small(b, C::CoffeeMachine, &[K::Counter], [0.24, 0.36, 0.3], B);
+    small(b, C::Toaster, &[K::Counter], [0.28, 0.2, 0.17], B);
     let n = 1 + b.rng_usize(2);
     for _ in 0..n {
         small(b, C::Bowl, &[K::Counter, K::Table, K::HighShelf, K::FridgeTop], [0.16, 0.07, 0.16], Cyl);
-        small(b, C::Plate, &[K::Counter, K::Table, K::HighShelf], [0.24, 0.02, 0.24], Cyl);
+        small(b, C::Plate, &[K::Counter, K::Table, K::HighShelf], [0.22, 0.02, 0.22], Cyl);
     }
     small(b, C::CellPhone, &[K::Counter, K::Table], [0.07, 0.01, 0.14], B);
     for (c, size, shape) in [(C::Mug, [0.09, 0.1, 0.09], Cyl), (C::Apple, [0.08, 0.08, 0.08], B), (C::Vase, [0.12, 0.25, 0.12], Cyl)] {
@@ -179,26 +197,32 @@ fn living_room(b: &mut RoomBuilder<'_>) {
             side_table(b, &[side]);
         }
     }
-    if !b.objects.iter().any(|o| o.room == b.room && o.category == C::Television) {
+    if !b.has(C::Television) {
         tv_stand(b, &Side::ALL);
     }
-    if !b.objects.iter().any(|o| o.room == b.room && o.category == C::CoffeeTable) {
+    if !b.has(C::Television) {
+        b.wall_mounted(C::Television, &Side::ALL, 1.0, 1.1, 1.7, 0.08);
+    }
+    if !b.has(C::CoffeeTable) {
         if let Some(r) = b.free_slot(1.0, 0.55, 0.6) {
             table(b, C::CoffeeTable, r, 0.45, K::CoffeeTable);
         }
     }
+    // Targets' furniture first, optional pieces after.
+    if b.chance(0.5) {
+        desk_with_chair(b);
+    }
+    ensure_chair(b);
+    floor_lamp(b);
+    if !b.has(C::FloorLamp) {
+        floor_item(b, C::FloorLamp, 0.4, 0.4, 1.75, Cyl);
+    }
+    floor_item(b, C::GarbageCan, 0.3, 0.3, 0.4, Cyl);
     side_table(b, &Side::ALL);
     bookshelf(b);
     if b.chance(0.6) {
         armchair(b);
     }
-    if b.chance(0.5) {
-        desk_with_chair(b);
-    } else {
-        chair_against_wall(b);
-    }
-    floor_lamp(b);
-    floor_item(b, C::GarbageCan, 0.3, 0.3, 0.4, Cyl);
     if b.chance(0.6) {
         floor_item(b, C::HousePlant, 0.35, 0.35, 0.9, Cyl);
     }
@@ -314,6 +338,8 @@ fn bedroom(b: &mut RoomBuilder<'_>) {
         let _ = side;
     }
     desk_with_chair(b);
+    ensure_chair(b);
+    floor_item(b, C::GarbageCan, 0.3, 0.3, 0.4, Cyl);
     if let Some((f, _, fp)) = b.wall_slot(&Side::ALL, 1.0, 0.5, 0.7) {
         b.blocked.push(fp);
         b.add(C::Dresser, vec![f.part(0.0, 1.0, 0.0, 0.9, 0.0, 0.5, B)]);
@@ -321,10 +347,6 @@ fn bedroom(b: &mut RoomBuilder<'_>) {
     }
     if b.chance(0.6) {
         bookshelf(b);
-    }
-    floor_item(b, C::GarbageCan, 0.3, 0.3, 0.4, Cyl);
-    if !b.objects.iter().any(|o| o.room == b.room && o.category == C::Chair) {
-        chair_against_wall(b);
     }
     small(b, C::AlarmClock, &[K::SideTable, K::Dresser, K::Shelf, K::Desk], [0.15, 0.1, 0.08], B);
     small(b, C::DeskLamp, &[K::Desk, K::SideTable], [0.22, 0.45, 0.22], Cyl);
@@ -342,9 +364,16 @@ fn bedroom(b: &mut RoomBuilder<'_>) {
 // --------------------------------------------------------------- bathroom
 
 fn bathroom(b: &mut RoomBuilder<'_>) {
-    if let Some((f, _, fp)) = b.wall_slot(&Side::ALL, 1.6, 0.75, 0.3) {
+    let vw = if b.rect.width().min(b.rect.depth()) < 2.6 { 0.7 } else { 0.9 };
+    if let Some((f, side, fp)) = b.wall_slot(&Side::ALL, vw, 0.5, 0.6) {
         b.blocked.push(fp);
-        b.add(C::Bathtub, vec![f.part(0.0, 1.6, 0.0, 0.55, 0.0, 0.75, B)]);
+        b.add(C::Cabinet, vec![f.part(0.0, vw, 0.0, 0.8, 0.0, 0.5, B)]);
+        b.add(C::CounterTop, vec![f.part(0.0, vw, 0.8, 0.84, 0.0, 0.52, B)]);
+        b.add(C::Sink, vec![f.part(0.22, vw - 0.22, 0.82, 0.9, 0.1, 0.42, B)]);
+        b.add(C::Mirror, vec![f.part(0.1, vw - 0.1, 1.2, 1.9, 0.0, 0.02, B)]);
+        b.add_surface(f.rect(0.02, 0.04, vw - 0.02, 0.48), 0.84, K::Vanity);
+        b.reserve(K::Vanity, f.rect(0.2, 0.0, vw - 0.2, 0.45));
+        let _ = side;
     }
     if let Some((f, _, fp)) = b.wall_slot(&Side::ALL, 0.45, 0.72, 0.5) {
         b.blocked.push(fp);
@@ -358,16 +387,9 @@ fn bathroom(b: &mut RoomBuilder<'_>) {
         b.add_surface(f.rect(0.04, 0.02, 0.41, 0.18), 0.8, K::ToiletTank);
         b.place_small(C::ToiletPaper, &[K::ToiletTank], [0.11, 0.11, 0.11], Cyl);
     }
-    let vw = 0.9;
-    if let Some((f, side, fp)) = b.wall_slot(&Side::ALL, vw, 0.5, 0.6) {
+    if let Some((f, _, fp)) = b.wall_slot(&Side::ALL, 1.6, 0.75, 0.3) {
         b.blocked.push(fp);
-        b.add(C::Cabinet, vec![f.part(0.0, vw, 0.0, 0.8, 0.0, 0.5, B)]);
-        b.add(C::CounterTop, vec![f.part(0.0, vw, 0.8, 0.84, 0.0, 0.52, B)]);
-        b.add(C::Sink, vec![f.part(0.22, vw - 0.22, 0.82, 0.9, 0.1, 0.42, B)]);
-        b.add(C::Mirror, vec![f.part(0.1, vw - 0.1, 1.2, 1.9, 0.0, 0.02, B)]);
-        b.add_surface(f.rect(0.02, 0.04, vw - 0.02, 0.48), 0.84, K::Vanity);
-        b.reserve(K::Vanity, f.rect(0.2, 0.0, vw - 0.2, 0.45));
-        let _ = side;
+        b.add(C::Bathtub, vec![f.part(0.0, 1.6, 0.0, 0.55, 0.0, 0.75, B)]);
     }
     floor_item(b, C::GarbageCan, 0.26, 0.26, 0.35, Cyl);
     b.wall_mounted(C::Towel, &Side::ALL, 0.4, 0.9, 1.45, 0.04);
@@ -487,23 +509,54 @@ fn floor_item(b: &mut RoomBuilder<'_>, c: Category, w: f32, d: f32, h: f32, shap
     if let Some((f, _, fp)) = b.wall_slot(&Side::ALL, w, d, 0.3) {
         b.blocked.push(fp);
         b.add(c, vec![f.part(0.0, w, 0.0, h, 0.02, d, shape)]);
+    } else if let Some(r) = b.free_slot(w, d, 0.3) {
+        b.blocked.push(r);
+        b.add(c, vec![crate::scene::Part { min: [r.x0, 0.0, r.z0], max: [r.x1, h, r.z1], shape }]);
+    }
+}
+
+/// A chair somewhere: at a wall if one has room, else free-standing.
+fn ensure_chair(b: &mut RoomBuilder<'_>) {
+    if b.has(C::Chair) {
+        return;
+    }
+    chair_against_wall(b);
+    if !b.has(C::Chair) {
+        if let Some(r) = b.free_slot(0.44, 0.44, 0.35) {
+            let back = Side::ALL[b.rng_usize(4)];
+            chair_at(b, r, back);
+        }
     }
 }
 
 fn books(b: &mut RoomBuilder<'_>, n: usize) {
-    for _ in 0..n {
+    for k in 0..n {
         let upright = b.chance(0.5);
         let size = if upright { [0.05, 0.23, 0.17] } else { [0.17, 0.04, 0.23] };
-        b.place_small(C::Book, &[K::Shelf, K::LowShelf, K::CoffeeTable, K::SideTable, K::Desk, K::Dresser, K::Bed], size, B);
+        let kinds = [K::Shelf, K::LowShelf, K::CoffeeTable, K::SideTable, K::Desk, K::Dresser, K::Bed];
+        if k == 0 {
+            small(b, C::Book, &kinds, size, B); // the target must exist
+        } else {
+            b.place_small(C::Book, &kinds, size, B);
+        }
     }
 }
 
 /// Places a target; if none of its usual receptacles has room, any table-like surface.
 fn small(b: &mut RoomBuilder<'_>, c: Category, kinds: &[K], size: [f32; 3], shape: Shape) {
-    if b.place_small(c, kinds, size, shape).is_none() {
-        let fallback = [K::Counter, K::Table, K::CoffeeTable, K::SideTable, K::Desk, K::Dresser, K::Shelf, K::TvStand, K::Vanity];
-        b.place_small(c, &fallback, size, shape);
+    let fallback = [K::Counter, K::Table, K::CoffeeTable, K::SideTable, K::Desk, K::Dresser, K::Shelf, K::LowShelf, K::TvStand, K::Vanity, K::Bed, K::Seat, K::FridgeTop, K::CabinetTop];
+    if b.place_small(c, kinds, size, shape).is_some() || b.place_small(c, &fallback, size, shape).is_some() {
+        return;
     }
+    // A crowded room: add a side table to stand it on.
+    let before = b.surfaces.len();
+    side_table(b, &Side::ALL);
+    if b.surfaces.len() == before {
+        if let Some(r) = b.free_slot(0.5, 0.5, 0.25) {
+            table(b, C::SideTable, r, 0.6, K::SideTable);
+        }
+    }
+    b.place_small(c, &[K::SideTable], size, shape);
 }
 
 /// Light switch by the door, paintings, windows on outer walls.
@@ -520,6 +573,11 @@ fn decor(b: &mut RoomBuilder<'_>) {
 }
 
 impl RoomBuilder<'_> {
+    /// Whether this room already holds an object of `c`.
+    pub fn has(&self, c: Category) -> bool {
+        self.objects.iter().any(|o| o.room == self.room && o.category == c)
+    }
+
     pub fn rng_usize(&mut self, n: usize) -> usize {
         use rand::RngExt;
         self.rng.random_range(0..n)

@@ -21,14 +21,18 @@ fn every_scene_holds_its_room_types_targets() {
             for (i, room) in spec.rooms.iter().enumerate() {
                 for &t in room.room_type.targets() {
                     if !spec.objects.iter().any(|o| o.category == t && o.room == i) {
-                        missing.push(format!("{name} room {i} ({}) lacks {t}", room.room_type));
+                        missing.push(format!("{} lacks {t}", room.room_type));
                     }
                 }
             }
         }
     }
     // Every (scene, room, target) slot is filled in all 209 scenes.
-    assert!(missing.is_empty(), "{} missing: {:#?}", missing.len(), &missing[..missing.len().min(30)]);
+    let mut counts = std::collections::BTreeMap::new();
+    for m in &missing {
+        *counts.entry(m.as_str()).or_insert(0) += 1;
+    }
+    assert!(missing.is_empty(), "{} slots empty: {counts:#?}", missing.len());
 }
 
 #[test]

@@ -128,11 +128,12 @@ async fn health_and_reflection_are_served() {
 
     let server = start().await;
     let url = format!("http://{}", server.addr);
-    let mut health = HealthClient::connect(url.clone()).await.unwrap();
+    let channel = tonic::transport::Endpoint::from_shared(url).unwrap().connect().await.unwrap();
+    let mut health = HealthClient::new(channel.clone());
     let status = health.check(HealthCheckRequest { service: "sagenav.sim.v1.Simulator".into() }).await.unwrap().into_inner().status;
     assert_eq!(status, ServingStatus::Serving as i32);
 
-    let mut refl = ServerReflectionClient::connect(url).await.unwrap();
+    let mut refl = ServerReflectionClient::new(channel);
     let req = ServerReflectionRequest { host: String::new(), message_request: Some(MessageRequest::ListServices(String::new())) };
     let mut stream = refl.server_reflection_info(tokio_stream::iter(vec![req])).await.unwrap().into_inner();
     let resp = stream.message().await.unwrap().unwrap();

@@ -36,7 +36,7 @@ fn the_centre_pixel_matches_a_direct_cast() {
     // With an odd resolution the centre pixel's ray is the optical axis.
     let f = render::render(&scene.world, &scene.world.query(), &p, 33);
     let cam = Camera::for_pose(&p);
-    let (id, toi) = scene.world.cast_id(&scene.world.query(), cam.eye, cam.forward, 40.0).unwrap();
+    let (id, toi, _) = scene.world.cast(&scene.world.query(), None, cam.eye, cam.forward, 40.0).unwrap();
     let k = 16 * 33 + 16;
     assert_eq!(f.instance[k], id);
     assert!((f.depth[k] - toi).abs() < 1e-4);
