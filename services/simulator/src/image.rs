@@ -68,6 +68,22 @@ fn labelled(c: Category) -> bool {
     !c.is_structure() && !matches!(c, Category::Cabinet | Category::CounterTop | Category::Painting)
 }
 
+/// Objects to label: one label per category within 0.6 m (four burners get one).
+fn labels(spec: &SceneSpec) -> Vec<&crate::scene::Object> {
+    let mut out: Vec<&crate::scene::Object> = Vec::new();
+    for o in spec.objects.iter().filter(|o| labelled(o.category)) {
+        let c = o.centroid();
+        let near = out.iter().any(|p| {
+            let q = p.centroid();
+            p.category == o.category && (q[0] - c[0]).hypot(q[2] - c[2]) < 0.6
+        });
+        if !near {
+            out.push(o);
+        }
+    }
+    out
+}
+
 /// An SVG top-down map with rooms, furniture and labelled objects, and optional poses.
 pub fn map_svg(spec: &SceneSpec, path: &[Pose]) -> String {
     let g = MapGeom::new(spec);
@@ -96,7 +112,7 @@ pub fn map_svg(spec: &SceneSpec, path: &[Pose]) -> String {
         let (x, y) = g.px(cx, cz);
         let _ = writeln!(s, r##"<text x="{x:.1}" y="{y:.1}" font-size="16" fill="#0006" text-anchor="middle">{}</text>"##, room.room_type);
     }
-    for o in spec.objects.iter().filter(|o| labelled(o.category)) {
+    for o in labels(spec) {
         let c = o.centroid();
         let (x, y) = g.px(c[0], c[2]);
         let _ = writeln!(s, r##"<text x="{x:.1}" y="{:.1}" font-size="9" text-anchor="middle" fill="#000" stroke="#fff" stroke-width="2" paint-order="stroke">{}</text>"##, y + 3.0, o.category);
@@ -144,7 +160,7 @@ pub fn map_png(spec: &SceneSpec, path: &[Pose]) -> Vec<u8> {
         let r = if k + 1 == path.len() { 7 } else { 2 };
         fill(&mut img, x as i32 - r, y as i32 - r, x as i32 + r, y as i32 + r, [220, 30, 30]);
     }
-    for o in spec.objects.iter().filter(|o| labelled(o.category)) {
+    for o in labels(spec) {
         let c = o.centroid();
         let (x, y) = g.px(c[0], c[2]);
         let text = o.category.name();
