@@ -31,7 +31,7 @@ fn per_scene(benchmark: Benchmark, split: Split) -> usize {
 
 /// RoboTHOR-like episodes start at least this many actions from the target, as
 /// RoboTHOR's cross-room episodes do (DESIGN.md §3: paths ≈5.5× iTHOR's).
-pub const ROBOTHOR_MIN_ACTIONS: u32 = 22;
+pub const ROBOTHOR_MIN_ACTIONS: u32 = 26;
 
 /// T_max: 200 steps in iTHOR living rooms, 100 in other iTHOR rooms, 500 in RoboTHOR.
 pub fn t_max(benchmark: Benchmark, room: RoomType) -> u32 {
@@ -118,7 +118,7 @@ fn scene_episodes(scene: &Scene, benchmark: Benchmark, n: usize, rng: &mut ChaCh
         return out;
     }
     let mut attempts = 0;
-    while out.len() < n && attempts < n * 200 {
+    while out.len() < n && attempts < n * 400 {
         attempts += 1;
         let target = targets[rng.random_range(0..targets.len())];
         let cell = component[rng.random_range(0..component.len())];
@@ -132,11 +132,12 @@ fn scene_episodes(scene: &Scene, benchmark: Benchmark, n: usize, rng: &mut ChaCh
         }
         let pose = grid.pose(state);
         let room = spec.room_at(pose.x, pose.z).unwrap_or(0);
-        // RoboTHOR: start in a room without the target, far from it (relaxed only if a
-        // scene cannot supply enough such starts).
-        if benchmark == Benchmark::Robothor && attempts < n * 100 {
+        // RoboTHOR: start in a room without the target, far from it; a scene that cannot
+        // supply enough such starts relaxes the distance in steps.
+        if benchmark == Benchmark::Robothor && attempts < n * 160 {
+            let min = [ROBOTHOR_MIN_ACTIONS, 20, 14, 0][attempts / (n * 40)];
             let target_here = spec.objects.iter().any(|o| o.category == target && o.room == room);
-            if target_here || d < ROBOTHOR_MIN_ACTIONS {
+            if target_here || d < min {
                 continue;
             }
         }
