@@ -15,6 +15,6 @@ mod simulator;
 pub use category::{Category, RoomType, ZERO_SHOT_UNSEEN};
 pub use episode::{Benchmark, Episode, Split};
 pub use error::{Result, ServiceError};
-pub use observation::{FEATURE_GRID, CellStats, Detection, Features, Frame, Observation, ObserveOptions};
+pub use observation::{CellStats, Detection, Features, FloorScan, Frame, Observation, ObserveOptions, FEATURE_GRID};
 pub use pose::{Action, GRID_STEP, Pose, PITCHES, YAWS};
 pub use simulator::{PathInfo, SceneInfo, SessionId, Simulator, StepResult};

@@ -38,6 +38,8 @@ pub struct Detection {
     pub centroid: [f32; 3],
     /// Mean planar depth of its pixels, metres.
     pub depth_mean: f32,
+    /// World-frame floor-plane bounds of the back-projected pixels `[x0, z0, x1, z1]`.
+    pub extent: [f32; 4],
 }
 
 /// One cell of the coarse semantic grid.
@@ -62,6 +64,16 @@ pub struct Features {
     pub detections: Vec<Detection>,
     /// `FEATURE_GRID × FEATURE_GRID` cells, row-major.
     pub cells: Vec<CellStats>,
+    /// A planar scan from depth: per image column, the farthest floor point seen (free
+    /// space runs from the agent to it) and the nearest wall point, world `(x, z)`.
+    pub scan: FloorScan,
+}
+
+/// Free space and walls seen in one frame, one entry per image column that shows them.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct FloorScan {
+    pub floor: Vec<[f32; 2]>,
+    pub walls: Vec<[f32; 2]>,
 }
 
 /// What to render on an `observe` call.

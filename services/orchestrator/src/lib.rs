@@ -6,6 +6,7 @@
 
 pub mod agents;
 pub mod episodes;
+pub mod explore;
 pub mod eval;
 pub mod metrics;
 pub mod task;

@@ -85,7 +85,7 @@ pub fn map(a: MapArgs) -> anyhow::Result<()> {
 /// The commit this binary was built from.
 pub const COMMIT: &str = env!("SAGENAV_COMMIT");
 
-fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
+pub fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
     let pb = indicatif::ProgressBar::new(len);
     pb.set_draw_target(indicatif::ProgressDrawTarget::stderr());
     pb.set_style(

@@ -114,6 +114,7 @@ fn features_to_wire(f: &Features) -> pb::Features {
                 bbox: d.bbox.iter().map(|&v| v as u32).collect(),
                 centroid: d.centroid.to_vec(),
                 depth_mean: d.depth_mean,
+                extent: d.extent.to_vec(),
             })
             .collect(),
         cells: f
@@ -125,6 +126,8 @@ fn features_to_wire(f: &Features) -> pb::Features {
                 depth_min: c.depth_min,
             })
             .collect(),
+        scan_floor: f.scan.floor.iter().flatten().copied().collect(),
+        scan_walls: f.scan.walls.iter().flatten().copied().collect(),
     }
 }
 
@@ -135,7 +138,8 @@ fn features_from_wire(f: pb::Features) -> Result<Features> {
         .map(|d| {
             let bbox: [u16; 4] = d.bbox.iter().map(|&v| v as u16).collect::<Vec<_>>().try_into().map_err(|_| ServiceError::invalid("features.detections.bbox", "expected 4 values"))?;
             let centroid: [f32; 3] = d.centroid.try_into().map_err(|_| ServiceError::invalid("features.detections.centroid", "expected 3 values"))?;
-            Ok(Detection { instance: d.instance, category: d.category.parse()?, pixels: d.pixels, bbox, centroid, depth_mean: d.depth_mean })
+            let extent: [f32; 4] = d.extent.try_into().map_err(|_| ServiceError::invalid("features.detections.extent", "expected 4 values"))?;
+            Ok(Detection { instance: d.instance, category: d.category.parse()?, pixels: d.pixels, bbox, centroid, depth_mean: d.depth_mean, extent })
         })
         .collect::<Result<Vec<_>>>()?;
     let cells = f
@@ -149,7 +153,14 @@ fn features_from_wire(f: pb::Features) -> Result<Features> {
             })
         })
         .collect::<Result<Vec<_>>>()?;
-    Ok(Features { resolution: f.resolution, visible: f.visible, detections, cells })
+    let pairs = |v: Vec<f32>, field: &str| -> Result<Vec<[f32; 2]>> {
+        if v.len() % 2 != 0 {
+            return Err(ServiceError::invalid(field, "odd number of coordinates"));
+        }
+        Ok(v.chunks_exact(2).map(|c| [c[0], c[1]]).collect())
+    };
+    let scan = domain::FloorScan { floor: pairs(f.scan_floor, "features.scan_floor")?, walls: pairs(f.scan_walls, "features.scan_walls")? };
+    Ok(Features { resolution: f.resolution, visible: f.visible, detections, cells, scan })
 }
 
 fn frame_to_wire(f: &Frame) -> pb::Frame {

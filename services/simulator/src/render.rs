@@ -2,7 +2,7 @@
 //! gives planar depth, instance id, category and a shaded colour; the frame is then
 //! reduced to the [`Features`] consumers need (detections, a 7×7 semantic grid).
 
-use domain::{Category, CellStats, Detection, Features, Frame, Pose, FEATURE_GRID};
+use domain::{Category, CellStats, Detection, Features, FloorScan, Frame, Pose, FEATURE_GRID};
 use rapier3d::prelude::*;
 
 use crate::world::{Camera, World, MAX_RAY, TAN_HALF_FOV};
@@ -62,6 +62,7 @@ struct Acc {
     bbox: [u16; 4],
     sum: [f64; 3],
     depth: f64,
+    extent: [f32; 4],
 }
 
 /// Reduces a frame to features. `visible` is the state's success-test visible set.
@@ -73,6 +74,10 @@ pub fn features(world: &World, frame: &Frame, pose: &Pose, visible: &[u32]) -> F
     let g = FEATURE_GRID;
     let mut cell_counts: Vec<Vec<(u16, u32)>> = vec![Vec::new(); g * g];
     let mut cell_depth = vec![(0.0f64, 0u32, f32::INFINITY); g * g];
+    // Per column: farthest floor point and nearest wall point (depth, x, z).
+    let mut floor_far = vec![(0.0f32, 0.0f32, 0.0f32); res as usize];
+    let mut wall_near = vec![(f32::INFINITY, 0.0f32, 0.0f32); res as usize];
+    let (floor, wall, door, window) = (Category::Floor.code(), Category::Wall.code(), Category::Door.code(), Category::Window.code());
     for py in 0..res {
         for px in 0..res {
             let k = (py * res + px) as usize;
@@ -95,9 +100,16 @@ pub fn features(world: &World, frame: &Frame, pose: &Pose, visible: &[u32]) -> F
             let (u, v) = ((px as f32 + 0.5) * inv - TAN_HALF_FOV, TAN_HALF_FOV - (py as f32 + 0.5) * inv);
             // Back-projection of the pixel at its planar depth.
             let p = cam.eye + (cam.forward + cam.right * u + cam.up * v) * depth;
+            if code == floor && depth > floor_far[px as usize].0 {
+                floor_far[px as usize] = (depth, p.x, p.z);
+            } else if (code == wall || code == door || code == window) && depth < wall_near[px as usize].0 {
+                wall_near[px as usize] = (depth, p.x, p.z);
+            }
             if a.pixels == 0 {
                 a.bbox = [px as u16, py as u16, px as u16, py as u16];
+                a.extent = [p.x, p.z, p.x, p.z];
             } else {
+                a.extent = [a.extent[0].min(p.x), a.extent[1].min(p.z), a.extent[2].max(p.x), a.extent[3].max(p.z)];
                 a.bbox = [a.bbox[0].min(px as u16), a.bbox[1].min(py as u16), a.bbox[2].max(px as u16), a.bbox[3].max(py as u16)];
             }
             a.pixels += 1;
@@ -124,6 +136,7 @@ pub fn features(world: &World, frame: &Frame, pose: &Pose, visible: &[u32]) -> F
                 bbox: a.bbox,
                 centroid: [(a.sum[0] / n) as f32, (a.sum[1] / n) as f32, (a.sum[2] / n) as f32],
                 depth_mean: (a.depth / n) as f32,
+                extent: a.extent,
             })
         })
         .collect();
@@ -152,5 +165,9 @@ pub fn features(world: &World, frame: &Frame, pose: &Pose, visible: &[u32]) -> F
             }
         })
         .collect();
-    Features { resolution: res, visible: visible.to_vec(), detections, cells }
+    let scan = FloorScan {
+        floor: floor_far.iter().filter(|f| f.0 > 0.0).map(|f| [f.1, f.2]).collect(),
+        walls: wall_near.iter().filter(|w| w.0.is_finite()).map(|w| [w.1, w.2]).collect(),
+    };
+    Features { resolution: res, visible: visible.to_vec(), detections, cells, scan }
 }
