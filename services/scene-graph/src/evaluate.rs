@@ -30,7 +30,8 @@ pub fn score_rooms(graph: &mut SceneGraph, true_room: impl Fn(u32) -> Option<usi
     let rooms: Vec<u64> = graph.nodes().filter(|n| n.level == Level::Room).map(|n| n.id).collect();
     for &r in &rooms {
         for o in graph.room_objects(r) {
-            if let Some(i) = graph.node(o).and_then(|n| n.instance) {
+            let min = graph.config().min_observations;
+            if let Some(i) = graph.node(o).filter(|n| n.is_confirmed(min)).and_then(|n| n.instance) {
                 if let Some(t) = true_room(i) {
                     members.insert((r, t, i));
                 }
@@ -54,7 +55,7 @@ pub fn score_rooms(graph: &mut SceneGraph, true_room: impl Fn(u32) -> Option<usi
             *per_room.entry(t).or_default() += 1;
         }
     }
-    let object_nodes = graph.count(Level::Object);
+    let object_nodes = graph.confirmed_objects();
     RoomScores {
         purity: ratio(pure, total),
         coverage: ratio(covered, per_room.values().sum()),

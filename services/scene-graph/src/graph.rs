@@ -80,6 +80,9 @@ pub struct GraphConfig {
     pub edge_distance: [f32; 3],
     /// A summary is stale once `1 − cos(f_now, f_at_summary)` exceeds this. Default 0.02.
     pub drift_threshold: f32,
+    /// Detections before an object node is confirmed (kept from subgraphs and counts
+    /// until then), so one-frame phantoms do not enter plans. Default 2.
+    pub min_observations: u32,
     pub rooms: RoomConfig,
 }
 
@@ -95,6 +98,7 @@ impl Default for GraphConfig {
             association_height: 0.6,
             edge_distance: [1.5, 3.0, 6.0],
             drift_threshold: 0.02,
+            min_observations: 2,
             rooms: RoomConfig::default(),
         }
     }
@@ -126,8 +130,17 @@ pub struct Node {
     pub seen_from: [f32; 2],
     /// Evaluation only: the simulator instance of the first detection (never read by the graph).
     pub instance: Option<u32>,
+    /// Objects: detections per reported category; the node's category is the majority.
+    pub votes: BTreeMap<Category, u32>,
     #[serde(skip)]
     summary_ref: Option<Vec<f32>>,
+}
+
+impl Node {
+    /// Whether an object node has been detected often enough to trust.
+    pub fn is_confirmed(&self, min_observations: u32) -> bool {
+        self.level != Level::Object || self.observations >= min_observations
+    }
 }
 
 /// An edge of the graph.
@@ -264,6 +277,7 @@ impl SceneGraph {
                 extent: [position[0], position[2], position[0], position[2]],
                 seen_from: [position[0], position[2]],
                 instance: None,
+                votes: BTreeMap::new(),
                 summary_ref: None,
             },
         );
@@ -317,14 +331,20 @@ impl SceneGraph {
     }
 
     /// Whether a detection-like `(category, position, extent)` is the same object as node `n`.
-    fn same_object(&self, n: &Node, category: Category, position: [f32; 3], extent: [f32; 4]) -> bool {
-        n.category == Some(category)
+    fn same_object(&self, n: &Node, category: Category, position: [f32; 3], extent: [f32; 4], confidence: f32) -> bool {
+        let Some(nc) = n.category else { return false };
+        // A low-confidence detection right on a node of a category it is often confused
+        // with (Chair/ArmChair, Pot/Pan …) is that node mislabelled.
+        let confused = confidence < 0.7
+            && crate::perception::confusable(nc).contains(&category)
+            && dist(n.position, position) <= 0.25;
+        (nc == category || confused)
             && (n.position[1] - position[1]).abs() < self.config.association_height
             && (dist(n.position, position) <= self.config.association_radius || overlap(n.extent, extent) >= self.config.association_overlap)
     }
 
     /// Object nodes of `category` that the given position/extent matches, nearest first.
-    fn matches(&self, category: Category, position: [f32; 3], extent: [f32; 4], except: Option<NodeId>) -> Vec<NodeId> {
+    fn matches(&self, category: Category, position: [f32; 3], extent: [f32; 4], confidence: f32, except: Option<NodeId>) -> Vec<NodeId> {
         // Search as far as the footprint reaches, so large furniture finds its twin.
         let reach = ((extent[2] - extent[0]).max(extent[3] - extent[1]) + 0.1).max(1.5);
         let mut found: Vec<(f32, NodeId)> = self
@@ -332,24 +352,26 @@ impl SceneGraph {
             .locate_within_distance(xz(position), reach * reach)
             .filter(|p| Some(p.data) != except)
             .map(|p| &self.nodes[&p.data])
-            .filter(|n| self.same_object(n, category, position, extent))
+            .filter(|n| self.same_object(n, category, position, extent, confidence))
             .map(|n| (dist(n.position, position), n.id))
             .collect();
-        found.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        // Exact-category matches first, then by distance.
+        let exact = |id: NodeId| self.nodes[&id].category != Some(category);
+        found.sort_by(|a, b| exact(a.1).cmp(&exact(b.1)).then(a.0.total_cmp(&b.0)).then(a.1.cmp(&b.1)));
         found.into_iter().map(|f| f.1).collect()
     }
 
     /// The object node a detection re-observes, if any: the same category at a similar
     /// height, and near it or covering its footprint.
     fn associate(&self, d: &ObjectDetection) -> Option<NodeId> {
-        self.matches(d.category, d.centroid, d.extent, None).first().copied()
+        self.matches(d.category, d.centroid, d.extent, d.confidence, None).first().copied()
     }
 
     /// Folds every same-category twin that `id`'s grown footprint now covers into `id`.
     fn merge_twins(&mut self, id: NodeId) {
         let n = &self.nodes[&id];
         let (c, p, e) = (n.category.expect("object"), n.position, n.extent);
-        for twin in self.matches(c, p, e, Some(id)) {
+        for twin in self.matches(c, p, e, 1.0, Some(id)) {
             let Some(t) = self.nodes.get(&twin).cloned() else { continue };
             self.detach(twin);
             self.objects.remove(&Point::new(xz(t.position), twin));
@@ -363,6 +385,9 @@ impl SceneGraph {
             keep.extent = [keep.extent[0].min(t.extent[0]), keep.extent[1].min(t.extent[1]), keep.extent[2].max(t.extent[2]), keep.extent[3].max(t.extent[3])];
             keep.observations += t.observations;
             keep.instance = keep.instance.or(t.instance);
+            for (c, v) in &t.votes {
+                *keep.votes.entry(*c).or_default() += v;
+            }
             let new = keep.position;
             let group = keep.parent;
             self.objects.remove(&Point::new(xz(old), id));
@@ -388,6 +413,7 @@ impl SceneGraph {
             }
             n.extent = [n.extent[0].min(d.extent[0]), n.extent[1].min(d.extent[1]), n.extent[2].max(d.extent[2]), n.extent[3].max(d.extent[3])];
             n.observations += 1;
+            *n.votes.entry(d.category).or_default() += 1;
             (old, n.parent)
         };
         let new = self.nodes[&id].position;
@@ -400,12 +426,43 @@ impl SceneGraph {
             }
             self.refresh_group(g);
         }
+        self.revote(id);
+    }
+
+    /// Sets an object's category to its majority vote; a changed label changes its
+    /// embedding, so it leaves and rejoins its group to keep the group's mean exact.
+    fn revote(&mut self, id: NodeId) {
+        let n = &self.nodes[&id];
+        let Some((&major, _)) = n.votes.iter().max_by(|a, b| a.1.cmp(b.1).then(b.0.cmp(a.0))) else { return };
+        if n.category == Some(major) {
+            return;
+        }
+        let Ok(f) = self.embedder.embed(major.name()) else { return };
+        let group = n.parent;
+        if let Some(g) = group {
+            self.detach(id);
+            let n = self.nodes.get_mut(&id).expect("object");
+            n.category = Some(major);
+            n.label = major.name().to_string();
+            n.embedding = f.to_vec();
+            if self.nodes.contains_key(&g) {
+                self.attach(id, g);
+            } else {
+                self.regroup(id);
+            }
+        } else {
+            let n = self.nodes.get_mut(&id).expect("object");
+            n.category = Some(major);
+            n.label = major.name().to_string();
+            n.embedding = f.to_vec();
+        }
     }
 
     fn create_object(&mut self, d: &ObjectDetection, f: &[f32], pose: &Pose) {
         let id = self.new_node(Level::Object, d.centroid, f.to_vec(), d.category.name().to_string());
         {
             let n = self.nodes.get_mut(&id).expect("just inserted");
+            n.votes.insert(d.category, 1);
             n.category = Some(d.category);
             n.observations = 1;
             n.extent = d.extent;
@@ -413,11 +470,17 @@ impl SceneGraph {
             n.instance = d.instance;
         }
         self.objects.insert(Point::new(xz(d.centroid), id));
-        // The merge rule: the best-scoring group within the merge distance, if good enough.
+        self.regroup(id);
+    }
+
+    /// The merge rule: `id` joins the best-scoring group within the merge distance if it
+    /// reaches the threshold, or founds a new group.
+    fn regroup(&mut self, id: NodeId) {
+        let (p, f) = (self.nodes[&id].position, self.nodes[&id].embedding.clone());
         let md = self.config.merge_distance;
         let mut best: Option<(f32, NodeId)> = None;
-        for g in self.groups.locate_within_distance(xz(d.centroid), md * md) {
-            let s = self.merge_score(d.centroid, f, &self.nodes[&g.data]);
+        for g in self.groups.locate_within_distance(xz(p), md * md) {
+            let s = self.merge_score(p, &f, &self.nodes[&g.data]);
             if s >= self.config.merge_threshold && best.is_none_or(|(b, bid)| s > b || (s == b && g.data < bid)) {
                 best = Some((s, g.data));
             }
@@ -425,9 +488,9 @@ impl SceneGraph {
         match best {
             Some((_, g)) => self.attach(id, g),
             None => {
-                let g = self.new_node(Level::Group, d.centroid, f.to_vec(), String::new());
+                let g = self.new_node(Level::Group, p, f.clone(), String::new());
                 self.sums.insert(g, ([0.0; 3], vec![0.0; f.len()]));
-                self.groups.insert(Point::new(xz(d.centroid), g));
+                self.groups.insert(Point::new(xz(p), g));
                 self.attach(id, g);
             }
         }
@@ -637,6 +700,11 @@ impl SceneGraph {
             };
         }
         self.revision += 1;
+    }
+
+    /// Confirmed object nodes (see [`GraphConfig::min_observations`]).
+    pub fn confirmed_objects(&self) -> usize {
+        self.nodes.values().filter(|n| n.level == Level::Object && n.is_confirmed(self.config.min_observations)).count()
     }
 
     /// The objects under a room (through its groups).

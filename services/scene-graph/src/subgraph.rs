@@ -86,11 +86,12 @@ impl SceneGraph {
         }
         self.refresh_rooms();
         let q = self.embedder().embed(instruction)?;
+        let min = self.config().min_observations;
         let sims: BTreeMap<NodeId, f32> = self.nodes().map(|n| (n.id, cosine(&n.embedding, &q))).collect();
         let rel = relevance(self, &sims, cfg.ancestor_gain);
         let edges = self.edges();
         let score = boosted(&rel, &edges, cfg.beta);
-        let mut ranked: Vec<(NodeId, f32)> = score.iter().map(|(&k, &v)| (k, v)).collect();
+        let mut ranked: Vec<(NodeId, f32)> = score.iter().filter(|(k, _)| self.node(**k).is_some_and(|n| n.is_confirmed(min))).map(|(&k, &v)| (k, v)).collect();
         ranked.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
         ranked.truncate(cfg.top_k);
         let keep: BTreeSet<NodeId> = ranked.iter().map(|r| r.0).collect();
