@@ -1,5 +1,6 @@
 //! Orchestrator integration tests, one binary.
 
 mod episodes;
+mod explore;
 mod eval;
 mod task;

@@ -1,0 +1,5 @@
+//! Scene-graph integration tests, one binary.
+
+mod encoder;
+mod graph_math;
+mod fixtures;
