@@ -19,6 +19,20 @@ pub struct BenchArgs {
 pub enum BenchKind {
     /// Simulator steps per second with a full observation per step, on one thread.
     Sim(SimBenchArgs),
+    /// Scene-graph integration and retrieval latency as the graph grows to 10,000 nodes.
+    SceneGraph(SceneGraphBenchArgs),
+}
+
+#[derive(Args)]
+pub struct SceneGraphBenchArgs {
+    /// The room whose exploration is replayed, tile after tile.
+    #[arg(long, default_value = "FloorPlan26")]
+    pub scene: String,
+    /// Stop once the graph holds this many nodes.
+    #[arg(long, default_value_t = 10_000)]
+    pub nodes: usize,
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Args)]
@@ -36,6 +50,7 @@ pub struct SimBenchArgs {
 pub fn run(a: BenchArgs) -> anyhow::Result<()> {
     match a.what {
         BenchKind::Sim(s) => sim_bench(s),
+        BenchKind::SceneGraph(s) => scene_graph_bench(s),
     }
 }
 
@@ -148,4 +163,96 @@ fn raw_cast_rate(scene: &str, res: u32, budget: Duration) -> anyhow::Result<f64>
     }
     std::hint::black_box(hits);
     Ok(rays as f64 / t.elapsed().as_secs_f64())
+}
+
+fn pct(v: &mut [f64], q: f64) -> f64 {
+    v.sort_by(f64::total_cmp);
+    if v.is_empty() { 0.0 } else { v[((v.len() - 1) as f64 * q).round() as usize] }
+}
+
+/// Replays one room's systematic exploration on translated copies ("tiles") of the room,
+/// so the graph grows by a real room's worth of objects per tile; measures one 64×64
+/// observation's perception + integration at each size, and subgraph retrieval.
+fn scene_graph_bench(a: SceneGraphBenchArgs) -> anyhow::Result<()> {
+    use scenegraph::{GraphConfig, NoiseConfig, Perceiver, SceneGraph, SubgraphConfig, TextEncoder};
+    let enc: std::sync::Arc<dyn scenegraph::Embedder> = std::sync::Arc::new(TextEncoder::load_default()?);
+    let service = SimulatorService::default();
+    let scene = service.scenes_store().get(&a.scene)?;
+    let states = orchestrator::explore::lattice(&scene, 2);
+    let options = ObserveOptions { resolution: 64, frame: false };
+    let mut obs = Vec::new();
+    for s in &states {
+        obs.push((scene.world.grid.pose(*s), service.observe_state(&scene, *s, options)?.0));
+    }
+    // Warm the embedding cache: embeddings are computed once per category or instruction,
+    // never per step.
+    let instructions = ["Toaster", "Fridge", "a place to sleep", "Sink", "Television"];
+    for c in domain::Category::ALL {
+        enc.embed(c.name())?;
+    }
+    for i in instructions {
+        enc.embed(i)?;
+    }
+    let mut graph = SceneGraph::new(GraphConfig::default(), enc);
+    let mut perceiver = Perceiver::new(NoiseConfig::off(), 1);
+    let mut rows = Vec::new();
+    let mut next_report = 0usize;
+    let span = scene.world.spec.bounds.width().max(scene.world.spec.bounds.depth()) + 4.0;
+    for tile in 0.. {
+        let (ox, oz) = ((tile % 20) as f32 * span, (tile / 20) as f32 * span);
+        let mut lat = Vec::with_capacity(obs.len());
+        for (pose, f) in &obs {
+            let mut p = *pose;
+            p.x += ox;
+            p.z += oz;
+            let t = Instant::now();
+            let mut dets = perceiver.detect(f, pose);
+            for d in &mut dets {
+                d.centroid[0] += ox;
+                d.centroid[2] += oz;
+                d.extent = [d.extent[0] + ox, d.extent[1] + oz, d.extent[2] + ox, d.extent[3] + oz];
+            }
+            let scan = domain::FloorScan {
+                floor: f.scan.floor.iter().map(|q| [q[0] + ox, q[1] + oz]).collect(),
+                walls: f.scan.walls.iter().map(|q| [q[0] + ox, q[1] + oz]).collect(),
+            };
+            graph.integrate(&p, &dets, &scan)?;
+            lat.push(t.elapsed().as_secs_f64() * 1e6);
+        }
+        let n = graph.len();
+        if n >= next_report || n >= a.nodes {
+            let t = Instant::now();
+            graph.refresh_rooms();
+            let rooms_ms = t.elapsed().as_secs_f64() * 1e3;
+            let mut sub = Vec::new();
+            for target in instructions {
+                let t = Instant::now();
+                std::hint::black_box(graph.subgraph(target, &SubgraphConfig::default())?);
+                sub.push(t.elapsed().as_secs_f64() * 1e6);
+            }
+            rows.push(json!({
+                "nodes": n,
+                "observations": obs.len(),
+                "integrate_p50_us": pct(&mut lat, 0.5).round(),
+                "integrate_p99_us": pct(&mut lat, 0.99).round(),
+                "subgraph_p99_us": pct(&mut sub, 0.99).round(),
+                "rooms_refresh_ms": (rooms_ms * 10.0).round() / 10.0,
+            }));
+            next_report = if next_report == 0 { 1000 } else { next_report * 3 };
+        }
+        if n >= a.nodes {
+            break;
+        }
+    }
+    if a.json {
+        println!("{}", serde_json::to_string(&rows)?);
+    } else {
+        println!("scene graph, replaying {} ({} observations per tile), one thread\n", a.scene, obs.len());
+        println!("| nodes | integrate p50 µs | integrate p99 µs | subgraph p99 µs | rooms refresh ms |");
+        println!("|---|---|---|---|---|");
+        for r in &rows {
+            println!("| {} | {} | {} | {} | {} |", r["nodes"], r["integrate_p50_us"], r["integrate_p99_us"], r["subgraph_p99_us"], r["rooms_refresh_ms"]);
+        }
+    }
+    Ok(())
 }

@@ -727,17 +727,26 @@ impl SceneGraph {
                 }
             }
         }
-        for level in [Level::Group, Level::Room] {
-            let lim = self.config.edge_distance[level as usize];
-            let ids: Vec<&Node> = self.nodes.values().filter(|n| n.level == level).collect();
-            for a in &ids {
-                for b in &ids {
-                    if a.id != b.id {
-                        let d = dist(a.position, b.position);
-                        if d <= lim {
-                            out.push(Edge { from: a.id, to: b.id, relation: Relation::Near, distance: d });
-                        }
+        let d1 = self.config.edge_distance[1];
+        for n in self.nodes.values().filter(|n| n.level == Level::Group) {
+            for p in self.groups.locate_within_distance(xz(n.position), d1 * d1) {
+                if p.data != n.id {
+                    let m = &self.nodes[&p.data];
+                    let d = dist(n.position, m.position);
+                    if d <= d1 {
+                        out.push(Edge { from: n.id, to: m.id, relation: Relation::Near, distance: d });
                     }
+                }
+            }
+        }
+        // Rooms are few (one per room explored): pairs directly.
+        let d2 = self.config.edge_distance[2];
+        let rooms: Vec<&Node> = self.nodes.values().filter(|n| n.level == Level::Room).collect();
+        for a in &rooms {
+            for b in &rooms {
+                let d = dist(a.position, b.position);
+                if a.id != b.id && d <= d2 {
+                    out.push(Edge { from: a.id, to: b.id, relation: Relation::Near, distance: d });
                 }
             }
         }
