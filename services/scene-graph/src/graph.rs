@@ -66,7 +66,7 @@ pub struct GraphConfig {
     pub merge_distance: f32,
     /// σ of the spatial Gaussian kernel, metres. Default 1.0.
     pub kernel_width: f32,
-    /// Smallest S_ij that merges an object into a group. Default 0.55.
+    /// Smallest S_ij that merges an object into a group. Default 0.5.
     pub merge_threshold: f32,
     /// A detection within this distance of a node of its category is that node, metres. Default 0.4.
     pub association_radius: f32,
@@ -92,7 +92,7 @@ impl Default for GraphConfig {
             alpha: 0.6,
             merge_distance: 2.0,
             kernel_width: 1.0,
-            merge_threshold: 0.55,
+            merge_threshold: 0.5,
             association_radius: 0.4,
             association_overlap: 0.5,
             association_height: 0.6,

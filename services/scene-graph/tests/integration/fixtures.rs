@@ -30,7 +30,8 @@ pub fn table() -> Arc<dyn Embedder> {
 }
 
 pub fn graph() -> SceneGraph {
-    SceneGraph::new(GraphConfig { min_observations: 1, ..GraphConfig::default() }, table())
+    // τ = 0.55 so the hand examples sit either side of it.
+    SceneGraph::new(GraphConfig { min_observations: 1, merge_threshold: 0.55, ..GraphConfig::default() }, table())
 }
 
 pub fn det(category: Category, x: f32, y: f32, z: f32) -> ObjectDetection {
