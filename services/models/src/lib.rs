@@ -90,13 +90,50 @@ pub fn ensure(spec: &ModelSpec) -> Result<PathBuf, ModelError> {
     fetch(&cache_dir(), spec)
 }
 
-/// Fetches, verifies and unpacks `spec` into `cache` unless already there.
+fn is_ready(cache: &Path, spec: &ModelSpec) -> bool {
+    let dir = model_dir(cache, spec);
+    std::fs::read_to_string(ready_marker(cache, spec)).is_ok_and(|s| s.trim() == spec.sha256) && spec.files.iter().all(|f| dir.join(f).is_file())
+}
+
+/// Removes the lock file when the fetch ends, however it ends.
+struct Lock(PathBuf);
+impl Drop for Lock {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.0);
+    }
+}
+
+/// Fetches, verifies and unpacks `spec` into `cache` unless already there. Concurrent
+/// callers (parallel test processes) wait for the first one's fetch instead of racing it.
 pub fn fetch(cache: &Path, spec: &ModelSpec) -> Result<PathBuf, ModelError> {
+    if is_ready(cache, spec) {
+        return Ok(model_dir(cache, spec));
+    }
+    std::fs::create_dir_all(cache).map_err(io(cache))?;
+    let lock_path = cache.join(format!("{}.lock", spec.name));
+    let started = std::time::Instant::now();
+    let _lock = loop {
+        match std::fs::OpenOptions::new().write(true).create_new(true).open(&lock_path) {
+            Ok(_) => break Lock(lock_path.clone()),
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+                if is_ready(cache, spec) {
+                    return Ok(model_dir(cache, spec));
+                }
+                // A lock older than ten minutes belongs to a fetch that died.
+                let stale = std::fs::metadata(&lock_path).and_then(|m| m.modified()).is_ok_and(|t| t.elapsed().is_ok_and(|a| a.as_secs() > 600));
+                if stale || started.elapsed().as_secs() > 900 {
+                    let _ = std::fs::remove_file(&lock_path);
+                }
+                std::thread::sleep(std::time::Duration::from_millis(200));
+            }
+            Err(e) => return Err(ModelError::Io { path: lock_path, source: e }),
+        }
+    };
+    if is_ready(cache, spec) {
+        return Ok(model_dir(cache, spec));
+    }
     let dir = model_dir(cache, spec);
     let marker = ready_marker(cache, spec);
-    if std::fs::read_to_string(&marker).is_ok_and(|s| s.trim() == spec.sha256) && spec.files.iter().all(|f| dir.join(f).is_file()) {
-        return Ok(dir);
-    }
     let wheels = cache.join("wheels");
     std::fs::create_dir_all(&wheels).map_err(io(&wheels))?;
     let wheel = match find_wheel(&wheels, spec) {

@@ -206,6 +206,7 @@ pub fn episodes(a: EpisodesArgs) -> anyhow::Result<()> {
 #[derive(Clone, Copy, clap::ValueEnum)]
 pub enum ServiceKind {
     Simulator,
+    SceneGraph,
 }
 
 #[derive(Args)]
@@ -232,6 +233,13 @@ pub fn serve(a: ServeArgs) -> anyhow::Result<()> {
                 let service = std::sync::Arc::new(SimulatorService::new(config));
                 tracing::info!(%addr, "simulator serving (gRPC, health, reflection)");
                 sim::grpc::serve(listener, service, shutdown_signal()).await?;
+            }
+            ServiceKind::SceneGraph => {
+                let encoder: std::sync::Arc<dyn scenegraph::Embedder> = std::sync::Arc::new(scenegraph::TextEncoder::load_default()?);
+                let config = scenegraph::GraphConfig::default();
+                let service = std::sync::Arc::new(scenegraph::GraphService::new(encoder, config));
+                tracing::info!(%addr, "scene-graph serving (gRPC, health, reflection)");
+                scenegraph::grpc::serve(listener, service, config.min_observations, shutdown_signal()).await?;
             }
         }
         tracing::info!("shut down");

@@ -9,8 +9,10 @@ mod embed;
 mod error;
 pub mod evaluate;
 mod graph;
+pub mod grpc;
 pub mod perception;
 pub mod rooms;
+mod service;
 mod subgraph;
 
 pub use embed::{cosine, Embedder, TextEncoder};
@@ -19,3 +21,4 @@ pub use graph::{iou, overlap, Edge, GraphConfig, IntegrateReport, Level, Node, N
 pub use perception::{NoiseConfig, ObjectDetection, Perceiver};
 pub use rooms::{RoomConfig, RoomMap};
 pub use subgraph::{boosted, relevance, ScoredNode, Subgraph, SubgraphConfig};
+pub use service::GraphService;

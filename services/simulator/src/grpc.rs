@@ -61,7 +61,7 @@ pub fn from_status(s: Status) -> ServiceError {
 
 // ------------------------------------------------------------- conversions
 
-fn pose_from_wire(p: Option<pb::Pose>, field: &str) -> Result<Pose> {
+pub fn pose_from_wire(p: Option<pb::Pose>, field: &str) -> Result<Pose> {
     let p = p.ok_or_else(|| ServiceError::invalid(field, "missing"))?;
     let yaw = u16::try_from(p.yaw).map_err(|_| ServiceError::invalid(format!("{field}.yaw"), format!("{} is not one of 0, 45, …, 315", p.yaw)))?;
     let pitch = i16::try_from(p.pitch).map_err(|_| ServiceError::invalid(format!("{field}.pitch"), format!("{} is not one of -30, 0, 30, 60", p.pitch)))?;
@@ -73,7 +73,7 @@ fn pose_from_wire(p: Option<pb::Pose>, field: &str) -> Result<Pose> {
     Ok(pose)
 }
 
-fn pose_to_wire(p: Pose) -> pb::Pose {
+pub fn pose_to_wire(p: Pose) -> pb::Pose {
     pb::Pose { x: p.x, z: p.z, yaw: p.yaw as i32, pitch: p.pitch as i32 }
 }
 
@@ -100,7 +100,7 @@ fn action_to_wire(a: Action) -> pb::Action {
     }
 }
 
-fn features_to_wire(f: &Features) -> pb::Features {
+pub fn features_to_wire(f: &Features) -> pb::Features {
     pb::Features {
         resolution: f.resolution,
         visible: f.visible.clone(),
@@ -131,7 +131,7 @@ fn features_to_wire(f: &Features) -> pb::Features {
     }
 }
 
-fn features_from_wire(f: pb::Features) -> Result<Features> {
+pub fn features_from_wire(f: pb::Features) -> Result<Features> {
     let detections = f
         .detections
         .into_iter()

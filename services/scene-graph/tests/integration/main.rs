@@ -3,3 +3,4 @@
 mod encoder;
 mod graph_math;
 mod fixtures;
+mod grpc;

@@ -1,0 +1,196 @@
+//! The scene-graph service over gRPC: validate, convert, call [`GraphService`], convert
+//! back. Health, reflection, size limits and graceful shutdown as every SageNav server.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use domain::{Category, FloorScan, ServiceError};
+use proto::scenegraph as pb;
+use proto::scenegraph::scene_graph_server::{SceneGraph as SceneGraphRpc, SceneGraphServer};
+use tokio_stream::wrappers::TcpListenerStream;
+use tonic::{Request, Response, Status};
+
+use crate::graph::{Edge, Level, Node, Relation};
+use crate::perception::{NoiseConfig, ObjectDetection};
+use crate::service::GraphService;
+use crate::subgraph::SubgraphConfig;
+
+/// Largest request decoded: an observation with its scan is well under this.
+pub const MAX_REQUEST_BYTES: usize = 4 * 1024 * 1024;
+pub const MAX_RESPONSE_BYTES: usize = 64 * 1024 * 1024;
+
+fn status(e: crate::error::GraphError) -> Status {
+    sim::grpc::to_status(ServiceError::from(e))
+}
+
+fn invalid(field: impl Into<String>, msg: impl Into<String>) -> Status {
+    sim::grpc::to_status(ServiceError::invalid(field, msg))
+}
+
+fn node_to_wire(n: &Node, min_obs: u32) -> pb::Node {
+    pb::Node {
+        id: n.id,
+        level: match n.level {
+            Level::Object => pb::Level::Object,
+            Level::Group => pb::Level::Group,
+            Level::Room => pb::Level::Room,
+        } as i32,
+        position: n.position.to_vec(),
+        label: n.label.clone(),
+        summary: n.summary.clone().unwrap_or_default(),
+        summary_stale: n.summary_stale,
+        embedding: n.embedding.clone(),
+        parent: n.parent.unwrap_or(0),
+        category: n.category.map(|c| c.name().to_string()).unwrap_or_default(),
+        observations: n.observations,
+        confirmed: n.is_confirmed(min_obs),
+    }
+}
+
+fn edge_to_wire(e: &Edge) -> pb::Edge {
+    pb::Edge {
+        from: e.from,
+        to: e.to,
+        relation: match e.relation {
+            Relation::Near => pb::Relation::Near,
+            Relation::ChildOf => pb::Relation::ChildOf,
+            Relation::ParentOf => pb::Relation::ParentOf,
+        } as i32,
+        distance: e.distance,
+    }
+}
+
+fn detection_from_wire(i: usize, d: pb::Detection) -> Result<ObjectDetection, Status> {
+    let f = |name: &str| format!("detections[{i}].{name}");
+    let category: Category = d.category.parse().map_err(|_| invalid(f("category"), format!("unknown category {:?}", d.category)))?;
+    let centroid: [f32; 3] = d.centroid.try_into().map_err(|_| invalid(f("centroid"), "expected x, y, z"))?;
+    let extent: [f32; 4] = if d.extent.is_empty() {
+        [centroid[0], centroid[2], centroid[0], centroid[2]]
+    } else {
+        d.extent.try_into().map_err(|_| invalid(f("extent"), "expected x0, z0, x1, z1"))?
+    };
+    let bbox: [u16; 4] = match d.bbox.len() {
+        0 => [0; 4],
+        4 => [d.bbox[0] as u16, d.bbox[1] as u16, d.bbox[2] as u16, d.bbox[3] as u16],
+        _ => return Err(invalid(f("bbox"), "expected 4 values")),
+    };
+    Ok(ObjectDetection { category, centroid, extent, bbox, confidence: d.confidence, pixels: d.pixels, instance: None })
+}
+
+fn pairs(v: Vec<f32>, field: &str) -> Result<Vec<[f32; 2]>, Status> {
+    if v.len() % 2 != 0 {
+        return Err(invalid(field, "odd number of coordinates"));
+    }
+    Ok(v.chunks_exact(2).map(|c| [c[0], c[1]]).collect())
+}
+
+/// The tonic service.
+pub struct SceneGraphGrpc {
+    inner: Arc<GraphService>,
+    min_obs: u32,
+}
+
+impl SceneGraphGrpc {
+    pub fn new(inner: Arc<GraphService>, min_obs: u32) -> Self {
+        SceneGraphGrpc { inner, min_obs }
+    }
+}
+
+#[tonic::async_trait]
+impl SceneGraphRpc for SceneGraphGrpc {
+    async fn create_graph(&self, r: Request<pb::CreateGraphRequest>) -> Result<Response<pb::CreateGraphResponse>, Status> {
+        let r = r.into_inner();
+        let name = if r.noise.is_empty() { "off" } else { r.noise.as_str() };
+        let noise = NoiseConfig::named(name).ok_or_else(|| invalid("noise", format!("{name:?} is not off or default")))?;
+        Ok(Response::new(pb::CreateGraphResponse { graph_id: self.inner.create(noise, r.seed) }))
+    }
+
+    async fn integrate(&self, r: Request<pb::IntegrateRequest>) -> Result<Response<pb::IntegrateResponse>, Status> {
+        let r = r.into_inner();
+        let pose = sim::grpc::pose_from_wire(r.pose, "pose").map_err(sim::grpc::to_status)?;
+        let report = match r.input {
+            Some(pb::integrate_request::Input::Observation(f)) => {
+                let features = sim::grpc::features_from_wire(f).map_err(sim::grpc::to_status)?;
+                self.inner.integrate_observation(r.graph_id, &pose, &features)
+            }
+            Some(pb::integrate_request::Input::Detections(b)) => {
+                let dets = b.detections.into_iter().enumerate().map(|(i, d)| detection_from_wire(i, d)).collect::<Result<Vec<_>, _>>()?;
+                let scan = FloorScan { floor: pairs(b.scan_floor, "detections.scan_floor")?, walls: pairs(b.scan_walls, "detections.scan_walls")? };
+                self.inner.integrate_detections(r.graph_id, &pose, &dets, &scan)
+            }
+            None => return Err(invalid("input", "set observation or detections")),
+        }
+        .map_err(status)?;
+        Ok(Response::new(pb::IntegrateResponse { revision: report.revision, created: report.created, updated: report.updated }))
+    }
+
+    async fn subgraph(&self, r: Request<pb::SubgraphRequest>) -> Result<Response<pb::SubgraphResponse>, Status> {
+        let r = r.into_inner();
+        if r.instruction.len() > 512 {
+            return Err(invalid("instruction", "longer than 512 bytes"));
+        }
+        let mut cfg = SubgraphConfig::default();
+        if r.top_k > 0 {
+            cfg.top_k = r.top_k.min(1024) as usize;
+        }
+        let sub = self.inner.subgraph(r.graph_id, &r.instruction, &cfg).map_err(status)?;
+        Ok(Response::new(pb::SubgraphResponse {
+            revision: sub.revision,
+            nodes: sub.nodes.iter().map(|n| pb::ScoredNode { node: Some(node_to_wire(&n.node, self.min_obs)), relevance: n.relevance, score: n.score }).collect(),
+            edges: sub.edges.iter().map(edge_to_wire).collect(),
+        }))
+    }
+
+    async fn snapshot(&self, r: Request<pb::SnapshotRequest>) -> Result<Response<pb::SnapshotResponse>, Status> {
+        let min = self.min_obs;
+        let graph = self
+            .inner
+            .with_graph(r.into_inner().graph_id, |g| pb::Graph {
+                revision: g.revision(),
+                nodes: g.nodes().map(|n| node_to_wire(n, min)).collect(),
+                edges: g.edges().iter().map(edge_to_wire).collect(),
+            })
+            .map_err(status)?;
+        Ok(Response::new(pb::SnapshotResponse { graph: Some(graph) }))
+    }
+
+    async fn set_summary(&self, r: Request<pb::SetSummaryRequest>) -> Result<Response<pb::SetSummaryResponse>, Status> {
+        let r = r.into_inner();
+        if r.summary.len() > 256 {
+            return Err(invalid("summary", "longer than 256 bytes"));
+        }
+        self.inner.set_summary(r.graph_id, r.node_id, &r.summary).map_err(status)?;
+        Ok(Response::new(pb::SetSummaryResponse {}))
+    }
+
+    async fn drop_graph(&self, r: Request<pb::DropGraphRequest>) -> Result<Response<pb::DropGraphResponse>, Status> {
+        self.inner.drop_graph(r.into_inner().graph_id).map_err(status)?;
+        Ok(Response::new(pb::DropGraphResponse {}))
+    }
+}
+
+/// Serves the scene-graph service with health and reflection until `shutdown` resolves.
+pub async fn serve(
+    listener: tokio::net::TcpListener,
+    service: Arc<GraphService>,
+    min_obs: u32,
+    shutdown: impl std::future::Future<Output = ()> + Send,
+) -> Result<(), tonic::transport::Error> {
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health.set_serving::<SceneGraphServer<SceneGraphGrpc>>().await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .expect("the embedded descriptor set is valid");
+    let svc = SceneGraphServer::new(SceneGraphGrpc::new(service, min_obs))
+        .max_decoding_message_size(MAX_REQUEST_BYTES)
+        .max_encoding_message_size(MAX_RESPONSE_BYTES);
+    tonic::transport::Server::builder()
+        .timeout(Duration::from_secs(30))
+        .tcp_nodelay(true)
+        .add_service(health_service)
+        .add_service(reflection)
+        .add_service(svc)
+        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
+        .await
+}

@@ -1,0 +1,131 @@
+//! The scene-graph service over real loopback gRPC: graphs per episode, integration of
+//! observations (perception server-side) and of detection batches, subgraphs, snapshots
+//! with revisions, summaries, and clear errors that change nothing.
+
+use std::sync::{Arc, OnceLock};
+
+use proto::scenegraph as pb;
+use proto::scenegraph::scene_graph_client::SceneGraphClient;
+use scenegraph::{GraphConfig, GraphService, TextEncoder};
+use tokio::sync::oneshot;
+
+fn encoder() -> Arc<TextEncoder> {
+    static E: OnceLock<Arc<TextEncoder>> = OnceLock::new();
+    E.get_or_init(|| Arc::new(TextEncoder::load_default().expect("MiniLM (run `sagenav models fetch`)"))).clone()
+}
+
+async fn start() -> (SceneGraphClient<tonic::transport::Channel>, oneshot::Sender<()>, tokio::task::JoinHandle<()>) {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let service = Arc::new(GraphService::new(encoder(), GraphConfig::default()));
+    let (tx, rx) = oneshot::channel();
+    let handle = tokio::spawn(async move {
+        scenegraph::grpc::serve(listener, service, 2, async {
+            let _ = rx.await;
+        })
+        .await
+        .unwrap();
+    });
+    let client = SceneGraphClient::connect(format!("http://{addr}")).await.unwrap();
+    (client, tx, handle)
+}
+
+fn det(category: &str, x: f32, y: f32, z: f32) -> pb::Detection {
+    pb::Detection { category: category.into(), centroid: vec![x, y, z], extent: vec![x - 0.1, z - 0.1, x + 0.1, z + 0.1], confidence: 0.9, bbox: vec![], pixels: 40 }
+}
+
+fn batch(dets: Vec<pb::Detection>) -> Option<pb::integrate_request::Input> {
+    Some(pb::integrate_request::Input::Detections(pb::DetectionBatch { detections: dets, scan_floor: vec![], scan_walls: vec![] }))
+}
+
+fn pose() -> Option<proto::sim::Pose> {
+    Some(proto::sim::Pose { x: 1.0, z: 1.0, yaw: 0, pitch: 0 })
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_graph_lives_from_create_to_drop() {
+    let (mut c, stop, handle) = start().await;
+    let id = c.create_graph(pb::CreateGraphRequest { episode_id: "e1".into(), noise: "off".into(), seed: 1 }).await.unwrap().into_inner().graph_id;
+    // Seen twice, so both objects are confirmed.
+    for _ in 0..2 {
+        let r = c.integrate(pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Toaster", 1.0, 0.9, 2.0), det("Bed", 4.0, 0.5, 4.0)]) }).await.unwrap().into_inner();
+        assert!(r.revision > 0);
+    }
+    let snap = c.snapshot(pb::SnapshotRequest { graph_id: id }).await.unwrap().into_inner().graph.unwrap();
+    let objects: Vec<&pb::Node> = snap.nodes.iter().filter(|n| n.level == pb::Level::Object as i32).collect();
+    assert_eq!(objects.len(), 2);
+    assert!(objects.iter().all(|n| n.confirmed && n.observations == 2 && n.parent != 0));
+    assert!(snap.edges.iter().any(|e| e.relation == pb::Relation::ChildOf as i32));
+    let sub = c.subgraph(pb::SubgraphRequest { graph_id: id, instruction: "Microwave".into(), top_k: 2 }).await.unwrap().into_inner();
+    assert_eq!(sub.nodes.len(), 2);
+    assert!(sub.nodes[0].score >= sub.nodes[1].score);
+    let group = snap.nodes.iter().find(|n| n.level == pb::Level::Group as i32).unwrap().id;
+    c.set_summary(pb::SetSummaryRequest { graph_id: id, node_id: group, summary: "kitchen counter".into() }).await.unwrap();
+    let snap2 = c.snapshot(pb::SnapshotRequest { graph_id: id }).await.unwrap().into_inner().graph.unwrap();
+    let g = snap2.nodes.iter().find(|n| n.id == group).unwrap();
+    assert!(g.summary == "kitchen counter" && !g.summary_stale);
+    c.drop_graph(pb::DropGraphRequest { graph_id: id }).await.unwrap();
+    let e = c.integrate(pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Toaster", 1.0, 0.9, 2.0)]) }).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::NotFound, "detections for a dropped graph");
+    stop.send(()).unwrap();
+    handle.await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn observations_run_perception_on_the_server() {
+    let (mut c, stop, handle) = start().await;
+    let sim = sim::SimulatorService::default();
+    let scene = sim.scenes_store().get("FloorPlan26").unwrap();
+    let id = c.create_graph(pb::CreateGraphRequest { episode_id: "e2".into(), noise: "default".into(), seed: 3 }).await.unwrap().into_inner().graph_id;
+    let mut revision = 0;
+    for s in orchestrator_free_lattice(&scene) {
+        let (f, _) = sim.observe_state(&scene, s, domain::ObserveOptions { resolution: 64, frame: false }).unwrap();
+        let p = scene.world.grid.pose(s);
+        let req = pb::IntegrateRequest {
+            graph_id: id,
+            pose: Some(sim::grpc::pose_to_wire(p)),
+            input: Some(pb::integrate_request::Input::Observation(sim::grpc::features_to_wire(&f))),
+        };
+        let r = c.integrate(req).await.unwrap().into_inner();
+        assert!(r.revision >= revision);
+        revision = r.revision;
+    }
+    let snap = c.snapshot(pb::SnapshotRequest { graph_id: id }).await.unwrap().into_inner().graph.unwrap();
+    assert!(snap.nodes.iter().filter(|n| n.level == pb::Level::Object as i32 && n.confirmed).count() > 15);
+    assert_eq!(snap.nodes.iter().filter(|n| n.level == pb::Level::Room as i32).count(), 1, "one kitchen");
+    stop.send(()).unwrap();
+    handle.await.unwrap();
+}
+
+/// Every fourth free cell, eight headings at pitch 0.
+fn orchestrator_free_lattice(scene: &sim::Scene) -> Vec<sim::State> {
+    (0..scene.world.grid.cells.len() as u32).step_by(4).flat_map(|c| (0..8).map(move |y| sim::State { cell: c, yaw: y, pitch: 1 })).collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_input_is_refused_naming_the_field_and_changes_nothing() {
+    let (mut c, stop, handle) = start().await;
+    let id = c.create_graph(pb::CreateGraphRequest::default()).await.unwrap().into_inner().graph_id;
+    let rev = c.integrate(pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Toaster", 1.0, 0.9, 2.0)]) }).await.unwrap().into_inner().revision;
+    let cases: Vec<(pb::IntegrateRequest, &str)> = vec![
+        (pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Toaster", 1.0, 0.9, 2.0), det("Toaster", f32::NAN, 0.9, 2.0)]) }, "`detections[1].centroid`"),
+        (pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Hovercraft", 1.0, 0.9, 2.0)]) }, "`detections[0].category`"),
+        (pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![pb::Detection { centroid: vec![1.0], ..det("Bed", 0.0, 0.0, 0.0) }]) }, "`detections[0].centroid`"),
+        (pb::IntegrateRequest { graph_id: id, pose: None, input: batch(vec![]) }, "`pose`"),
+        (pb::IntegrateRequest { graph_id: id, pose: pose(), input: None }, "`input`"),
+    ];
+    for (req, field) in cases {
+        let e = c.integrate(req).await.unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument, "{}", e.message());
+        assert!(e.message().contains(field), "{} lacks {field}", e.message());
+    }
+    let snap = c.snapshot(pb::SnapshotRequest { graph_id: id }).await.unwrap().into_inner().graph.unwrap();
+    assert_eq!(snap.revision, rev, "no rejected request changed the graph");
+    assert_eq!(snap.nodes.iter().filter(|n| n.level == pb::Level::Object as i32).count(), 1);
+    let e = c.create_graph(pb::CreateGraphRequest { noise: "loud".into(), ..Default::default() }).await.unwrap_err();
+    assert!(e.code() == tonic::Code::InvalidArgument && e.message().contains("`noise`"));
+    let e = c.subgraph(pb::SubgraphRequest { graph_id: 999, instruction: "Sink".into(), top_k: 0 }).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::NotFound);
+    stop.send(()).unwrap();
+    handle.await.unwrap();
+}
