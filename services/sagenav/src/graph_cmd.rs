@@ -83,6 +83,10 @@ pub struct GraphEvalArgs {
 pub struct GraphShowArgs {
     #[arg(long)]
     pub scene: String,
+    /// Explore the whole scene systematically; without it, only look around (eight
+    /// headings, pitch 0 and 30) from the scene's central free cell.
+    #[arg(long)]
+    pub explore: bool,
     #[arg(long, default_value = "off")]
     pub noise: String,
     #[arg(long)]
@@ -178,7 +182,11 @@ fn graph_eval(a: GraphEvalArgs) -> anyhow::Result<()> {
 fn graph_show(a: GraphShowArgs) -> anyhow::Result<()> {
     let enc = encoder()?;
     let sim = SimulatorService::default();
-    let (graph, ex, scene) = build(&sim, &enc, &a.scene, noise(&a.noise)?, 2)?;
+    let (graph, ex, scene) = if a.explore {
+        build(&sim, &enc, &a.scene, noise(&a.noise)?, 2)?
+    } else {
+        look_around(&sim, &enc, &a.scene, noise(&a.noise)?)?
+    };
     if let Some(path) = &a.svg {
         std::fs::write(path, graph_svg(&graph, &scene.world.spec)).with_context(|| format!("writing {}", path.display()))?;
         eprintln!("wrote {}", path.display());
@@ -223,6 +231,28 @@ fn graph_svg(graph: &SceneGraph, spec: &sim::SceneSpec) -> String {
         s.push_str(&format!(r##"<circle cx="{x:.1}" cy="{y:.1}" r="{r}" fill="{fill}" stroke="#fff"><title>{:?} #{}: {}</title></circle>"##, n.level, n.id, n.label));
     }
     base.replace("</svg>\n", &format!("{s}</svg>\n"))
+}
+
+/// The graph from looking around once at the scene's central free cell.
+fn look_around(sim: &SimulatorService, enc: &Arc<dyn Embedder>, name: &str, noise: NoiseConfig) -> anyhow::Result<(SceneGraph, orchestrator::explore::Exploration, Arc<sim::Scene>)> {
+    let scene = sim.scenes_store().get(name)?;
+    let start = crate::commands::default_pose(&scene);
+    let cell = scene.state(&start)?.cell;
+    let mut graph = SceneGraph::new(GraphConfig::default(), enc.clone());
+    let mut perceiver = Perceiver::new(noise, sim::fnv1a(name.as_bytes()));
+    let mut ex = orchestrator::explore::Exploration::default();
+    for yaw in 0..8 {
+        for pitch in [1, 2] {
+            let state = sim::State { cell, yaw, pitch };
+            let (f, _) = sim.observe_state(&scene, state, domain::ObserveOptions { resolution: 64, frame: false })?;
+            let pose = scene.world.grid.pose(state);
+            ex.seen.extend(f.detections.iter().map(|d| d.instance));
+            graph.integrate(&pose, &perceiver.detect(&f, &pose), &f.scan)?;
+            ex.observations += 1;
+        }
+    }
+    graph.refresh_rooms();
+    Ok((graph, ex, scene))
 }
 
 fn graph_build(a: GraphBuildArgs) -> anyhow::Result<()> {

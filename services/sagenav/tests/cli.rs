@@ -95,3 +95,22 @@ fn bad_input_fails_clearly() {
     let out = sagenav(&["map", "--scene", "FloorPlan5", "--out", "/tmp/map.gif"]);
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains(".svg or .png"));
 }
+
+#[test]
+fn graph_show_prints_the_hierarchy_and_rejects_unknown_noise() {
+    let v = json(&["graph", "show", "--scene", "FloorPlan205", "--json"]);
+    let nodes = v["nodes"].as_array().unwrap();
+    assert!(nodes.iter().any(|n| n["level"] == "room"));
+    assert!(nodes.iter().filter(|n| n["level"] == "object").count() > 5);
+    assert!(v["edges"].as_array().unwrap().iter().any(|e| e["relation"] == "child_of"));
+    let out = sagenav(&["graph", "show", "--scene", "FloorPlan205", "--noise", "loud"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--noise must be off or default"));
+}
+
+#[test]
+fn models_path_reports_the_cache() {
+    let out = sagenav(&["models", "path"]);
+    assert!(out.status.success());
+    assert!(String::from_utf8_lossy(&out.stdout).contains("all-minilm-l6-v2"));
+}
