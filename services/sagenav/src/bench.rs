@@ -21,6 +21,17 @@ pub enum BenchKind {
     Sim(SimBenchArgs),
     /// Scene-graph integration and retrieval latency as the graph grows to 10,000 nodes.
     SceneGraph(SceneGraphBenchArgs),
+    /// How far Greedy-TSPP falls from the exact optimum on random instances.
+    Tspp(TsppBenchArgs),
+}
+
+#[derive(Args)]
+pub struct TsppBenchArgs {
+    /// Instances per size.
+    #[arg(long, default_value_t = 200)]
+    pub instances: usize,
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Args)]
@@ -51,6 +62,7 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
     match a.what {
         BenchKind::Sim(s) => sim_bench(s),
         BenchKind::SceneGraph(s) => scene_graph_bench(s),
+        BenchKind::Tspp(t) => tspp_bench(t),
     }
 }
 
@@ -252,6 +264,60 @@ fn scene_graph_bench(a: SceneGraphBenchArgs) -> anyhow::Result<()> {
         println!("|---|---|---|---|---|");
         for r in &rows {
             println!("| {} | {} | {} | {} | {} |", r["nodes"], r["integrate_p50_us"], r["integrate_p99_us"], r["subgraph_p99_us"], r["rooms_refresh_ms"]);
+        }
+    }
+    Ok(())
+}
+
+/// Greedy-TSPP against Held–Karp on random instances: candidates uniform over an 8 m
+/// square, relevance uniform in [0, 1), 8-D embeddings uniform in [−1, 1), default weights.
+fn tspp_bench(a: TsppBenchArgs) -> anyhow::Result<()> {
+    use planner::{exact, greedy, path_weight, Candidate, TsppConfig};
+    let cfg = TsppConfig::default();
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let mut rows = Vec::new();
+    for n in [3usize, 5, 8, 10, 12] {
+        let (mut gaps, mut optimal, mut greedy_us, mut exact_us) = (Vec::new(), 0usize, 0.0, 0.0);
+        for _ in 0..a.instances {
+            let cands: Vec<Candidate> = (0..n)
+                .map(|i| Candidate {
+                    id: i as u64 + 1,
+                    position: [rng.random_range(0.0..8.0), 0.0, rng.random_range(0.0..8.0)],
+                    relevance: rng.random_range(0.0..1.0),
+                    levels: [(0..8).map(|_| rng.random_range(-1.0..1.0)).collect(), vec![], vec![]],
+                })
+                .collect();
+            let start = [4.0, 0.0, 4.0];
+            let t = Instant::now();
+            let g = path_weight(&cfg, start, &cands, &greedy(&cfg, start, &cands));
+            greedy_us += t.elapsed().as_secs_f64() * 1e6;
+            let t = Instant::now();
+            let o = path_weight(&cfg, start, &cands, &exact(&cfg, start, &cands));
+            exact_us += t.elapsed().as_secs_f64() * 1e6;
+            // Gap in units of W; relative gaps explode when the optimum is near zero.
+            gaps.push((o - g) as f64);
+            if o - g < 1e-4 {
+                optimal += 1;
+            }
+        }
+        let k = a.instances as f64;
+        rows.push(json!({
+            "candidates": n,
+            "instances": a.instances,
+            "greedy_optimal_share": (optimal as f64 / k * 1e4).round() / 1e4,
+            "mean_gap_w": (gaps.iter().sum::<f64>() / k * 1e4).round() / 1e4,
+            "p99_gap_w": (pct(&mut gaps, 0.99) * 1e4).round() / 1e4,
+            "greedy_us": (greedy_us / k * 10.0).round() / 10.0,
+            "exact_us": (exact_us / k).round(),
+        }));
+    }
+    if a.json {
+        println!("{}", serde_json::to_string(&rows)?);
+    } else {
+        println!("| candidates | greedy optimal | mean gap (W) | p99 gap (W) | greedy µs | exact µs |");
+        println!("|---|---|---|---|---|---|");
+        for r in &rows {
+            println!("| {} | {} | {} | {} | {} | {} |", r["candidates"], r["greedy_optimal_share"], r["mean_gap_w"], r["p99_gap_w"], r["greedy_us"], r["exact_us"]);
         }
     }
     Ok(())

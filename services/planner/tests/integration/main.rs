@@ -1,0 +1,4 @@
+//! Planner integration tests, one binary.
+
+mod plan;
+mod tspp;

@@ -1,0 +1,71 @@
+//! The graph-score planner: a seen target is planned first; an unseen one spawns a
+//! virtual node at the centroid of the most compatible cluster (φ sums to 1); groups are
+//! grounded to their most relevant object; visited groups are never planned again.
+
+use std::collections::BTreeSet;
+
+use domain::Category;
+use planner::{heuristic_plan, similarity_prior, PlanRequest, PlannerConfig};
+use scenegraph::{Level, Node, ScoredNode, Subgraph};
+
+fn node(id: u64, level: Level, pos: [f32; 3], f: Vec<f32>, cat: Option<Category>, parent: Option<u64>, children: Vec<u64>) -> ScoredNode {
+    let mut n: Node = serde_json::from_value(serde_json::json!({
+        "id": id, "level": level, "position": pos, "embedding": f, "label": cat.map(|c| c.name()).unwrap_or("group"),
+        "summary": null, "summary_stale": true, "parent": parent, "children": children, "category": cat,
+        "observations": 3, "extent": [0.0, 0.0, 0.0, 0.0], "seen_from": [0.0, 0.0], "instance": null, "votes": {}
+    }))
+    .unwrap();
+    n.embedding = n.embedding.clone();
+    ScoredNode { node: n, relevance: 0.0, score: 0.0 }
+}
+
+/// A kitchen-ish group (Toaster-like embedding) at (1, 0, 1) and a bedroom-ish one at (5, 0, 5).
+fn subgraph(with_target: bool) -> Subgraph {
+    let mut nodes = vec![
+        node(10, Level::Group, [1.0, 0.9, 1.0], vec![0.9, 0.1], None, None, vec![1, 2]),
+        node(20, Level::Group, [5.0, 0.5, 5.0], vec![0.1, 0.9], None, None, vec![3]),
+        node(1, Level::Object, [1.2, 0.9, 1.0], vec![0.8, 0.2], Some(Category::CoffeeMachine), Some(10), vec![]),
+        node(2, Level::Object, [0.8, 0.9, 1.0], vec![0.2, 0.8], Some(Category::Sink), Some(10), vec![]),
+        node(3, Level::Object, [5.0, 0.5, 5.0], vec![0.0, 1.0], Some(Category::Bed), Some(20), vec![]),
+    ];
+    if with_target {
+        nodes.push(node(4, Level::Object, [6.0, 0.9, 1.0], vec![1.0, 0.0], Some(Category::Toaster), Some(10), vec![]));
+    }
+    Subgraph { instruction: "Toaster".into(), revision: 1, nodes, edges: vec![] }
+}
+
+#[test]
+fn an_unseen_target_spawns_a_virtual_node_at_the_most_compatible_cluster() {
+    let sub = subgraph(false);
+    let visited = BTreeSet::new();
+    let req = PlanRequest { target: Category::Toaster, target_embedding: &[1.0, 0.0], subgraph: &sub, agent: [3.0, 0.0, 3.0], visited: &visited };
+    let plan = heuristic_plan(&req, &PlannerConfig::default());
+    assert!((plan.prior.values().sum::<f32>() - 1.0).abs() < 1e-5);
+    assert!(plan.prior[&10] > plan.prior[&20]);
+    let v = plan.waypoints.iter().find(|w| w.is_virtual).expect("a virtual node");
+    assert_eq!(v.position, [1.0, 0.9, 1.0], "at p(c*)");
+    // The virtual node outranks its own cluster, so it comes first; the kitchen group is
+    // grounded to its coffee machine (more Toaster-like than the sink).
+    assert!(plan.waypoints[0].is_virtual, "{:?}", plan.waypoints);
+    assert!(plan.waypoints.iter().any(|w| w.node == Some(1)));
+    assert!(!plan.waypoints.iter().any(|w| w.node == Some(2)));
+    assert_eq!((plan.backend.as_str(), plan.llm_invocations), ("heuristic", 0));
+}
+
+#[test]
+fn a_seen_target_is_planned_first_and_visited_groups_are_skipped() {
+    let sub = subgraph(true);
+    let visited: BTreeSet<u64> = [20].into();
+    let req = PlanRequest { target: Category::Toaster, target_embedding: &[1.0, 0.0], subgraph: &sub, agent: [3.0, 0.0, 3.0], visited: &visited };
+    let plan = heuristic_plan(&req, &PlannerConfig::default());
+    assert_eq!(plan.waypoints[0].node, Some(4));
+    assert!(plan.prior.is_empty() && !plan.waypoints.iter().any(|w| w.is_virtual));
+    assert_eq!(plan.regions, vec![Some(10)], "the visited bedroom group is not planned");
+}
+
+#[test]
+fn the_similarity_prior_is_a_softmax() {
+    let p = similarity_prior(&[(1, 0.5), (2, 0.4)], 0.1);
+    // e^0 / (e^0 + e^-1) = 0.731.
+    assert!((p[&1] - 0.731_058_6).abs() < 1e-5 && (p[&2] - 0.268_941_4).abs() < 1e-5);
+}
