@@ -5,6 +5,7 @@
 //! This crate holds the graph-score planner (the "w/o LLM Reasoning" ablation and the
 //! fallback). The LLM backends are issue #4's remaining work.
 
+pub mod llm;
 pub mod plan;
 pub mod tspp;
 

@@ -1,4 +1,5 @@
 //! Planner integration tests, one binary.
 
+mod gguf;
 mod plan;
 mod tspp;
