@@ -62,6 +62,8 @@ pub struct SimulatorService {
     hits: AtomicU64,
     misses: AtomicU64,
     config: SimulatorConfig,
+    /// The catalogue, generated on first request.
+    catalogue: std::sync::OnceLock<Vec<SceneInfo>>,
 }
 
 impl Default for SimulatorService {
@@ -81,6 +83,7 @@ impl SimulatorService {
             hits: AtomicU64::new(0),
             misses: AtomicU64::new(0),
             config,
+            catalogue: std::sync::OnceLock::new(),
         }
     }
 
@@ -146,10 +149,13 @@ impl SimulatorService {
 #[async_trait]
 impl Simulator for SimulatorService {
     async fn scenes(&self) -> Result<Vec<SceneInfo>> {
+        if let Some(list) = self.catalogue.get() {
+            return Ok(list.clone());
+        }
         let mut out = Vec::new();
         for b in [Benchmark::Ithor, Benchmark::Robothor] {
             for name in all_scenes(b) {
-                // Generating the layout is cheap; the oracle tables stay lazy.
+                // Generating a layout takes about a millisecond; the oracle tables stay lazy.
                 let spec = crate::generate(&name)?;
                 out.push(SceneInfo {
                     name: name.clone(),
@@ -159,7 +165,7 @@ impl Simulator for SimulatorService {
                 });
             }
         }
-        Ok(out)
+        Ok(self.catalogue.get_or_init(|| out).clone())
     }
 
     async fn open(&self, scene: &str, pose: domain::Pose) -> Result<SessionId> {

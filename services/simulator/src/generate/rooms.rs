@@ -317,7 +317,7 @@ fn floor_lamp(b: &mut RoomBuilder<'_>) {
 
 fn bedroom(b: &mut RoomBuilder<'_>) {
     let bw = if b.chance(0.5) { 1.4 } else { 1.7 };
-    if let Some((f, side, fp)) = b.wall_slot(&Side::ALL, bw, 2.05, 0.5) {
+    if let Some((f, _, fp)) = b.wall_slot(&Side::ALL, bw, 2.05, 0.5) {
         b.blocked.push(fp);
         b.add(C::Bed, vec![f.part(0.0, bw, 0.0, 0.55, 0.0, 2.05, B), f.part(0.0, bw, 0.55, 1.05, 0.0, 0.06, B)]);
         b.add_surface(f.rect(0.1, 0.6, bw - 0.1, 1.95), 0.55, K::Bed);
@@ -335,7 +335,6 @@ fn bedroom(b: &mut RoomBuilder<'_>) {
                 b.add_surface(g.rect(0.02, 0.02, 0.43, 0.43), 0.55, K::SideTable);
             }
         }
-        let _ = side;
     }
     desk_with_chair(b);
     ensure_chair(b);
@@ -365,7 +364,7 @@ fn bedroom(b: &mut RoomBuilder<'_>) {
 
 fn bathroom(b: &mut RoomBuilder<'_>) {
     let vw = if b.rect.width().min(b.rect.depth()) < 2.6 { 0.7 } else { 0.9 };
-    if let Some((f, side, fp)) = b.wall_slot(&Side::ALL, vw, 0.5, 0.6) {
+    if let Some((f, _, fp)) = b.wall_slot(&Side::ALL, vw, 0.5, 0.6) {
         b.blocked.push(fp);
         b.add(C::Cabinet, vec![f.part(0.0, vw, 0.0, 0.8, 0.0, 0.5, B)]);
         b.add(C::CounterTop, vec![f.part(0.0, vw, 0.8, 0.84, 0.0, 0.52, B)]);
@@ -373,7 +372,6 @@ fn bathroom(b: &mut RoomBuilder<'_>) {
         b.add(C::Mirror, vec![f.part(0.1, vw - 0.1, 1.2, 1.9, 0.0, 0.02, B)]);
         b.add_surface(f.rect(0.02, 0.04, vw - 0.02, 0.48), 0.84, K::Vanity);
         b.reserve(K::Vanity, f.rect(0.2, 0.0, vw - 0.2, 0.45));
-        let _ = side;
     }
     if let Some((f, _, fp)) = b.wall_slot(&Side::ALL, 0.45, 0.72, 0.5) {
         b.blocked.push(fp);

@@ -62,6 +62,11 @@ async fn a_remote_episode_matches_the_in_process_one() {
     assert_eq!(ro.frame, lo.frame);
     assert_eq!(client.shortest_path(r, Category::Fridge).await.unwrap(), local.shortest_path(l, Category::Fridge).await.unwrap());
     client.close(r).await.unwrap();
+    let scenes = client.scenes().await.unwrap();
+    assert_eq!(scenes.len(), 209);
+    let apt = scenes.iter().find(|s| s.name == "FloorPlan_Val2_3").unwrap();
+    assert!(apt.rooms.len() >= 3 && apt.benchmark == domain::Benchmark::Robothor);
+    assert_eq!(scenes, local.scenes().await.unwrap());
     server.shutdown().await;
 }
 
