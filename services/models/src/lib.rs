@@ -143,31 +143,38 @@ impl Drop for Lock {
     }
 }
 
-/// Fetches, verifies and unpacks `spec` into `cache` unless already there. Concurrent
-/// callers (parallel test processes) wait for the first one's fetch instead of racing it.
-pub fn fetch(cache: &Path, spec: &ModelSpec) -> Result<PathBuf, ModelError> {
-    if is_ready(cache, spec) {
-        return Ok(model_dir(cache, spec));
-    }
+/// Takes `cache/<name>.lock`, waiting while another process holds it. Returns `None` if
+/// `done()` became true meanwhile (the other process fetched it). A lock older than
+/// fifteen minutes belongs to a fetch that died and is broken.
+fn lock(cache: &Path, name: &str, done: impl Fn() -> bool) -> Result<Option<Lock>, ModelError> {
     std::fs::create_dir_all(cache).map_err(io(cache))?;
-    let lock_path = cache.join(format!("{}.lock", spec.name));
-    let started = std::time::Instant::now();
-    let _lock = loop {
+    let lock_path = cache.join(format!("{name}.lock"));
+    loop {
         match std::fs::OpenOptions::new().write(true).create_new(true).open(&lock_path) {
-            Ok(_) => break Lock(lock_path.clone()),
+            Ok(_) => return Ok(Some(Lock(lock_path))),
             Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
-                if is_ready(cache, spec) {
-                    return Ok(model_dir(cache, spec));
+                if done() {
+                    return Ok(None);
                 }
-                // A lock older than ten minutes belongs to a fetch that died.
-                let stale = std::fs::metadata(&lock_path).and_then(|m| m.modified()).is_ok_and(|t| t.elapsed().is_ok_and(|a| a.as_secs() > 600));
-                if stale || started.elapsed().as_secs() > 900 {
+                let stale = std::fs::metadata(&lock_path).and_then(|m| m.modified()).is_ok_and(|t| t.elapsed().is_ok_and(|a| a.as_secs() > 900));
+                if stale {
                     let _ = std::fs::remove_file(&lock_path);
                 }
                 std::thread::sleep(std::time::Duration::from_millis(200));
             }
             Err(e) => return Err(ModelError::Io { path: lock_path, source: e }),
         }
+    }
+}
+
+/// Fetches, verifies and unpacks `spec` into `cache` unless already there. Concurrent
+/// callers (parallel test processes) wait for the first one's fetch instead of racing it.
+pub fn fetch(cache: &Path, spec: &ModelSpec) -> Result<PathBuf, ModelError> {
+    if is_ready(cache, spec) {
+        return Ok(model_dir(cache, spec));
+    }
+    let Some(_lock) = lock(cache, spec.name, || is_ready(cache, spec))? else {
+        return Ok(model_dir(cache, spec));
     };
     if is_ready(cache, spec) {
         return Ok(model_dir(cache, spec));
@@ -249,23 +256,8 @@ pub fn fetch_split(cache: &Path, spec: &SplitModelSpec) -> Result<PathBuf, Model
     if ready() {
         return Ok(path);
     }
-    std::fs::create_dir_all(cache).map_err(io(cache))?;
-    let lock_path = cache.join(format!("{}.lock", spec.name));
-    let _lock = loop {
-        match std::fs::OpenOptions::new().write(true).create_new(true).open(&lock_path) {
-            Ok(_) => break Lock(lock_path.clone()),
-            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
-                if ready() {
-                    return Ok(path);
-                }
-                let stale = std::fs::metadata(&lock_path).and_then(|m| m.modified()).is_ok_and(|t| t.elapsed().is_ok_and(|a| a.as_secs() > 900));
-                if stale {
-                    let _ = std::fs::remove_file(&lock_path);
-                }
-                std::thread::sleep(std::time::Duration::from_millis(200));
-            }
-            Err(e) => return Err(ModelError::Io { path: lock_path, source: e }),
-        }
+    let Some(_lock) = lock(cache, spec.name, ready)? else {
+        return Ok(path);
     };
     if ready() {
         return Ok(path);

@@ -715,30 +715,8 @@ impl SceneGraph {
     /// Every edge: Near edges within each level's distance, and ChildOf/ParentOf pairs.
     pub fn edges(&self) -> Vec<Edge> {
         let mut out = Vec::new();
-        let d0 = self.config.edge_distance[0];
-        for n in self.nodes.values().filter(|n| n.level == Level::Object) {
-            for p in self.objects.locate_within_distance(xz(n.position), d0 * d0) {
-                if p.data != n.id {
-                    let m = &self.nodes[&p.data];
-                    let d = dist(n.position, m.position);
-                    if d <= d0 {
-                        out.push(Edge { from: n.id, to: m.id, relation: Relation::Near, distance: d });
-                    }
-                }
-            }
-        }
-        let d1 = self.config.edge_distance[1];
-        for n in self.nodes.values().filter(|n| n.level == Level::Group) {
-            for p in self.groups.locate_within_distance(xz(n.position), d1 * d1) {
-                if p.data != n.id {
-                    let m = &self.nodes[&p.data];
-                    let d = dist(n.position, m.position);
-                    if d <= d1 {
-                        out.push(Edge { from: n.id, to: m.id, relation: Relation::Near, distance: d });
-                    }
-                }
-            }
-        }
+        self.near_edges(Level::Object, &self.objects, &mut out);
+        self.near_edges(Level::Group, &self.groups, &mut out);
         // Rooms are few (one per room explored): pairs directly.
         let d2 = self.config.edge_distance[2];
         let rooms: Vec<&Node> = self.nodes.values().filter(|n| n.level == Level::Room).collect();
@@ -758,6 +736,20 @@ impl SceneGraph {
             }
         }
         out
+    }
+
+    /// Near edges among the nodes of `level`, found through that level's R-tree.
+    fn near_edges(&self, level: Level, tree: &RTree<Point>, out: &mut Vec<Edge>) {
+        let lim = self.config.edge_distance[level as usize];
+        for n in self.nodes.values().filter(|n| n.level == level) {
+            for p in tree.locate_within_distance(xz(n.position), lim * lim) {
+                let m = &self.nodes[&p.data];
+                let d = dist(n.position, m.position);
+                if m.id != n.id && d <= lim {
+                    out.push(Edge { from: n.id, to: m.id, relation: Relation::Near, distance: d });
+                }
+            }
+        }
     }
 
     /// The ancestors of a node, nearest first.
