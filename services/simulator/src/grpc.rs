@@ -249,7 +249,13 @@ impl SimulatorRpc for SimulatorGrpc {
     async fn observe(&self, r: Request<pb::ObserveRequest>) -> Result<Response<pb::ObserveResponse>, Status> {
         let r = r.into_inner();
         let resolution = if r.resolution == 0 { ObserveOptions::default().resolution } else { r.resolution };
-        let obs = self.inner.observe(r.session_id, ObserveOptions { resolution, frame: r.include_frame }).await.map_err(to_status)?;
+        // Rendering is CPU work (≈0.4 ms at 64², ≈100 ms at 1024²): keep it off the executor.
+        let inner = self.inner.clone();
+        let options = ObserveOptions { resolution, frame: r.include_frame };
+        let obs = tokio::task::spawn_blocking(move || inner.observe_session(r.session_id, options))
+            .await
+            .map_err(|e| to_status(ServiceError::Internal(format!("observe task: {e}"))))?
+            .map_err(to_status)?;
         Ok(Response::new(pb::ObserveResponse {
             pose: Some(pose_to_wire(obs.pose)),
             features: Some(features_to_wire(&obs.features)),

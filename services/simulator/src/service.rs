@@ -120,6 +120,14 @@ impl SimulatorService {
         Ok(id)
     }
 
+    /// Observes from a session's current pose (the sync form of [`Simulator::observe`],
+    /// for callers that run it off the async executor).
+    pub fn observe_session(&self, session: SessionId, options: ObserveOptions) -> Result<Observation> {
+        let (scene, state) = self.with_session(session, |s| Ok((s.scene.clone(), s.state)))?;
+        let (features, frame) = self.observe_state(&scene, state, options)?;
+        Ok(Observation { pose: scene.world.grid.pose(state), features, frame })
+    }
+
     /// Features (and optionally the frame) of `state` in `scene`.
     pub fn observe_state(&self, scene: &Scene, state: State, options: ObserveOptions) -> Result<(Arc<Features>, Option<Frame>)> {
         if options.resolution == 0 || options.resolution > MAX_RESOLUTION {
@@ -191,9 +199,7 @@ impl Simulator for SimulatorService {
     }
 
     async fn observe(&self, session: SessionId, options: ObserveOptions) -> Result<Observation> {
-        let (scene, state) = self.with_session(session, |s| Ok((s.scene.clone(), s.state)))?;
-        let (features, frame) = self.observe_state(&scene, state, options)?;
-        Ok(Observation { pose: scene.world.grid.pose(state), features, frame })
+        self.observe_session(session, options)
     }
 
     async fn shortest_path(&self, session: SessionId, target: Category) -> Result<PathInfo> {
