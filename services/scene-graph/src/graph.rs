@@ -388,22 +388,26 @@ impl SceneGraph {
             for (c, v) in &t.votes {
                 *keep.votes.entry(*c).or_default() += v;
             }
-            let new = keep.position;
-            let group = keep.parent;
-            self.objects.remove(&Point::new(xz(old), id));
-            self.objects.insert(Point::new(xz(new), id));
-            if let Some(g) = group {
-                let s = self.sums.get_mut(&g).expect("group sums");
-                for k in 0..3 {
-                    s.0[k] += (new[k] - old[k]) as f64;
-                }
-                self.refresh_group(g);
+            self.moved(id, old);
+        }
+    }
+
+    /// After object `id` moved from `old`: re-index it and shift its group's mean.
+    fn moved(&mut self, id: NodeId, old: [f32; 3]) {
+        let (new, group) = (self.nodes[&id].position, self.nodes[&id].parent);
+        self.objects.remove(&Point::new(xz(old), id));
+        self.objects.insert(Point::new(xz(new), id));
+        if let Some(g) = group {
+            let s = self.sums.get_mut(&g).expect("group sums");
+            for k in 0..3 {
+                s.0[k] += (new[k] - old[k]) as f64;
             }
+            self.refresh_group(g);
         }
     }
 
     fn update_object(&mut self, id: NodeId, d: &ObjectDetection) {
-        let (old, group) = {
+        let old = {
             let n = self.nodes.get_mut(&id).expect("associated node exists");
             let old = n.position;
             // Running mean, capped so a long-observed node still follows new evidence.
@@ -414,18 +418,9 @@ impl SceneGraph {
             n.extent = [n.extent[0].min(d.extent[0]), n.extent[1].min(d.extent[1]), n.extent[2].max(d.extent[2]), n.extent[3].max(d.extent[3])];
             n.observations += 1;
             *n.votes.entry(d.category).or_default() += 1;
-            (old, n.parent)
+            old
         };
-        let new = self.nodes[&id].position;
-        self.objects.remove(&Point::new(xz(old), id));
-        self.objects.insert(Point::new(xz(new), id));
-        if let Some(g) = group {
-            let s = self.sums.get_mut(&g).expect("group sums");
-            for k in 0..3 {
-                s.0[k] += (new[k] - old[k]) as f64;
-            }
-            self.refresh_group(g);
-        }
+        self.moved(id, old);
         self.revote(id);
     }
 
