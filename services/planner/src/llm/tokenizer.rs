@@ -55,6 +55,16 @@ pub fn derive_merges(pieces: &[String], scores: &[f32]) -> Vec<(String, String)>
     merges.into_iter().map(|(l, r, _)| (pieces[l].clone(), pieces[r].clone())).collect()
 }
 
+/// A metadata array, each element converted by `f`; any failure names the key.
+fn array<T>(
+    meta: &HashMap<String, gguf_file::Value>,
+    key: &'static str,
+    f: impl Fn(&gguf_file::Value) -> candle::Result<T>,
+) -> Result<Vec<T>, TokenizerError> {
+    let values = meta.get(key).and_then(|v| v.to_vec().ok()).ok_or(TokenizerError::Metadata(key))?;
+    values.iter().map(f).collect::<candle::Result<_>>().map_err(|_| TokenizerError::Metadata(key))
+}
+
 /// The tokenizer of a SentencePiece GGUF (Gemma 3's). BOS is not added here: callers
 /// prepend `bos_token_id` where the model expects it.
 pub fn from_gguf(content: &gguf_file::Content) -> Result<Tokenizer, TokenizerError> {
@@ -63,30 +73,9 @@ pub fn from_gguf(content: &gguf_file::Content) -> Result<Tokenizer, TokenizerErr
     if model != "llama" {
         return Err(TokenizerError::Model(model.clone()));
     }
-    let pieces: Vec<String> = meta
-        .get("tokenizer.ggml.tokens")
-        .and_then(|v| v.to_vec().ok())
-        .ok_or(TokenizerError::Metadata("tokenizer.ggml.tokens"))?
-        .iter()
-        .map(|t| t.to_string().cloned())
-        .collect::<Result<_, _>>()
-        .map_err(|_| TokenizerError::Metadata("tokenizer.ggml.tokens"))?;
-    let scores: Vec<f32> = meta
-        .get("tokenizer.ggml.scores")
-        .and_then(|v| v.to_vec().ok())
-        .ok_or(TokenizerError::Metadata("tokenizer.ggml.scores"))?
-        .iter()
-        .map(|s| s.to_f32())
-        .collect::<Result<_, _>>()
-        .map_err(|_| TokenizerError::Metadata("tokenizer.ggml.scores"))?;
-    let types: Vec<i32> = meta
-        .get("tokenizer.ggml.token_type")
-        .and_then(|v| v.to_vec().ok())
-        .ok_or(TokenizerError::Metadata("tokenizer.ggml.token_type"))?
-        .iter()
-        .map(|t| t.to_i32())
-        .collect::<Result<_, _>>()
-        .map_err(|_| TokenizerError::Metadata("tokenizer.ggml.token_type"))?;
+    let pieces: Vec<String> = array(meta, "tokenizer.ggml.tokens", |v| v.to_string().cloned())?;
+    let scores: Vec<f32> = array(meta, "tokenizer.ggml.scores", |v| v.to_f32())?;
+    let types: Vec<i32> = array(meta, "tokenizer.ggml.token_type", |v| v.to_i32())?;
     if scores.len() != pieces.len() || types.len() != pieces.len() {
         return Err(TokenizerError::Metadata("tokenizer.ggml.scores"));
     }
