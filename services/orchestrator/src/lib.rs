@@ -9,6 +9,7 @@ pub mod episodes;
 pub mod explore;
 pub mod eval;
 pub mod metrics;
+pub mod prior;
 pub mod task;
 
 pub use agents::{Agent, OracleAgent, RandomAgent};

@@ -1,13 +1,15 @@
 //! Global planning over the compact subgraph (SAGE-Nav §IV-B.3–4, DESIGN.md §5):
-//! Greedy-TSPP with the hierarchical coherence weight W, its exact optimum for small
-//! instances, top-down grounding into waypoints, and unseen-target reasoning.
-//!
-//! This crate holds the graph-score planner (the "w/o LLM Reasoning" ablation and the
-//! fallback). The LLM backends are issue #4's remaining work.
+//! cluster summaries and the unseen-target prior from a language model (embedded Gemma 3,
+//! any OpenAI-compatible server, or none), Greedy-TSPP with the hierarchical coherence
+//! weight W and its exact optimum for small instances, and top-down grounding.
 
+pub mod cache;
 pub mod llm;
 pub mod plan;
+pub mod planner;
 pub mod tspp;
 
-pub use plan::{heuristic_plan, similarity_prior, Plan, PlanRequest, PlannerConfig, Waypoint};
+pub use cache::LlmCache;
+pub use plan::{heuristic_plan, plan_with, similarity_prior, Plan, PlanRequest, PlannerConfig, Priors, Waypoint};
+pub use planner::{Accounting, Planner};
 pub use tspp::{exact, greedy, path_weight, weight, Candidate, TsppConfig};

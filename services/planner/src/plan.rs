@@ -49,6 +49,19 @@ pub struct Plan {
     pub prior: BTreeMap<u64, f32>,
     pub backend: String,
     pub llm_invocations: u32,
+    /// D(c) of each group considered (the reasoning trace); empty for the heuristic.
+    #[serde(default)]
+    pub summaries: BTreeMap<u64, String>,
+}
+
+/// What a language model contributed to a plan; the default is none (the heuristic).
+#[derive(Debug, Clone, Default)]
+pub struct Priors {
+    pub summaries: BTreeMap<u64, String>,
+    /// Embeddings of the summaries, used as the group level of S_multi-level.
+    pub summary_embeddings: BTreeMap<u64, Vec<f32>>,
+    /// φ(q, c) over the groups; `None` falls back to the similarity prior.
+    pub prior: Option<BTreeMap<u64, f32>>,
 }
 
 /// What a plan is asked for.
@@ -72,6 +85,11 @@ pub fn similarity_prior(clusters: &[(u64, f32)], temperature: f32) -> BTreeMap<u
 
 /// Plans with graph scores only.
 pub fn heuristic_plan(req: &PlanRequest<'_>, cfg: &PlannerConfig) -> Plan {
+    plan_with(req, cfg, &Priors::default())
+}
+
+/// Plans with whatever `priors` a language model supplied, graph scores for the rest.
+pub fn plan_with(req: &PlanRequest<'_>, cfg: &PlannerConfig, priors: &Priors) -> Plan {
     let nodes: BTreeMap<u64, &Node> = req.subgraph.nodes.iter().map(|n| (n.node.id, &n.node)).collect();
     let q = req.target_embedding;
     let mut waypoints = Vec::new();
@@ -87,13 +105,18 @@ pub fn heuristic_plan(req: &PlanRequest<'_>, cfg: &PlannerConfig) -> Plan {
     let room_embedding = |n: &Node| n.parent.and_then(|p| nodes.get(&p)).map(|r| r.embedding.clone()).unwrap_or_default();
     let mut cands: Vec<Candidate> = groups
         .iter()
-        .map(|g| Candidate { id: g.id, position: g.position, relevance: cosine(&g.embedding, q), levels: [g.embedding.clone(), room_embedding(g), vec![]] })
+        .map(|g| {
+            let group_level = priors.summary_embeddings.get(&g.id).cloned().unwrap_or_else(|| g.embedding.clone());
+            Candidate { id: g.id, position: g.position, relevance: cosine(&g.embedding, q), levels: [g.embedding.clone(), group_level, room_embedding(g)] }
+        })
         .collect();
     let mut prior = BTreeMap::new();
     if seen.is_none() && !groups.is_empty() {
         // Unseen-target reasoning: the most compatible cluster spawns a virtual node at its centroid.
-        let sims: Vec<(u64, f32)> = cands.iter().map(|c| (c.id, c.relevance)).collect();
-        prior = similarity_prior(&sims, cfg.prior_temperature);
+        prior = match &priors.prior {
+            Some(p) if !p.is_empty() => p.clone(),
+            _ => similarity_prior(&cands.iter().map(|c| (c.id, c.relevance)).collect::<Vec<_>>(), cfg.prior_temperature),
+        };
         let (&best, &phi) = prior.iter().max_by(|a, b| a.1.total_cmp(b.1).then(b.0.cmp(a.0))).expect("non-empty prior");
         let c = cands.iter().find(|c| c.id == best).expect("prior over candidates").clone();
         cands.push(Candidate { id: 0, relevance: c.relevance + cfg.virtual_bonus * phi, ..c });
@@ -120,7 +143,7 @@ pub fn heuristic_plan(req: &PlanRequest<'_>, cfg: &PlannerConfig) -> Plan {
             None => Waypoint { node: Some(g.id), position: g.position, label: g.label.clone(), is_virtual: false },
         });
     }
-    Plan { waypoints, regions, prior, backend: "heuristic".into(), llm_invocations: 0 }
+    Plan { waypoints, regions, prior, backend: "heuristic".into(), llm_invocations: 0, summaries: BTreeMap::new() }
 }
 
 fn dist(a: [f32; 3], b: [f32; 3]) -> f32 {

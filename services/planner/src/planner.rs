@@ -1,0 +1,191 @@
+//! The planner: cluster summaries D(c) and the unseen-target prior φ(q, c) from a
+//! language model (through the cache), Greedy-TSPP and grounding from [`crate::plan`].
+//!
+//! An LLM answer that fails validation is retried once; a second failure, or a backend
+//! that is down, makes the heuristic answer that part, and the plan records why.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::sync::Arc;
+use std::time::Instant;
+
+use domain::Category;
+use scenegraph::{Embedder, Level, Node};
+use serde::{Deserialize, Serialize};
+
+use crate::cache::{key, Cached, LlmCache};
+use crate::llm::{sanitize_label, words, LlmError, Place, SharedBackend, MAX_MEMBERS};
+use crate::plan::{plan_with, Plan, PlanRequest, PlannerConfig, Priors};
+
+/// What one plan cost.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Accounting {
+    /// Backend calls made (one per summary or scoring pass; cache hits excluded).
+    pub llm_invocations: u32,
+    pub cache_hits: u32,
+    /// Calls whose reply failed validation (each retried once).
+    pub invalid_replies: u32,
+    /// Why the heuristic answered some part, if it did.
+    pub fallback: Option<String>,
+    pub latency_ms: f64,
+}
+
+/// Plans with an optional language model; `None` is the heuristic backend.
+pub struct Planner {
+    backend: Option<SharedBackend>,
+    encoder: Arc<dyn Embedder>,
+    cache: Arc<LlmCache>,
+    pub config: PlannerConfig,
+}
+
+/// A group's members as the prompt shows them: its category names, as words, sanitized.
+pub fn members(group: &Node) -> Vec<String> {
+    let mut m: Vec<String> = group.label.split(", ").map(|s| sanitize_label(&words(s))).filter(|s| !s.is_empty()).collect();
+    m.sort();
+    m.dedup();
+    m.truncate(MAX_MEMBERS);
+    m
+}
+
+/// The heuristic D(c): the first two members, "sink and toaster area".
+pub fn heuristic_summary(members: &[String]) -> String {
+    match members {
+        [] => "empty area".into(),
+        [a] => format!("{a} area"),
+        [a, b, ..] => format!("{a} and {b} area"),
+    }
+}
+
+impl Planner {
+    pub fn new(backend: Option<SharedBackend>, encoder: Arc<dyn Embedder>, cache: Arc<LlmCache>, config: PlannerConfig) -> Self {
+        Planner { backend, encoder, cache, config }
+    }
+
+    /// Name of the configured backend.
+    pub fn backend_name(&self) -> &str {
+        self.backend.as_ref().map_or("heuristic", |b| b.name())
+    }
+
+    pub fn cache(&self) -> &LlmCache {
+        &self.cache
+    }
+
+    /// Calls the backend with one retry on an invalid reply.
+    fn call<T>(&self, acct: &mut Accounting, f: impl Fn() -> Result<T, LlmError>) -> Result<T, LlmError> {
+        acct.llm_invocations += 1;
+        match f() {
+            Err(e @ LlmError::Invalid { .. }) => {
+                acct.invalid_replies += 1;
+                tracing::debug!(target: "sagenav::planner", "invalid reply, retrying once: {e}");
+                acct.llm_invocations += 1;
+                f().inspect_err(|e| {
+                    if matches!(e, LlmError::Invalid { .. }) {
+                        acct.invalid_replies += 1;
+                    }
+                })
+            }
+            r => r,
+        }
+    }
+
+    fn note_fallback(acct: &mut Accounting, what: &str, e: &LlmError) {
+        tracing::warn!(target: "sagenav::planner", "{what}: {e}; the heuristic answers");
+        if acct.fallback.is_none() {
+            acct.fallback = Some(format!("{what}: {e}"));
+        }
+    }
+
+    /// D(c) for a group: its fresh graph summary if it has one, else the cache, else the backend.
+    pub fn summary(&self, group: &Node, acct: &mut Accounting) -> String {
+        if let (Some(s), false) = (&group.summary, group.summary_stale) {
+            return s.clone();
+        }
+        let m = members(group);
+        let Some(b) = &self.backend else { return heuristic_summary(&m) };
+        let k = key(&["summary", &b.model_id(), &m.join("\u{1}")]);
+        if let Some(Cached::Summary(s)) = self.cache.get(&k) {
+            acct.cache_hits += 1;
+            return s;
+        }
+        match self.call(acct, || b.summarize(&m)) {
+            Ok(s) => {
+                self.cache.put(k, Cached::Summary(s.clone()));
+                s
+            }
+            Err(e) => {
+                Self::note_fallback(acct, "summary", &e);
+                heuristic_summary(&m)
+            }
+        }
+    }
+
+    /// φ's log-scores for `target` over `places`, or `None` when the heuristic must answer.
+    pub fn compatibility(&self, target: Category, places: &[Place], acct: &mut Accounting) -> Option<Vec<f32>> {
+        let b = self.backend.as_ref()?;
+        let t = words(target.name());
+        let content: Vec<String> = places.iter().map(|p| format!("{}|{}|{}", p.id, p.summary, p.members.join(","))).collect();
+        let k = key(&["compatibility", &b.model_id(), &t, &content.join("\u{1}")]);
+        if let Some(Cached::Scores(s)) = self.cache.get(&k)
+            && s.len() == places.len()
+        {
+            acct.cache_hits += 1;
+            return Some(s);
+        }
+        match self.call(acct, || b.compatibility(&t, places)) {
+            Ok(s) => {
+                self.cache.put(k, Cached::Scores(s.clone()));
+                Some(s)
+            }
+            Err(e) => {
+                Self::note_fallback(acct, "unseen-target prior", &e);
+                None
+            }
+        }
+    }
+
+    /// Plans: summaries for the unvisited groups, φ if the target is unseen, then TSPP.
+    pub fn plan(&self, req: &PlanRequest<'_>) -> (Plan, Accounting) {
+        let t0 = Instant::now();
+        let mut acct = Accounting::default();
+        let groups: Vec<&Node> = req.subgraph.nodes.iter().map(|n| &n.node).filter(|n| n.level == Level::Group && !req.visited.contains(&n.id)).collect();
+        let seen = req.subgraph.nodes.iter().any(|n| n.node.level == Level::Object && n.node.category == Some(req.target));
+        let mut summaries = BTreeMap::new();
+        let mut summary_embeddings = BTreeMap::new();
+        for g in &groups {
+            let s = self.summary(g, &mut acct);
+            match self.encoder.embed(&s) {
+                Ok(e) => {
+                    summary_embeddings.insert(g.id, e.to_vec());
+                }
+                Err(e) => tracing::warn!(target: "sagenav::planner", "embedding a summary: {e}"),
+            }
+            summaries.insert(g.id, s);
+        }
+        let mut prior = None;
+        if !seen && !groups.is_empty() {
+            let places: Vec<Place> = groups.iter().map(|g| Place { id: g.id, summary: summaries[&g.id].clone(), members: members(g) }).collect();
+            if let Some(scores) = self.compatibility(req.target, &places, &mut acct) {
+                prior = Some(softmax(places.iter().map(|p| p.id).zip(scores)));
+            }
+        }
+        let llm_answered = self.backend.is_some() && acct.fallback.is_none();
+        let mut plan = plan_with(req, &self.config, &Priors { summaries: summaries.clone(), summary_embeddings, prior });
+        plan.backend = if llm_answered { self.backend_name().to_string() } else { "heuristic".into() };
+        plan.summaries = summaries;
+        plan.llm_invocations = acct.llm_invocations;
+        acct.latency_ms = t0.elapsed().as_secs_f64() * 1e3;
+        (plan, acct)
+    }
+}
+
+/// Normalizes log-scores into a distribution.
+pub fn softmax(scores: impl Iterator<Item = (u64, f32)>) -> BTreeMap<u64, f32> {
+    let v: Vec<(u64, f32)> = scores.collect();
+    let max = v.iter().map(|s| s.1).fold(f32::NEG_INFINITY, f32::max);
+    let z: f32 = v.iter().map(|s| (s.1 - max).exp()).sum();
+    v.into_iter().map(|(id, s)| (id, (s - max).exp() / z)).collect()
+}
+
+/// Visited set helper for callers holding ids in a slice.
+pub fn visited_set(ids: &[u64]) -> BTreeSet<u64> {
+    ids.iter().copied().collect()
+}
