@@ -39,15 +39,15 @@ pub fn record(sim: &SimulatorService, scene: &Scene, perceiver: &mut Perceiver, 
         .collect()
 }
 
-/// The graph of `recorded` with every trace of `target` removed.
-pub fn hidden_graph(recorded: &[Recorded], scene: &Scene, target: Category, encoder: Arc<dyn Embedder>) -> Result<SceneGraph, ServiceError> {
+/// The graph of `recorded` with every trace of `hidden` (if any) removed.
+pub fn hidden_graph(recorded: &[Recorded], scene: &Scene, hidden: Option<Category>, encoder: Arc<dyn Embedder>) -> Result<SceneGraph, ServiceError> {
     let spec = &scene.world.spec;
     let mut graph = SceneGraph::new(GraphConfig::default(), encoder);
     for r in recorded {
         let keep: Vec<ObjectDetection> = r
             .detections
             .iter()
-            .filter(|d| d.category != target && d.instance.and_then(|i| spec.object(i)).is_none_or(|o| o.category != target))
+            .filter(|d| hidden.is_none_or(|t| d.category != t && d.instance.and_then(|i| spec.object(i)).is_none_or(|o| o.category != t)))
             .cloned()
             .collect();
         graph.integrate(&r.pose, &keep, &r.scan).map_err(|e| ServiceError::Internal(e.to_string()))?;

@@ -4,6 +4,7 @@
 //! weight W and its exact optimum for small instances, and top-down grounding.
 
 pub mod cache;
+pub mod grpc;
 pub mod llm;
 pub mod plan;
 pub mod planner;

@@ -65,6 +65,10 @@ impl Planner {
         self.backend.as_ref().map_or("heuristic", |b| b.name())
     }
 
+    pub fn encoder(&self) -> &Arc<dyn Embedder> {
+        &self.encoder
+    }
+
     pub fn cache(&self) -> &LlmCache {
         &self.cache
     }
@@ -99,21 +103,25 @@ impl Planner {
         if let (Some(s), false) = (&group.summary, group.summary_stale) {
             return s.clone();
         }
-        let m = members(group);
-        let Some(b) = &self.backend else { return heuristic_summary(&m) };
+        self.summarize_members(&members(group), acct)
+    }
+
+    /// D(c) for sanitized member labels: the cache, else the backend, else the heuristic.
+    pub fn summarize_members(&self, m: &[String], acct: &mut Accounting) -> String {
+        let Some(b) = &self.backend else { return heuristic_summary(m) };
         let k = key(&["summary", &b.model_id(), &m.join("\u{1}")]);
         if let Some(Cached::Summary(s)) = self.cache.get(&k) {
             acct.cache_hits += 1;
             return s;
         }
-        match self.call(acct, || b.summarize(&m)) {
+        match self.call(acct, || b.summarize(m)) {
             Ok(s) => {
                 self.cache.put(k, Cached::Summary(s.clone()));
                 s
             }
             Err(e) => {
                 Self::note_fallback(acct, "summary", &e);
-                heuristic_summary(&m)
+                heuristic_summary(m)
             }
         }
     }

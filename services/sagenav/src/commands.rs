@@ -207,6 +207,7 @@ pub fn episodes(a: EpisodesArgs) -> anyhow::Result<()> {
 pub enum ServiceKind {
     Simulator,
     SceneGraph,
+    Planner,
 }
 
 #[derive(Args)]
@@ -220,6 +221,9 @@ pub struct ServeArgs {
     /// Observation-feature cache entries (0 disables).
     #[arg(long, default_value_t = 65_536, env = "SAGENAV__SIMULATOR__CACHE_CAPACITY")]
     pub cache_capacity: usize,
+    /// The planner's language model (planner only).
+    #[command(flatten)]
+    pub llm: crate::plan_cmd::BackendArgs,
 }
 
 pub fn serve(a: ServeArgs) -> anyhow::Result<()> {
@@ -240,6 +244,12 @@ pub fn serve(a: ServeArgs) -> anyhow::Result<()> {
                 let service = std::sync::Arc::new(scenegraph::GraphService::new(encoder, config));
                 tracing::info!(%addr, "scene-graph serving (gRPC, health, reflection)");
                 scenegraph::grpc::serve(listener, service, config.min_observations, shutdown_signal()).await?;
+            }
+            ServiceKind::Planner => {
+                let encoder: std::sync::Arc<dyn scenegraph::Embedder> = std::sync::Arc::new(scenegraph::TextEncoder::load_default()?);
+                let planner = std::sync::Arc::new(a.llm.planner(encoder)?);
+                tracing::info!(%addr, backend = planner.backend_name(), "planner serving (gRPC, health, reflection)");
+                planner::grpc::serve(listener, planner, shutdown_signal()).await?;
             }
         }
         tracing::info!("shut down");

@@ -5,14 +5,30 @@
 mod bench;
 mod commands;
 mod graph_cmd;
+mod plan_cmd;
 
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
 #[command(name = "sagenav", version, about = "SAGE-Nav object-goal navigation: simulator, evaluation and services")]
 struct Cli {
+    /// Threads the embedded LLM's matrix kernels may use. The default, 1, leaves the
+    /// other core to the control loop.
+    #[arg(long, global = true, default_value_t = 1, env = "SAGENAV__PLANNER__THREADS")]
+    llm_threads: usize,
     #[command(subcommand)]
     command: Command,
+}
+
+/// Gives candle's quantized kernels (the embedded LLM's) their thread budget. candle
+/// reads it once, from `CANDLE_NUM_THREADS`, when its pool is first used.
+#[allow(unsafe_code)]
+fn apply_llm_threads(n: usize) {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        // SAFETY: called at the top of `main`, before any thread exists that could read
+        // or write the environment concurrently.
+        unsafe { std::env::set_var("CANDLE_NUM_THREADS", n.max(1).to_string()) };
+    }
 }
 
 #[derive(Subcommand)]
@@ -33,6 +49,10 @@ enum Command {
     Models(graph_cmd::ModelsArgs),
     /// Build, show and evaluate hierarchical scene graphs.
     Graph(graph_cmd::GraphArgs),
+    /// Plan for a target over a scene's explored graph and print the waypoints.
+    Plan(plan_cmd::PlanArgs),
+    /// Accuracy of the unseen-target prior φ over every (test scene, target) pair.
+    PriorAccuracy(plan_cmd::PriorArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -42,6 +62,7 @@ fn main() -> anyhow::Result<()> {
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     let cli = Cli::parse();
+    apply_llm_threads(cli.llm_threads);
     match cli.command {
         Command::Eval(a) => commands::eval(a),
         Command::Render(a) => commands::render(a),
@@ -51,5 +72,7 @@ fn main() -> anyhow::Result<()> {
         Command::Bench(a) => bench::run(a),
         Command::Models(a) => graph_cmd::models(a),
         Command::Graph(a) => graph_cmd::graph(a),
+        Command::Plan(a) => plan_cmd::plan(a),
+        Command::PriorAccuracy(a) => plan_cmd::prior_accuracy(a),
     }
 }

@@ -133,7 +133,7 @@ pub struct Node {
     /// Objects: detections per reported category; the node's category is the majority.
     pub votes: BTreeMap<Category, u32>,
     #[serde(skip)]
-    summary_ref: Option<Vec<f32>>,
+    pub(crate) summary_ref: Option<Vec<f32>>,
 }
 
 impl Node {

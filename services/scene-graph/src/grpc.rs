@@ -13,7 +13,7 @@ use tonic::{Request, Response, Status};
 use crate::graph::{Edge, Level, Node, Relation};
 use crate::perception::{NoiseConfig, ObjectDetection};
 use crate::service::GraphService;
-use crate::subgraph::SubgraphConfig;
+use crate::subgraph::{Subgraph, SubgraphConfig};
 
 /// Largest request decoded: an observation with its scan is well under this.
 pub const MAX_REQUEST_BYTES: usize = 4 * 1024 * 1024;
@@ -27,7 +27,8 @@ fn invalid(field: impl Into<String>, msg: impl Into<String>) -> Status {
     sim::grpc::to_status(ServiceError::invalid(field, msg))
 }
 
-fn node_to_wire(n: &Node, min_obs: u32) -> pb::Node {
+/// A node on the wire.
+pub fn node_to_wire(n: &Node, min_obs: u32) -> pb::Node {
     pb::Node {
         id: n.id,
         level: match n.level {
@@ -47,7 +48,8 @@ fn node_to_wire(n: &Node, min_obs: u32) -> pb::Node {
     }
 }
 
-fn edge_to_wire(e: &Edge) -> pb::Edge {
+/// An edge on the wire.
+pub fn edge_to_wire(e: &Edge) -> pb::Edge {
     pb::Edge {
         from: e.from,
         to: e.to,
@@ -134,11 +136,7 @@ impl SceneGraphRpc for SceneGraphGrpc {
             cfg.top_k = r.top_k.min(1024) as usize;
         }
         let sub = self.inner.subgraph(r.graph_id, &r.instruction, &cfg).map_err(status)?;
-        Ok(Response::new(pb::SubgraphResponse {
-            revision: sub.revision,
-            nodes: sub.nodes.iter().map(|n| pb::ScoredNode { node: Some(node_to_wire(&n.node, self.min_obs)), relevance: n.relevance, score: n.score }).collect(),
-            edges: sub.edges.iter().map(edge_to_wire).collect(),
-        }))
+        Ok(Response::new(subgraph_to_wire(&sub, self.min_obs)))
     }
 
     async fn snapshot(&self, r: Request<pb::SnapshotRequest>) -> Result<Response<pb::SnapshotResponse>, Status> {
@@ -167,6 +165,88 @@ impl SceneGraphRpc for SceneGraphGrpc {
         self.inner.drop_graph(r.into_inner().graph_id).map_err(status)?;
         Ok(Response::new(pb::DropGraphResponse {}))
     }
+}
+
+/// A subgraph on the wire.
+pub fn subgraph_to_wire(sub: &Subgraph, min_obs: u32) -> pb::SubgraphResponse {
+    pb::SubgraphResponse {
+        revision: sub.revision,
+        nodes: sub.nodes.iter().map(|n| pb::ScoredNode { node: Some(node_to_wire(&n.node, min_obs)), relevance: n.relevance, score: n.score }).collect(),
+        edges: sub.edges.iter().map(edge_to_wire).collect(),
+    }
+}
+
+/// Largest subgraph accepted from the wire, in nodes.
+pub const MAX_SUBGRAPH_NODES: usize = 4096;
+
+/// A subgraph from the wire, validated: every error names its field
+/// (`subgraph.nodes[3].position`). Children are rebuilt from the parent links.
+pub fn subgraph_from_wire(w: pb::SubgraphResponse, field: &str) -> Result<Subgraph, ServiceError> {
+    if w.nodes.len() > MAX_SUBGRAPH_NODES {
+        return Err(ServiceError::invalid(format!("{field}.nodes"), format!("{} nodes, at most {MAX_SUBGRAPH_NODES}", w.nodes.len())));
+    }
+    let mut nodes = Vec::with_capacity(w.nodes.len());
+    let mut ids = std::collections::BTreeSet::new();
+    for (i, sn) in w.nodes.into_iter().enumerate() {
+        let f = |s: &str| format!("{field}.nodes[{i}].{s}");
+        let n = sn.node.ok_or_else(|| ServiceError::invalid(f("node"), "missing"))?;
+        if n.id == 0 || !ids.insert(n.id) {
+            return Err(ServiceError::invalid(f("node.id"), format!("{} is zero or repeated", n.id)));
+        }
+        let level = match pb::Level::try_from(n.level) {
+            Ok(pb::Level::Object) => Level::Object,
+            Ok(pb::Level::Group) => Level::Group,
+            Ok(pb::Level::Room) => Level::Room,
+            _ => return Err(ServiceError::invalid(f("node.level"), format!("{} is not object, group or room", n.level))),
+        };
+        let position: [f32; 3] = n.position.as_slice().try_into().map_err(|_| ServiceError::invalid(f("node.position"), "must have 3 components"))?;
+        if position.iter().chain(&n.embedding).any(|v| !v.is_finite()) || !sn.relevance.is_finite() || !sn.score.is_finite() {
+            return Err(ServiceError::invalid(f("node"), "position, embedding, relevance and score must be finite"));
+        }
+        if n.label.len() > 1024 || n.summary.len() > 256 {
+            return Err(ServiceError::invalid(f("node.label"), "label over 1024 or summary over 256 bytes"));
+        }
+        let category = if n.category.is_empty() { None } else { Some(n.category.parse::<Category>().map_err(|_| ServiceError::invalid(f("node.category"), format!("unknown category {:?}", n.category)))?) };
+        let node = Node {
+            id: n.id,
+            level,
+            position,
+            embedding: n.embedding,
+            label: n.label,
+            summary: (!n.summary.is_empty()).then_some(n.summary),
+            summary_stale: n.summary_stale,
+            parent: (n.parent != 0).then_some(n.parent),
+            children: Vec::new(),
+            category,
+            observations: n.observations,
+            extent: [position[0], position[2], position[0], position[2]],
+            seen_from: [position[0], position[2]],
+            instance: None,
+            votes: Default::default(),
+            summary_ref: None,
+        };
+        nodes.push(crate::subgraph::ScoredNode { node, relevance: sn.relevance, score: sn.score });
+    }
+    let parents: Vec<(u64, u64)> = nodes.iter().filter_map(|n| n.node.parent.map(|p| (p, n.node.id))).collect();
+    for (p, c) in parents {
+        if let Some(pn) = nodes.iter_mut().find(|n| n.node.id == p) {
+            pn.node.children.push(c);
+        }
+    }
+    let mut edges = Vec::with_capacity(w.edges.len());
+    for (i, e) in w.edges.into_iter().enumerate() {
+        let relation = match pb::Relation::try_from(e.relation) {
+            Ok(pb::Relation::Near) => Relation::Near,
+            Ok(pb::Relation::ChildOf) => Relation::ChildOf,
+            Ok(pb::Relation::ParentOf) => Relation::ParentOf,
+            _ => return Err(ServiceError::invalid(format!("{field}.edges[{i}].relation"), format!("{} is unknown", e.relation))),
+        };
+        if !ids.contains(&e.from) || !ids.contains(&e.to) {
+            return Err(ServiceError::invalid(format!("{field}.edges[{i}]"), "an end is not a node of the subgraph"));
+        }
+        edges.push(Edge { from: e.from, to: e.to, relation, distance: e.distance });
+    }
+    Ok(Subgraph { instruction: String::new(), revision: w.revision, nodes, edges })
 }
 
 /// Serves the scene-graph service with health and reflection until `shutdown` resolves.

@@ -69,3 +69,23 @@ fn the_similarity_prior_is_a_softmax() {
     // e^0 / (e^0 + e^-1) = 0.731.
     assert!((p[&1] - 0.731_058_6).abs() < 1e-5 && (p[&2] - 0.268_941_4).abs() < 1e-5);
 }
+
+/// A kitchen group (toaster, sink) and a bedroom group (bed, pillow) with real MiniLM
+/// embeddings and THOR labels, as the scene graph writes them.
+pub fn labelled_subgraph(enc: &std::sync::Arc<dyn scenegraph::Embedder>) -> Subgraph {
+    let e = |s: &str| enc.embed(s).unwrap().to_vec();
+    let mean = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x + y) / 2.0).collect::<Vec<f32>>();
+    let mut k = node(10, Level::Group, [1.0, 0.9, 1.0], mean(&e("Toaster"), &e("Sink")), None, None, vec![1, 2]);
+    k.node.label = "Sink, Toaster".into();
+    let mut b = node(20, Level::Group, [5.0, 0.5, 5.0], mean(&e("Bed"), &e("Pillow")), None, None, vec![3, 4]);
+    b.node.label = "Bed, Pillow".into();
+    let nodes = vec![
+        k,
+        b,
+        node(1, Level::Object, [1.2, 0.9, 1.0], e("Toaster"), Some(Category::Toaster), Some(10), vec![]),
+        node(2, Level::Object, [0.8, 0.9, 1.0], e("Sink"), Some(Category::Sink), Some(10), vec![]),
+        node(3, Level::Object, [5.0, 0.5, 5.0], e("Bed"), Some(Category::Bed), Some(20), vec![]),
+        node(4, Level::Object, [5.2, 0.5, 5.0], e("Pillow"), Some(Category::Pillow), Some(20), vec![]),
+    ];
+    Subgraph { instruction: "AlarmClock".into(), revision: 1, nodes, edges: vec![] }
+}

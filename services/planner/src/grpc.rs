@@ -1,0 +1,132 @@
+//! The planner over gRPC: validate, convert, plan on the blocking pool (an embedded LLM
+//! is CPU-bound), convert back. Health, reflection, size limits, deadlines and graceful
+//! shutdown as every SageNav server.
+
+use std::collections::BTreeSet;
+use std::sync::Arc;
+use std::time::Duration;
+
+use domain::{Category, ServiceError};
+use proto::planner as pb;
+use proto::planner::planner_server::{Planner as PlannerRpc, PlannerServer};
+use tokio_stream::wrappers::TcpListenerStream;
+use tonic::{Request, Response, Status};
+
+use crate::llm::{sanitize_label, MAX_MEMBERS};
+use crate::planner::{Accounting, Planner};
+use crate::PlanRequest;
+
+/// A subgraph of 4,096 nodes with 384-D embeddings is about 6.5 MB.
+pub const MAX_REQUEST_BYTES: usize = 8 * 1024 * 1024;
+/// Longest a plan may take before the server gives up on it (clients may ask for less).
+pub const PLAN_DEADLINE: Duration = Duration::from_secs(60);
+
+fn invalid(field: impl Into<String>, msg: impl Into<String>) -> Status {
+    sim::grpc::to_status(ServiceError::invalid(field, msg))
+}
+
+/// The service.
+pub struct PlannerGrpc {
+    planner: Arc<Planner>,
+}
+
+impl PlannerGrpc {
+    pub fn new(planner: Arc<Planner>) -> Self {
+        PlannerGrpc { planner }
+    }
+}
+
+fn blocking_err(e: tokio::task::JoinError) -> Status {
+    Status::internal(format!("planner task failed: {e}"))
+}
+
+#[tonic::async_trait]
+impl PlannerRpc for PlannerGrpc {
+    async fn plan(&self, r: Request<pb::PlanRequest>) -> Result<Response<pb::PlanResponse>, Status> {
+        let r = r.into_inner();
+        let target: Category = r.target.parse().map_err(|_| invalid("target", format!("unknown category {:?}", r.target)))?;
+        let sub = r.subgraph.ok_or_else(|| invalid("subgraph", "missing"))?;
+        let sub = scenegraph::grpc::subgraph_from_wire(sub, "subgraph").map_err(sim::grpc::to_status)?;
+        let agent: [f32; 3] = r.agent_position.as_slice().try_into().map_err(|_| invalid("agent_position", "must have 3 components"))?;
+        if agent.iter().any(|v| !v.is_finite()) {
+            return Err(invalid("agent_position", "must be finite"));
+        }
+        let visited: BTreeSet<u64> = r.visited.into_iter().collect();
+        let planner = self.planner.clone();
+        let episode = r.episode_id;
+        let (plan, acct) = tokio::task::spawn_blocking(move || {
+            let _span = tracing::info_span!("plan", episode = %episode, target = %target).entered();
+            let q = planner.encoder().embed(target.name()).map_err(|e| Status::internal(format!("embedding the target: {e}")))?;
+            let req = PlanRequest { target, target_embedding: &q, subgraph: &sub, agent, visited: &visited };
+            Ok::<_, Status>(planner.plan(&req))
+        })
+        .await
+        .map_err(blocking_err)??;
+        Ok(Response::new(plan_to_wire(&plan, &acct)))
+    }
+
+    async fn summarize(&self, r: Request<pb::SummarizeRequest>) -> Result<Response<pb::SummarizeResponse>, Status> {
+        let r = r.into_inner();
+        if r.member_labels.is_empty() {
+            return Err(invalid("member_labels", "empty"));
+        }
+        if r.member_labels.len() > 256 {
+            return Err(invalid("member_labels", "more than 256 labels"));
+        }
+        let mut m: Vec<String> = r.member_labels.iter().map(|l| sanitize_label(&crate::llm::words(l))).filter(|s| !s.is_empty()).collect();
+        if m.is_empty() {
+            return Err(invalid("member_labels", "no label has a letter or digit"));
+        }
+        m.sort();
+        m.dedup();
+        m.truncate(MAX_MEMBERS);
+        let planner = self.planner.clone();
+        let (summary, acct) = tokio::task::spawn_blocking(move || {
+            let mut acct = Accounting::default();
+            (planner.summarize_members(&m, &mut acct), acct)
+        })
+        .await
+        .map_err(blocking_err)?;
+        let backend = if acct.fallback.is_some() { "heuristic" } else { self.planner.backend_name() };
+        Ok(Response::new(pb::SummarizeResponse { summary, backend: backend.into(), cache_hit: acct.cache_hits > 0 }))
+    }
+}
+
+/// A plan on the wire.
+pub fn plan_to_wire(plan: &crate::Plan, acct: &Accounting) -> pb::PlanResponse {
+    pb::PlanResponse {
+        waypoints: plan
+            .waypoints
+            .iter()
+            .map(|w| pb::Waypoint { node_id: w.node.unwrap_or(0), position: w.position.to_vec(), label: w.label.clone(), is_virtual: w.is_virtual })
+            .collect(),
+        backend: plan.backend.clone(),
+        llm_invocations: acct.llm_invocations,
+        cache_hits: acct.cache_hits,
+        latency_ms: acct.latency_ms,
+        fallback: acct.fallback.clone().unwrap_or_default(),
+        summaries: plan.summaries.iter().map(|(k, v)| (*k, v.clone())).collect(),
+        prior: plan.prior.iter().map(|(k, v)| (*k, *v)).collect(),
+        regions: plan.regions.iter().map(|r| r.unwrap_or(0)).collect(),
+        invalid_replies: acct.invalid_replies,
+    }
+}
+
+/// Serves the planner with health and reflection until `shutdown` resolves.
+pub async fn serve(listener: tokio::net::TcpListener, planner: Arc<Planner>, shutdown: impl std::future::Future<Output = ()> + Send) -> Result<(), tonic::transport::Error> {
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health.set_serving::<PlannerServer<PlannerGrpc>>().await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .expect("the embedded descriptor set is valid");
+    let svc = PlannerServer::new(PlannerGrpc::new(planner)).max_decoding_message_size(MAX_REQUEST_BYTES);
+    tonic::transport::Server::builder()
+        .timeout(PLAN_DEADLINE)
+        .tcp_nodelay(true)
+        .add_service(health_service)
+        .add_service(reflection)
+        .add_service(svc)
+        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
+        .await
+}
