@@ -23,6 +23,8 @@ pub enum BenchKind {
     SceneGraph(SceneGraphBenchArgs),
     /// How far Greedy-TSPP falls from the exact optimum on random instances.
     Tspp(TsppBenchArgs),
+    /// Plan latency per backend and the LLM cache hit rate over a benchmark's episodes.
+    Planner(crate::plan_cmd::PlannerBenchArgs),
 }
 
 #[derive(Args)]
@@ -63,6 +65,7 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
         BenchKind::Sim(s) => sim_bench(s),
         BenchKind::SceneGraph(s) => scene_graph_bench(s),
         BenchKind::Tspp(t) => tspp_bench(t),
+        BenchKind::Planner(p) => crate::plan_cmd::planner_bench(p),
     }
 }
 

@@ -238,3 +238,103 @@ pub fn prior_accuracy(a: PriorArgs) -> anyhow::Result<()> {
     }
     Ok(())
 }
+
+#[derive(Args)]
+pub struct PlannerBenchArgs {
+    /// Backends to measure, in order; `openai` needs --llm-url.
+    #[arg(long, value_delimiter = ',', default_value = "heuristic,embedded")]
+    pub backends: Vec<String>,
+    #[arg(long, default_value = "ithor")]
+    pub benchmark: Benchmark,
+    #[arg(long, default_value = "test")]
+    pub split: Split,
+    /// Only the first N episodes (a stratified subset; default all).
+    #[arg(long)]
+    pub episodes: Option<usize>,
+    #[command(flatten)]
+    pub llm: BackendArgs,
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn quantile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
+}
+
+/// One plan per episode, at its start pose, over its scene's explored graph with the
+/// target hidden (the planner's first request of every episode), with each backend's
+/// cache starting empty.
+pub fn planner_bench(a: PlannerBenchArgs) -> anyhow::Result<()> {
+    let sim = SimulatorService::default();
+    let enc = encoder()?;
+    let mut eps = orchestrator::load_episodes(sim.scenes_store(), a.benchmark, a.split, orchestrator::DEFAULT_SEED)?;
+    if let Some(n) = a.episodes {
+        eps = orchestrator::stratified_subset(&eps, n);
+    }
+    // Graphs per (scene, target), built once and shared by every backend.
+    let pb = crate::commands::progress_bar(eps.len() as u64, "building graphs");
+    let mut graphs: BTreeMap<(String, Category), scenegraph::Subgraph> = BTreeMap::new();
+    let mut recorded: BTreeMap<String, Vec<orchestrator::prior::Recorded>> = BTreeMap::new();
+    for e in &eps {
+        let k = (e.scene.clone(), e.target);
+        if !graphs.contains_key(&k) {
+            let scene = sim.scenes_store().get(&e.scene)?;
+            if !recorded.contains_key(&e.scene) {
+                let mut perceiver = Perceiver::new(NoiseConfig::off(), sim::fnv1a(e.scene.as_bytes()));
+                recorded.insert(e.scene.clone(), record(&sim, &scene, &mut perceiver, 2)?);
+            }
+            let mut g = hidden_graph(&recorded[&e.scene], &scene, Some(e.target), enc.clone())?;
+            graphs.insert(k, g.subgraph(e.target.name(), &SubgraphConfig::default())?);
+        }
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    let mut rows = Vec::new();
+    for name in &a.backends {
+        let mut args = a.llm.clone();
+        args.backend = name.clone();
+        args.llm_cache = None;
+        let planner = args.planner(enc.clone())?;
+        let pb = crate::commands::progress_bar(eps.len() as u64, &format!("planning ({name})"));
+        let (mut lat, mut inv, mut hits, mut fallbacks) = (Vec::new(), 0u64, 0u64, 0usize);
+        for e in &eps {
+            let sub = &graphs[&(e.scene.clone(), e.target)];
+            let q = enc.embed(e.target.name())?;
+            let visited = BTreeSet::new();
+            let (plan, acct) = planner.plan(&PlanRequest { target: e.target, target_embedding: &q, subgraph: sub, agent: [e.start.x, 0.0, e.start.z], visited: &visited });
+            lat.push(acct.latency_ms);
+            inv += acct.llm_invocations as u64;
+            hits += acct.cache_hits as u64;
+            fallbacks += usize::from(plan.backend != planner.backend_name());
+            pb.inc(1);
+        }
+        pb.finish_and_clear();
+        let mut sorted = lat.clone();
+        sorted.sort_by(f64::total_cmp);
+        let r2 = |v: f64| (v * 100.0).round() / 100.0;
+        rows.push(json!({
+            "backend": name,
+            "plans": eps.len(),
+            "latency_ms": {"mean": r2(lat.iter().sum::<f64>() / lat.len().max(1) as f64), "p50": r2(quantile(&sorted, 0.5)), "p99": r2(quantile(&sorted, 0.99)), "max": r2(sorted.last().copied().unwrap_or(0.0))},
+            "llm_invocations": inv,
+            "cache_hits": hits,
+            "cache_hit_rate": if inv + hits > 0 { (hits as f64 / (inv + hits) as f64 * 1e4).round() / 1e4 } else { 0.0 },
+            "fallbacks": fallbacks,
+        }));
+    }
+    let out = json!({"benchmark": a.benchmark.name(), "split": a.split.name(), "episodes": eps.len(), "graphs": graphs.len(), "backends": rows});
+    if a.json {
+        println!("{}", serde_json::to_string(&out)?);
+    } else {
+        println!("planner over {} {} episodes ({} distinct scene/target graphs)", a.benchmark, a.split, graphs.len());
+        println!("{:<10} {:>9} {:>9} {:>9} {:>11} {:>10} {:>9}", "backend", "mean ms", "p50 ms", "p99 ms", "invocations", "cache hits", "hit rate");
+        for r in &rows {
+            let l = &r["latency_ms"];
+            println!("{:<10} {:>9} {:>9} {:>9} {:>11} {:>10} {:>9}", r["backend"].as_str().unwrap_or(""), l["mean"], l["p50"], l["p99"], r["llm_invocations"], r["cache_hits"], r["cache_hit_rate"]);
+        }
+    }
+    Ok(())
+}

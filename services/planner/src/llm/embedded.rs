@@ -11,6 +11,7 @@ use candle::{IndexOp, Tensor};
 use tokenizers::Tokenizer;
 
 use super::gemma::{Cache, Gemma};
+use super::prompts::{compatibility_prompt, Relation};
 use super::LlmError;
 
 /// Prompt + continuation budget. The planner's prompts stay under 400 tokens.
@@ -116,12 +117,15 @@ impl EmbeddedLm {
 const SUMMARY_TOKENS: usize = 8;
 
 /// [`EmbeddedLm`] as a planner backend: summaries by greedy few-shot completion,
-/// compatibility by the log-likelihood of the target after each place's description.
+/// compatibility by calibrated log-likelihoods (see [`EmbeddedBackend::compatibility`]).
 pub struct EmbeddedBackend {
     lm: EmbeddedLm,
     model_id: String,
-    /// Mean over the reference targets of log P(summary | target prompt), by summary.
-    baseline: Mutex<HashMap<String, f32>>,
+    /// Calibrated scores by (relation, target, continuation); the vocabulary is closed,
+    /// so this saturates at a few thousand entries.
+    scores: Mutex<HashMap<(Relation, String, String), f32>>,
+    /// Mean over the reference targets of log P(continuation | prompt), by (relation, continuation).
+    baseline: Mutex<HashMap<(Relation, String), f32>>,
     /// The targets the baseline averages over (the 22 navigation targets, as words).
     reference: Vec<String>,
 }
@@ -129,7 +133,7 @@ pub struct EmbeddedBackend {
 impl EmbeddedBackend {
     pub fn new(lm: EmbeddedLm, model_id: impl Into<String>) -> Self {
         let reference = domain::Category::targets().iter().map(|c| super::words(c.name())).collect();
-        EmbeddedBackend { lm, model_id: model_id.into(), baseline: Mutex::new(HashMap::new()), reference }
+        EmbeddedBackend { lm, model_id: model_id.into(), scores: Mutex::new(HashMap::new()), baseline: Mutex::new(HashMap::new()), reference }
     }
 
     /// Loads the pinned Gemma GGUF from the model cache (`sagenav models fetch`).
@@ -141,6 +145,48 @@ impl EmbeddedBackend {
     pub fn lm(&self) -> &EmbeddedLm {
         &self.lm
     }
+
+    fn raw(&self, rel: Relation, target: &str, continuation: &str) -> Result<f32, LlmError> {
+        let p = self.lm.prompt(&compatibility_prompt(rel, target), "")?;
+        Ok(self.lm.score(&p, &[continuation.to_string()])?[0].0)
+    }
+
+    fn baseline(&self, rel: Relation, continuation: &str) -> Result<f32, LlmError> {
+        let k = (rel, continuation.to_string());
+        if let Some(&b) = self.baseline.lock().expect("baseline lock").get(&k) {
+            return Ok(b);
+        }
+        let mut sum = 0.0;
+        for t in &self.reference {
+            sum += self.raw(rel, t, continuation)?;
+        }
+        let b = sum / self.reference.len().max(1) as f32;
+        self.baseline.lock().expect("baseline lock").insert(k, b);
+        Ok(b)
+    }
+
+    /// `log P(c | q) − mean_q' log P(c | q')`: how much more likely the continuation is
+    /// after this target than after the average one. Raw likelihoods favour what is
+    /// likely after any object ("kitchen"); the baseline removes that.
+    pub fn calibrated(&self, rel: Relation, target: &str, continuation: &str) -> Result<f32, LlmError> {
+        let k = (rel, target.to_string(), continuation.to_string());
+        if let Some(&s) = self.scores.lock().expect("score lock").get(&k) {
+            return Ok(s);
+        }
+        let s = self.raw(rel, target, continuation)? - self.baseline(rel, continuation)?;
+        self.scores.lock().expect("score lock").insert(k, s);
+        Ok(s)
+    }
+}
+
+/// Combines member evidence: log-sum-exp, so one strongly associated member counts and
+/// several count more.
+fn log_sum_exp(v: &[f32]) -> f32 {
+    let m = v.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    if !m.is_finite() {
+        return 0.0;
+    }
+    m + v.iter().map(|x| (x - m).exp()).sum::<f32>().ln()
 }
 
 impl super::LlmBackend for EmbeddedBackend {
@@ -157,34 +203,17 @@ impl super::LlmBackend for EmbeddedBackend {
         super::validate_summary(&self.lm.complete_line(&p, SUMMARY_TOKENS)?)
     }
 
-    /// Calibrated log-likelihood of each place's summary after the target's prompt:
-    /// `log P(" summary" | q) − mean_q' log P(" summary" | q')` over the reference
-    /// targets q'. Raw likelihoods favour summaries that are likely after any object
-    /// ("kitchen"); the baseline removes that, leaving what is specific to q.
+    /// A place's log-compatibility with the target: the calibrated score of its summary
+    /// after "a {q} is most likely found in the", plus the log-sum-exp of its members'
+    /// calibrated scores after "a {q} is usually found next to the". The summary carries
+    /// the room-level guess, the members the object co-occurrence the LLM knows.
     fn compatibility(&self, target: &str, places: &[super::Place]) -> Result<Vec<f32>, LlmError> {
-        let with_target = self.lm.prompt(&super::prompts::compatibility_prompt(target), "")?;
-        let conts: Vec<String> = places.iter().map(|p| format!(" {}", p.summary)).collect();
-        let scored = self.lm.score(&with_target, &conts)?;
         let mut out = Vec::with_capacity(places.len());
-        for (c, (lp, _)) in conts.iter().zip(scored) {
-            out.push(lp - self.baseline(c)?);
+        for p in places {
+            let room = self.calibrated(Relation::FoundIn, target, &format!(" {}", p.summary))?;
+            let near = p.members.iter().map(|m| self.calibrated(Relation::NextTo, target, &format!(" {m}"))).collect::<Result<Vec<f32>, _>>()?;
+            out.push(room + log_sum_exp(&near));
         }
         super::validate_scores(out, places.len())
-    }
-}
-
-impl EmbeddedBackend {
-    fn baseline(&self, continuation: &str) -> Result<f32, LlmError> {
-        if let Some(&b) = self.baseline.lock().expect("baseline lock").get(continuation) {
-            return Ok(b);
-        }
-        let mut sum = 0.0;
-        for t in &self.reference {
-            let p = self.lm.prompt(&super::prompts::compatibility_prompt(t), "")?;
-            sum += self.lm.score(&p, &[continuation.to_string()])?[0].0;
-        }
-        let b = sum / self.reference.len().max(1) as f32;
-        self.baseline.lock().expect("baseline lock").insert(continuation.to_string(), b);
-        Ok(b)
     }
 }

@@ -33,9 +33,21 @@ pub fn summary_tail(members: &[String]) -> String {
     format!("Objects: {}\nPlace:", members.join(", "))
 }
 
-/// The compatibility prompt: the model continues it with a place's summary.
-pub fn compatibility_prompt(target: &str) -> String {
-    format!("In a house, a {target} is most likely found in the")
+/// The two sentences whose continuations score compatibility: where the target is
+/// found (continued by a place's summary) and what it stands next to (continued by
+/// one of the place's members).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Relation {
+    FoundIn,
+    NextTo,
+}
+
+/// The compatibility prompt for `target` under `rel`.
+pub fn compatibility_prompt(rel: Relation, target: &str) -> String {
+    match rel {
+        Relation::FoundIn => format!("In a house, a {target} is most likely found in the"),
+        Relation::NextTo => format!("In a house, a {target} is usually found next to the"),
+    }
 }
 
 /// The chat backend's instruction for a summary.
