@@ -114,3 +114,36 @@ fn models_path_reports_the_cache() {
     assert!(out.status.success());
     assert!(String::from_utf8_lossy(&out.stdout).contains("all-minilm-l6-v2"));
 }
+
+#[test]
+fn plan_prints_grounded_waypoints_and_a_virtual_target_when_hidden() {
+    let v = json(&["plan", "--scene", "FloorPlan_Val2_3", "--target", "AlarmClock", "--backend", "heuristic", "--hide-target", "--json"]);
+    assert_eq!(v["backend"], "heuristic");
+    for k in ["waypoints", "virtual_target", "llm_invocations", "cache_hits", "latency_ms"] {
+        assert!(v.get(k).is_some(), "missing {k}: {v}");
+    }
+    assert!(v["virtual_target"]["cluster"].as_u64().is_some(), "{v}");
+    let wps = v["waypoints"].as_array().unwrap();
+    assert!(!wps.is_empty());
+    assert!(wps.iter().all(|w| w["category"] != "AlarmClock"), "the hidden target is never a waypoint");
+    assert!(wps.iter().all(|w| w["position"].as_array().unwrap().len() == 3 && ["object", "group"].contains(&w["level"].as_str().unwrap())));
+    // A seen target is planned first and needs no virtual node.
+    let seen = json(&["plan", "--scene", "FloorPlan_Val2_3", "--target", "AlarmClock", "--backend", "heuristic", "--json"]);
+    assert!(seen["virtual_target"].is_null());
+    assert_eq!(seen["waypoints"][0]["category"], "AlarmClock");
+}
+
+#[test]
+fn plan_rejects_unknown_backends_targets_and_scenes_by_name() {
+    for (args, needle) in [
+        (vec!["plan", "--scene", "FloorPlan_Val2_3", "--target", "AlarmClock", "--backend", "gpt9"], "--backend"),
+        (vec!["plan", "--scene", "FloorPlan_Val2_3", "--target", "Unicorn", "--backend", "heuristic"], "--target"),
+        (vec!["plan", "--scene", "Atlantis", "--target", "AlarmClock", "--backend", "heuristic"], "--scene"),
+        (vec!["plan", "--scene", "FloorPlan_Val2_3", "--target", "AlarmClock", "--backend", "openai"], "--llm-url"),
+    ] {
+        let out = sagenav(&args);
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(needle), "{args:?}: {err}");
+    }
+}

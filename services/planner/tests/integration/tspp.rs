@@ -71,3 +71,25 @@ fn the_exact_optimum_matches_brute_force_and_bounds_greedy() {
         }
     }
 }
+
+/// The stated bound (README *Results*): on random instances of up to 8 candidates,
+/// greedy's path is on average within 1.0 W unit of the optimum — about 10 m of travel
+/// at λ_dist = 0.1 — and never more than 2.5 units behind.
+#[test]
+fn greedy_stays_within_the_stated_gap_of_the_optimum() {
+    let cfg = TsppConfig::default();
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    for n in [3, 5, 8] {
+        let gaps: Vec<f32> = (0..200)
+            .map(|_| {
+                let c = random_instance(&mut rng, n);
+                let start = [4.0, 0.0, 4.0];
+                path_weight(&cfg, start, &c, &exact(&cfg, start, &c)) - path_weight(&cfg, start, &c, &greedy(&cfg, start, &c))
+            })
+            .collect();
+        let mean = gaps.iter().sum::<f32>() / gaps.len() as f32;
+        let worst = gaps.iter().copied().fold(0.0, f32::max);
+        assert!(mean <= 1.0 && worst <= 2.5, "n={n}: mean gap {mean}, worst {worst}");
+        assert!(gaps.iter().all(|g| *g >= -1e-4), "greedy beat the optimum");
+    }
+}
