@@ -68,6 +68,8 @@ pub struct PriorCase {
     pub room_type: Option<domain::RoomType>,
     pub correct: bool,
     pub backend: String,
+    /// Why the heuristic answered part of the plan, if it did.
+    pub fallback: Option<String>,
     pub llm_invocations: u32,
     pub cache_hits: u32,
     pub latency_ms: f64,
@@ -93,6 +95,7 @@ pub fn evaluate_case(planner: &Planner, graph: &mut SceneGraph, scene: &Scene, t
         room_type,
         correct: room_type.is_some_and(|t| t.targets().contains(&target)),
         backend: plan.backend,
+        fallback: acct.fallback.clone(),
         llm_invocations: acct.llm_invocations,
         cache_hits: acct.cache_hits,
         latency_ms: acct.latency_ms,

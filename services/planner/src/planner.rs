@@ -24,8 +24,10 @@ pub struct Accounting {
     pub cache_hits: u32,
     /// Calls whose reply failed validation (each retried once).
     pub invalid_replies: u32,
-    /// Why the heuristic answered some part, if it did.
+    /// Why the heuristic answered some part, if it did (the first reason).
     pub fallback: Option<String>,
+    /// Answers (summaries, priors) the language model gave, fresh or cached.
+    pub llm_answers: u32,
     pub latency_ms: f64,
 }
 
@@ -112,10 +114,12 @@ impl Planner {
         let k = key(&["summary", &b.model_id(), &m.join("\u{1}")]);
         if let Some(Cached::Summary(s)) = self.cache.get(&k) {
             acct.cache_hits += 1;
+            acct.llm_answers += 1;
             return s;
         }
         match self.call(acct, || b.summarize(m)) {
             Ok(s) => {
+                acct.llm_answers += 1;
                 self.cache.put(k, Cached::Summary(s.clone()));
                 s
             }
@@ -136,10 +140,12 @@ impl Planner {
             && s.len() == places.len()
         {
             acct.cache_hits += 1;
+            acct.llm_answers += 1;
             return Some(s);
         }
         match self.call(acct, || b.compatibility(&t, places)) {
             Ok(s) => {
+                acct.llm_answers += 1;
                 self.cache.put(k, Cached::Scores(s.clone()));
                 Some(s)
             }
@@ -175,7 +181,8 @@ impl Planner {
                 prior = Some(softmax(places.iter().map(|p| p.id).zip(scores)));
             }
         }
-        let llm_answered = self.backend.is_some() && acct.fallback.is_none();
+        // The plan is the LLM's if any of its answers shaped it; `fallback` says which parts were not.
+        let llm_answered = self.backend.is_some() && acct.llm_answers > 0;
         let mut plan = plan_with(req, &self.config, &Priors { summaries: summaries.clone(), summary_embeddings, prior });
         plan.backend = if llm_answered { self.backend_name().to_string() } else { "heuristic".into() };
         plan.summaries = summaries;

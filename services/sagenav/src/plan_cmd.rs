@@ -220,7 +220,7 @@ pub fn prior_accuracy(a: PriorArgs) -> anyhow::Result<()> {
         "ci95": total["ci95"],
         "per_benchmark": per_benchmark,
         "per_target": per_target,
-        "fallbacks": all.iter().filter(|c| c.backend != planner.backend_name()).count(),
+        "fallbacks": all.iter().filter(|c| c.fallback.is_some()).count(),
         "llm_invocations": all.iter().map(|c| c.llm_invocations as u64).sum::<u64>(),
         "cache_hits": all.iter().map(|c| c.cache_hits as u64).sum::<u64>(),
         "mean_plan_ms": if lat.is_empty() { 0.0 } else { (lat.iter().sum::<f64>() / lat.len() as f64 * 100.0).round() / 100.0 },
@@ -304,11 +304,11 @@ pub fn planner_bench(a: PlannerBenchArgs) -> anyhow::Result<()> {
             let sub = &graphs[&(e.scene.clone(), e.target)];
             let q = enc.embed(e.target.name())?;
             let visited = BTreeSet::new();
-            let (plan, acct) = planner.plan(&PlanRequest { target: e.target, target_embedding: &q, subgraph: sub, agent: [e.start.x, 0.0, e.start.z], visited: &visited });
+            let (_plan, acct) = planner.plan(&PlanRequest { target: e.target, target_embedding: &q, subgraph: sub, agent: [e.start.x, 0.0, e.start.z], visited: &visited });
             lat.push(acct.latency_ms);
             inv += acct.llm_invocations as u64;
             hits += acct.cache_hits as u64;
-            fallbacks += usize::from(plan.backend != planner.backend_name());
+            fallbacks += usize::from(acct.fallback.is_some());
             pb.inc(1);
         }
         pb.finish_and_clear();

@@ -160,8 +160,9 @@ fn hostile_replies_are_retried_once_then_the_heuristic_answers_with_offered_ids_
     ];
     let (addr, state) = fault_server(hostile);
     let (plan, acct, sub) = plan_with(Arc::new(backend(addr, 2000)), &enc);
-    assert_eq!(plan.backend, "heuristic");
-    assert!(acct.fallback.as_deref().unwrap_or("").contains("prior"), "{:?}", acct.fallback);
+    // The summaries were the LLM's; the prior was the heuristic's, and the plan says so.
+    assert_eq!(plan.backend, "openai");
+    assert!(acct.fallback.as_deref().unwrap_or("").contains("unseen-target prior"), "{:?}", acct.fallback);
     assert_eq!(acct.invalid_replies, 2, "the invalid reply and its retry");
     assert_eq!(acct.llm_invocations, 4);
     assert_eq!(state.lock().unwrap().seen.len(), 4);
