@@ -1,0 +1,93 @@
+//! GAFN, the gated alignment fusion network (SAGE-Nav §IV-D, DESIGN.md §6).
+//!
+//! F_v (the 49 visual cells) and HSGE's tokens are projected to 128-D;
+//! `F_a = CrossAttn(Q = F_v, K = V = tokens)`; per cell `α_t = cos(F_v, E_w)`;
+//! `λ = σ(MLP([F_v; F_a; E_w; α_t]))·(1 − η·σ(κ·α_t))`; `F_f = λ⊙F_v + (1−λ)⊙F_a`,
+//! mean-pooled over the cells and projected to the 64-D output. The attention runs
+//! over four keys (three level pools and the waypoint), not one: over a single key
+//! softmax is 1 and cross-attention would be the identity.
+
+use candle::{Module, Result, Tensor, D};
+use candle_nn::{linear, Linear, VarBuilder};
+
+pub struct GafnConfig {
+    pub visual_dim: usize,
+    pub token_dim: usize,
+    pub e_w_dim: usize,
+    pub width: usize,
+    pub out: usize,
+    /// η, the alignment damping. Default 0.5.
+    pub eta: f64,
+    /// κ, its sharpness. Default 2.0.
+    pub kappa: f64,
+}
+
+pub struct Gafn {
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    visual: Linear,
+    e_w: Linear,
+    gate1: Linear,
+    gate2: Linear,
+    out: Linear,
+    width: usize,
+    eta: f64,
+    kappa: f64,
+}
+
+/// What GAFN computed, for inspection and tests.
+pub struct GafnOut {
+    /// `(1, out)`.
+    pub fused: Tensor,
+    /// λ, `(cells, width)`.
+    pub gate: Tensor,
+    /// α_t, `(cells, 1)`.
+    pub alignment: Tensor,
+    /// Attention weights, `(cells, tokens)`.
+    pub attention: Tensor,
+}
+
+impl Gafn {
+    pub fn new(c: &GafnConfig, vb: VarBuilder) -> Result<Self> {
+        let w = c.width;
+        Ok(Gafn {
+            q: linear(w, w, vb.pp("q"))?,
+            k: linear(c.token_dim, w, vb.pp("k"))?,
+            v: linear(c.token_dim, w, vb.pp("v"))?,
+            visual: linear(c.visual_dim, w, vb.pp("visual"))?,
+            e_w: linear(c.e_w_dim, w, vb.pp("e_w"))?,
+            gate1: linear(3 * w + 1, w, vb.pp("gate1"))?,
+            gate2: linear(w, w, vb.pp("gate2"))?,
+            out: linear(w, c.out, vb.pp("out"))?,
+            width: w,
+            eta: c.eta,
+            kappa: c.kappa,
+        })
+    }
+
+    /// `visual`: `(cells, visual_dim)`; `tokens`: `(k, token_dim)`; `e_w`: `(1, e_w_dim)`.
+    pub fn forward(&self, visual: &Tensor, tokens: &Tensor, e_w: &Tensor) -> Result<GafnOut> {
+        let f_v = self.visual.forward(visual)?; // (cells, w)
+        let e = self.e_w.forward(e_w)?; // (1, w)
+        let q = self.q.forward(&f_v)?;
+        let k = self.k.forward(tokens)?;
+        let v = self.v.forward(tokens)?;
+        // `softmax`, not the fused `softmax_last_dim`, which has no backward pass.
+        let attention = candle_nn::ops::softmax(&(q.matmul(&k.t()?)? / (self.width as f64).sqrt())?, D::Minus1)?; // (cells, k)
+        let f_a = attention.matmul(&v)?; // (cells, w)
+        // α_t = cos(F_v_t, E_w).
+        let dot = f_v.broadcast_mul(&e)?.sum_keepdim(D::Minus1)?;
+        let norms = f_v.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?.broadcast_mul(&e.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?)?;
+        let alignment = (dot / (norms + 1e-6)?)?; // (cells, 1)
+        let cells = f_v.dim(0)?;
+        let gate_in = Tensor::cat(&[&f_v, &f_a, &e.broadcast_as((cells, self.width))?.contiguous()?, &alignment], D::Minus1)?;
+        let raw = candle_nn::ops::sigmoid(&self.gate2.forward(&self.gate1.forward(&gate_in)?.relu()?)?)?;
+        let damp = (1.0 - (candle_nn::ops::sigmoid(&(&alignment * self.kappa)?)? * self.eta)?)?; // (cells, 1)
+        let gate = raw.broadcast_mul(&damp)?;
+        let one_minus = (1.0 - &gate)?;
+        let fused = ((&gate * &f_v)? + (one_minus * &f_a)?)?;
+        let fused = self.out.forward(&fused.mean_keepdim(0)?)?;
+        Ok(GafnOut { fused, gate, alignment, attention })
+    }
+}

@@ -1,0 +1,129 @@
+//! What the policy sees, built from the simulator's features and the compact subgraph:
+//! the 7×7 semantic map F_v, and graph nodes and the waypoint as `[f_i; ψ(p_i)]` with
+//! positions in the agent's egocentric frame.
+//!
+//! Positions are egocentric (right, up, forward relative to the agent's pose), as
+//! DESIGN.md §6 asks: absolute room coordinates tell a step nothing about which way to
+//! turn, while "1.2 m ahead, 0.5 m to the left" does.
+
+use domain::{Features, Pose, FEATURE_GRID};
+use scenegraph::{Embedder, Level, Relation, Subgraph};
+
+/// Width of ψ(p).
+pub const POS_DIM: usize = 32;
+/// Depth statistics appended to each visual cell: mean, min, and hit fraction.
+pub const DEPTH_STATS: usize = 3;
+/// Cells of F_v.
+pub const CELLS: usize = FEATURE_GRID * FEATURE_GRID;
+
+/// Egocentric `(right, up, forward)` of a world point for an agent at `pose`.
+pub fn egocentric(pose: &Pose, p: [f32; 3]) -> [f32; 3] {
+    let (sy, cy) = (pose.yaw as f32).to_radians().sin_cos();
+    let (dx, dz) = (p[0] - pose.x, p[2] - pose.z);
+    [dx * cy - dz * sy, p[1], dx * sy + dz * cy]
+}
+
+/// ψ(p): sin/cos of each egocentric axis at five wavelengths (16, 8, 4, 2, 1 m) — 30
+/// values — and the sine and cosine of the bearing, 32 in all.
+pub fn position_code(p: [f32; 3]) -> [f32; POS_DIM] {
+    let mut out = [0.0; POS_DIM];
+    let mut i = 0;
+    for &v in &p {
+        for k in 0..5 {
+            let w = std::f32::consts::TAU / (16.0 / (1 << k) as f32);
+            out[i] = (v * w).sin();
+            out[i + 1] = (v * w).cos();
+            i += 2;
+        }
+    }
+    let bearing = p[0].atan2(p[2]);
+    out[30] = bearing.sin();
+    out[31] = bearing.cos();
+    out
+}
+
+/// One node as the encoder receives it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GraphNode {
+    pub level: Level,
+    /// `[f_i; ψ(p_i)]`.
+    pub x: Vec<f32>,
+}
+
+/// The subgraph as the encoder receives it: nodes and typed edges by node index.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct GraphInput {
+    pub nodes: Vec<GraphNode>,
+    pub edges: Vec<(usize, usize, Relation)>,
+}
+
+fn node_input(f: &[f32], p_ego: [f32; 3]) -> Vec<f32> {
+    let mut x = f.to_vec();
+    x.extend_from_slice(&position_code(p_ego));
+    x
+}
+
+impl GraphInput {
+    /// The subgraph seen from `pose`. Nodes whose embedding width is not `dim` are skipped.
+    pub fn from_subgraph(sub: &Subgraph, pose: &Pose, dim: usize) -> Self {
+        let mut index = std::collections::BTreeMap::new();
+        let mut nodes = Vec::new();
+        for n in &sub.nodes {
+            if n.node.embedding.len() != dim {
+                continue;
+            }
+            index.insert(n.node.id, nodes.len());
+            nodes.push(GraphNode { level: n.node.level, x: node_input(&n.node.embedding, egocentric(pose, n.node.position)) });
+        }
+        let edges = sub.edges.iter().filter_map(|e| Some((*index.get(&e.from)?, *index.get(&e.to)?, e.relation))).collect();
+        GraphInput { nodes, edges }
+    }
+}
+
+/// The waypoint: the planner's next target (or, without H-GP, the target category at
+/// the agent's own position).
+#[derive(Debug, Clone, PartialEq)]
+pub struct WaypointInput {
+    pub x: Vec<f32>,
+}
+
+impl WaypointInput {
+    pub fn new(embedding: &[f32], pose: &Pose, position: [f32; 3]) -> Self {
+        WaypointInput { x: node_input(embedding, egocentric(pose, position)) }
+    }
+
+    /// No planner: the target's embedding, at no particular place.
+    pub fn target_only(embedding: &[f32]) -> Self {
+        WaypointInput { x: node_input(embedding, [0.0; 3]) }
+    }
+}
+
+/// F_v: per cell, the coverage-weighted mean embedding of the categories seen in it
+/// (walls and floor included: they say where free space is),
+/// then mean depth / 5 m, min depth / 5 m and the fraction of the cell covered —
+/// `CELLS × (dim + 3)`, row-major. The frozen analogue of CLIP's 7×7 patch grid.
+pub fn semantic_map(features: &Features, embedder: &dyn Embedder) -> scenegraph::Result<Vec<f32>> {
+    let dim = embedder.dim();
+    let mut out = Vec::with_capacity(CELLS * (dim + DEPTH_STATS));
+    for i in 0..CELLS {
+        let mut v = vec![0.0f32; dim];
+        let (mut covered, mut depth_mean, mut depth_min) = (0.0f32, 0.0, 0.0);
+        if let Some(cell) = features.cells.get(i) {
+            for &(cat, share) in &cell.coverage {
+                let e = embedder.embed(cat.name())?;
+                for (a, b) in v.iter_mut().zip(e.iter()) {
+                    *a += share * b;
+                }
+                covered += share;
+            }
+            if covered > 0.0 {
+                v.iter_mut().for_each(|a| *a /= covered);
+            }
+            depth_mean = cell.depth_mean / 5.0;
+            depth_min = cell.depth_min / 5.0;
+        }
+        out.extend_from_slice(&v);
+        out.extend_from_slice(&[depth_mean, depth_min, covered.min(1.0)]);
+    }
+    Ok(out)
+}

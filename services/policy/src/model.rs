@@ -1,0 +1,214 @@
+//! The policy network: F_v → (HSGE, GAFN) → 2-layer LSTM → policy over the six actions
+//! and a value, with the Table IV ablation switches.
+//!
+//! Without HSGE, E_w is the waypoint's own projection and GAFN attends over that one
+//! token plus a learned null token (so attention still has two keys). Without GAFN, the
+//! mean visual projection and E_w are concatenated and projected to the same 64-D.
+//! Without H-GP the waypoint is the target category's embedding at no position (the
+//! caller builds it with [`crate::WaypointInput::target_only`]); the network is the same.
+
+use candle::{DType, Device, Module, Result, Tensor, D};
+use candle_nn::rnn::{LSTMConfig, LSTMState, LSTM, RNN};
+use candle_nn::{linear, Linear, VarBuilder};
+use serde::{Deserialize, Serialize};
+
+use crate::gafn::{Gafn, GafnConfig};
+use crate::hsge::Hsge;
+use crate::input::{GraphInput, WaypointInput, CELLS, DEPTH_STATS, POS_DIM};
+
+/// The modules a variant goes without (Table IV; combinable).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Without {
+    pub hgp: bool,
+    pub hsge: bool,
+    pub gafn: bool,
+    pub unseen: bool,
+}
+
+impl Without {
+    /// Parses `--without hgp,hsge,gafn,unseen` (empty: the full model).
+    pub fn parse(s: &str) -> std::result::Result<Self, String> {
+        let mut w = Without::default();
+        for part in s.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+            match part {
+                "hgp" => w.hgp = true,
+                "hsge" => w.hsge = true,
+                "gafn" => w.gafn = true,
+                "unseen" => w.unseen = true,
+                other => return Err(format!("--without takes hgp, hsge, gafn or unseen, got {other:?}")),
+            }
+        }
+        Ok(w)
+    }
+
+    /// Whether this variant's network differs from the full model's (its own checkpoint).
+    pub fn changes_network(&self) -> bool {
+        self.hsge || self.gafn
+    }
+
+    /// The checkpoint name suffix: `full`, `no-hsge`, `no-hsge-gafn`, …
+    pub fn tag(&self) -> String {
+        let parts: Vec<&str> = [(self.hgp, "hgp"), (self.hsge, "hsge"), (self.gafn, "gafn"), (self.unseen, "unseen")].iter().filter(|p| p.0).map(|p| p.1).collect();
+        if parts.is_empty() { "full".into() } else { format!("no-{}", parts.join("-")) }
+    }
+}
+
+/// Dimensions and switches; serialized beside each checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyConfig {
+    /// Embedding width of the text/visual encoder (MiniLM: 384).
+    pub embed_dim: usize,
+    /// HSGE hidden width and R-GCN depth.
+    pub hidden: usize,
+    pub rgcn_layers: usize,
+    /// E_w width (64 in the paper).
+    pub e_w_dim: usize,
+    /// GAFN width (128) and output (64).
+    pub fusion_width: usize,
+    pub fused_dim: usize,
+    /// LSTM width (two layers).
+    pub lstm_dim: usize,
+    pub dropout: f32,
+    pub eta: f64,
+    pub kappa: f64,
+    pub without: Without,
+}
+
+impl Default for PolicyConfig {
+    fn default() -> Self {
+        PolicyConfig { embed_dim: 384, hidden: 128, rgcn_layers: 3, e_w_dim: 64, fusion_width: 128, fused_dim: 64, lstm_dim: 256, dropout: 0.1, eta: 0.5, kappa: 2.0, without: Without::default() }
+    }
+}
+
+impl PolicyConfig {
+    /// Node input width `[f_i; ψ(p_i)]`: 416 with MiniLM (the paper's CLIP gives 544).
+    pub fn node_dim(&self) -> usize {
+        self.embed_dim + POS_DIM
+    }
+
+    /// Visual cell width: embedding plus depth statistics.
+    pub fn visual_dim(&self) -> usize {
+        self.embed_dim + DEPTH_STATS
+    }
+}
+
+/// Recurrent state of one episode.
+#[derive(Clone)]
+pub struct Recurrent {
+    pub layers: [LSTMState; 2],
+}
+
+/// One step's outputs.
+pub struct StepOut {
+    /// Action logits, `(1, 6)`.
+    pub logits: Tensor,
+    /// State value, `(1, 1)`.
+    pub value: Tensor,
+    pub state: Recurrent,
+}
+
+pub struct Policy {
+    pub config: PolicyConfig,
+    hsge: Option<Hsge>,
+    waypoint_only: Option<Linear>,
+    null_token: Option<Tensor>,
+    gafn: Option<Gafn>,
+    concat: Option<(Linear, Linear)>,
+    lstm: [LSTM; 2],
+    pi: Linear,
+    v: Linear,
+    dev: Device,
+}
+
+/// The six actions in logit order (`domain::Action::ALL`).
+pub const ACTIONS: usize = 6;
+
+impl Policy {
+    pub fn new(config: PolicyConfig, vb: VarBuilder) -> Result<Self> {
+        let c = &config;
+        let dev = vb.device().clone();
+        let (hsge, waypoint_only, null_token) = if c.without.hsge {
+            let null = vb.get_with_hints((1, c.hidden), "null_token", candle_nn::init::DEFAULT_KAIMING_NORMAL)?;
+            (None, Some(linear(c.node_dim(), c.hidden, vb.pp("waypoint_only"))?), Some(null))
+        } else {
+            (Some(Hsge::new(c.node_dim(), c.hidden, c.rgcn_layers, c.e_w_dim, c.dropout, vb.pp("hsge"))?), None, None)
+        };
+        // Without HSGE, E_w is the waypoint projection's width.
+        let e_w_dim = if c.without.hsge { c.hidden } else { c.e_w_dim };
+        let (gafn, concat) = if c.without.gafn {
+            (None, Some((linear(c.visual_dim(), c.fusion_width, vb.pp("concat_visual"))?, linear(c.fusion_width + e_w_dim, c.fused_dim, vb.pp("concat_out"))?)))
+        } else {
+            let g = GafnConfig { visual_dim: c.visual_dim(), token_dim: c.hidden, e_w_dim, width: c.fusion_width, out: c.fused_dim, eta: c.eta, kappa: c.kappa };
+            (Some(Gafn::new(&g, vb.pp("gafn"))?), None)
+        };
+        let lstm_in = c.fused_dim + e_w_dim;
+        let l0 = candle_nn::rnn::lstm(lstm_in, c.lstm_dim, LSTMConfig::default(), vb.pp("lstm0"))?;
+        let l1 = candle_nn::rnn::lstm(c.lstm_dim, c.lstm_dim, LSTMConfig::default(), vb.pp("lstm1"))?;
+        Ok(Policy { hsge, waypoint_only, null_token, gafn, concat, lstm: [l0, l1], pi: linear(c.lstm_dim, ACTIONS, vb.pp("pi"))?, v: linear(c.lstm_dim, 1, vb.pp("v"))?, config, dev })
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.dev
+    }
+
+    /// The state an episode starts from.
+    pub fn initial_state(&self) -> Result<Recurrent> {
+        Ok(Recurrent { layers: [self.lstm[0].zero_state(1)?, self.lstm[1].zero_state(1)?] })
+    }
+
+    /// One control step. `visual` is F_v, `CELLS × visual_dim` values, row-major.
+    pub fn step(&self, visual: &[f32], graph: &GraphInput, waypoint: &WaypointInput, state: &Recurrent, train: bool) -> Result<StepOut> {
+        let c = &self.config;
+        if visual.len() != CELLS * c.visual_dim() {
+            candle::bail!("visual has {} values, expected {} × {}", visual.len(), CELLS, c.visual_dim());
+        }
+        if waypoint.x.len() != c.node_dim() {
+            candle::bail!("waypoint has width {}, expected {}", waypoint.x.len(), c.node_dim());
+        }
+        if let Some(n) = graph.nodes.iter().find(|n| n.x.len() != c.node_dim()) {
+            candle::bail!("a graph node has width {}, expected {}", n.x.len(), c.node_dim());
+        }
+        let f_v = Tensor::from_slice(visual, (CELLS, c.visual_dim()), &self.dev)?;
+        let (e_w, tokens) = match (&self.hsge, &self.waypoint_only, &self.null_token) {
+            (Some(h), _, _) => {
+                let o = h.forward(graph, waypoint, &self.dev, train)?;
+                (o.e_w, o.tokens)
+            }
+            (None, Some(w), Some(null)) => {
+                let x = w.forward(&Tensor::new(waypoint.x.as_slice(), &self.dev)?.unsqueeze(0)?)?;
+                let toks = Tensor::cat(&[&x, null], 0)?;
+                (x, toks)
+            }
+            _ => candle::bail!("policy built without an encoder"),
+        };
+        let fused = match (&self.gafn, &self.concat) {
+            (Some(g), _) => g.forward(&f_v, &tokens, &e_w)?.fused,
+            (None, Some((vis, out))) => {
+                let v = vis.forward(&f_v)?.mean_keepdim(0)?;
+                out.forward(&Tensor::cat(&[&v, &e_w], D::Minus1)?)?
+            }
+            _ => candle::bail!("policy built without a fusion"),
+        };
+        let x = Tensor::cat(&[&fused, &e_w], D::Minus1)?;
+        let s0 = self.lstm[0].step(&x, &state.layers[0])?;
+        let s1 = self.lstm[1].step(&s0.h, &state.layers[1])?;
+        Ok(StepOut { logits: self.pi.forward(&s1.h)?, value: self.v.forward(&s1.h)?, state: Recurrent { layers: [s0, s1] } })
+    }
+
+    /// A zero F_v of the right size (for tests and warm-up).
+    pub fn blank_visual(&self) -> Vec<f32> {
+        vec![0.0; CELLS * self.config.visual_dim()]
+    }
+}
+
+/// Greedy action index from logits.
+pub fn argmax(logits: &Tensor) -> Result<usize> {
+    Ok(logits.flatten_all()?.argmax(0)?.to_scalar::<u32>()? as usize)
+}
+
+/// A freshly initialized policy and its variables (for training or tests).
+pub fn fresh(config: PolicyConfig, dev: &Device) -> Result<(Policy, candle_nn::VarMap)> {
+    let vm = candle_nn::VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, dev);
+    Ok((Policy::new(config, vb)?, vm))
+}

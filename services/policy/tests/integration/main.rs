@@ -1,0 +1,175 @@
+//! Policy network tests: shapes for every Table IV variant, GAFN's gate bounds and
+//! attention, HSGE's sensitivity to the graph, gradients reaching the encoder,
+//! egocentric positions, and a checkpoint round trip with `vb.pp` names.
+
+use candle::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use domain::Pose;
+use policy::gafn::{Gafn, GafnConfig};
+use policy::hsge::{adjacency, Hsge};
+use policy::{egocentric, fresh, GraphInput, GraphNode, PolicyConfig, WaypointInput, Without, ACTIONS, CELLS};
+use scenegraph::{Level, Relation};
+
+fn small() -> PolicyConfig {
+    PolicyConfig { embed_dim: 16, hidden: 24, e_w_dim: 12, fusion_width: 20, fused_dim: 10, lstm_dim: 18, dropout: 0.0, ..PolicyConfig::default() }
+}
+
+fn pattern(n: usize, seed: f32) -> Vec<f32> {
+    (0..n).map(|i| ((i as f32 * 0.37 + seed) * 1.7).sin()).collect()
+}
+
+fn graph(c: &PolicyConfig, seed: f32) -> GraphInput {
+    let levels = [Level::Object, Level::Object, Level::Object, Level::Group, Level::Group, Level::Room];
+    let nodes = levels.iter().enumerate().map(|(i, &level)| GraphNode { level, x: pattern(c.node_dim(), seed + i as f32) }).collect();
+    let edges = vec![
+        (0, 1, Relation::Near),
+        (1, 0, Relation::Near),
+        (0, 3, Relation::ChildOf),
+        (3, 0, Relation::ParentOf),
+        (1, 3, Relation::ChildOf),
+        (2, 4, Relation::ChildOf),
+        (3, 5, Relation::ChildOf),
+        (4, 5, Relation::ChildOf),
+    ];
+    GraphInput { nodes, edges }
+}
+
+#[test]
+fn every_table_iv_variant_steps_to_six_finite_logits_and_a_value() {
+    let dev = Device::Cpu;
+    for without in ["", "hgp", "hsge", "gafn", "hgp,hsge,gafn", "hsge,gafn", "hgp,gafn", "unseen"] {
+        let mut c = small();
+        c.without = Without::parse(without).unwrap();
+        let (p, _) = fresh(c.clone(), &dev).unwrap();
+        let wp = if c.without.hgp { WaypointInput::target_only(&pattern(c.embed_dim, 9.0)) } else { WaypointInput { x: pattern(c.node_dim(), 9.0) } };
+        let s0 = p.initial_state().unwrap();
+        let out = p.step(&pattern(CELLS * c.visual_dim(), 1.0), &graph(&c, 0.0), &wp, &s0, false).unwrap();
+        assert_eq!(out.logits.dims(), &[1, ACTIONS], "{without}");
+        assert_eq!(out.value.dims(), &[1, 1]);
+        let l: Vec<f32> = out.logits.flatten_all().unwrap().to_vec1().unwrap();
+        assert!(l.iter().all(|v| v.is_finite()), "{without}: {l:?}");
+        // The recurrent state carries the episode: the same input a step later differs.
+        let again = p.step(&pattern(CELLS * c.visual_dim(), 1.0), &graph(&c, 0.0), &wp, &out.state, false).unwrap();
+        let l2: Vec<f32> = again.logits.flatten_all().unwrap().to_vec1().unwrap();
+        assert_ne!(l, l2, "{without}: the LSTM state had no effect");
+    }
+    assert_eq!(Without::parse("hgp,hsge,gafn").unwrap().tag(), "no-hgp-hsge-gafn");
+    assert!(Without::parse("hgp,lstm").unwrap_err().contains("\"lstm\""));
+    assert!(!Without::parse("hgp,unseen").unwrap().changes_network());
+}
+
+#[test]
+fn wrong_input_widths_are_errors_naming_what_was_wrong() {
+    let c = small();
+    let (p, _) = fresh(c.clone(), &Device::Cpu).unwrap();
+    let s = p.initial_state().unwrap();
+    let wp = WaypointInput { x: pattern(c.node_dim(), 0.0) };
+    let e = p.step(&[0.0; 7], &graph(&c, 0.0), &wp, &s, false).err().unwrap().to_string();
+    assert!(e.contains("visual"), "{e}");
+    let e = p.step(&p.blank_visual(), &graph(&c, 0.0), &WaypointInput { x: vec![0.0; 3] }, &s, false).err().unwrap().to_string();
+    assert!(e.contains("waypoint"), "{e}");
+}
+
+#[test]
+fn the_gate_stays_inside_its_alignment_bound_and_attention_chooses_among_keys() {
+    let dev = Device::Cpu;
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+    let cfg = GafnConfig { visual_dim: 19, token_dim: 24, e_w_dim: 12, width: 20, out: 10, eta: 0.5, kappa: 2.0 };
+    let g = Gafn::new(&cfg, vb).unwrap();
+    let visual = Tensor::from_vec(pattern(CELLS * 19, 0.3), (CELLS, 19), &dev).unwrap();
+    let tokens = Tensor::from_vec(pattern(4 * 24, 2.0), (4, 24), &dev).unwrap();
+    let e_w = Tensor::from_vec(pattern(12, 5.0), (1, 12), &dev).unwrap();
+    let o = g.forward(&visual, &tokens, &e_w).unwrap();
+    assert_eq!(o.fused.dims(), &[1, 10]);
+    let gate: Vec<Vec<f32>> = o.gate.to_vec2().unwrap();
+    let align: Vec<Vec<f32>> = o.alignment.to_vec2().unwrap();
+    for (row, a) in gate.iter().zip(&align) {
+        let bound = 1.0 - 0.5 / (1.0 + (-2.0 * a[0]).exp());
+        assert!(a[0].abs() <= 1.0 + 1e-5, "α is a cosine");
+        assert!(row.iter().all(|&l| l > 0.0 && l <= bound + 1e-6), "λ outside (0, {bound}]");
+    }
+    let att: Vec<Vec<f32>> = o.attention.to_vec2().unwrap();
+    assert!(att.iter().all(|r| r.len() == 4 && (r.iter().sum::<f32>() - 1.0).abs() < 1e-5));
+    assert!(att.iter().any(|r| (r[0] - att[0][0]).abs() > 1e-4), "every cell attends alike: attention is not choosing");
+}
+
+#[test]
+fn hsge_sees_the_graph_and_the_waypoint() {
+    let dev = Device::Cpu;
+    let c = small();
+    let vm = VarMap::new();
+    let h = Hsge::new(c.node_dim(), c.hidden, 3, c.e_w_dim, 0.0, VarBuilder::from_varmap(&vm, DType::F32, &dev)).unwrap();
+    let wp = WaypointInput { x: pattern(c.node_dim(), 7.0) };
+    let base: Vec<f32> = h.forward(&graph(&c, 0.0), &wp, &dev, false).unwrap().e_w.flatten_all().unwrap().to_vec1().unwrap();
+    let other_graph: Vec<f32> = h.forward(&graph(&c, 0.5), &wp, &dev, false).unwrap().e_w.flatten_all().unwrap().to_vec1().unwrap();
+    let other_wp: Vec<f32> = h.forward(&graph(&c, 0.0), &WaypointInput { x: pattern(c.node_dim(), 8.0) }, &dev, false).unwrap().e_w.flatten_all().unwrap().to_vec1().unwrap();
+    let mut no_edges = graph(&c, 0.0);
+    no_edges.edges.clear();
+    let isolated: Vec<f32> = h.forward(&no_edges, &wp, &dev, false).unwrap().e_w.flatten_all().unwrap().to_vec1().unwrap();
+    assert_eq!(base.len(), c.e_w_dim);
+    assert_ne!(base, other_graph);
+    assert_ne!(base, other_wp);
+    assert_ne!(base, isolated, "edges carry messages");
+    let out = h.forward(&GraphInput::default(), &wp, &dev, false).unwrap();
+    assert_eq!(out.tokens.dims(), &[4, c.hidden], "an empty graph still gives four tokens");
+    let a: Vec<Vec<Vec<f32>>> = adjacency(&graph(&c, 0.0), &dev).unwrap().to_vec3().unwrap();
+    for rel in &a {
+        for row in rel {
+            let s: f32 = row.iter().sum();
+            assert!(s == 0.0 || (s - 1.0).abs() < 1e-6, "rows are averages");
+        }
+    }
+}
+
+#[test]
+fn gradients_reach_the_graph_encoder_and_the_fusion() {
+    let dev = Device::Cpu;
+    let c = small();
+    let (p, vm) = fresh(c.clone(), &dev).unwrap();
+    let s = p.initial_state().unwrap();
+    let out = p.step(&pattern(CELLS * c.visual_dim(), 1.0), &graph(&c, 0.0), &WaypointInput { x: pattern(c.node_dim(), 3.0) }, &s, true).unwrap();
+    let loss = (out.logits.sum_all().unwrap() + out.value.sum_all().unwrap()).unwrap();
+    let grads = loss.backward().unwrap();
+    let data = vm.data().lock().unwrap();
+    let mut missing: Vec<&String> = data.iter().filter(|(_, v)| grads.get(v.as_tensor()).is_none()).map(|(k, _)| k).collect();
+    missing.sort();
+    assert!(missing.is_empty(), "variables without a gradient: {missing:?}");
+    for name in ["hsge.level0.layer2.rel0.weight", "hsge.level1.residual.weight", "hsge.mlp2.weight", "gafn.gate1.weight", "gafn.k.weight", "lstm0.weight_ih_l0", "pi.weight"] {
+        let var = data.get(name).unwrap_or_else(|| panic!("no variable {name}; have {:?}", data.keys().take(8).collect::<Vec<_>>()));
+        let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("no gradient for {name}"));
+        let norm = g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(norm > 0.0, "{name} gets no gradient");
+    }
+}
+
+#[test]
+fn positions_are_egocentric() {
+    let ahead = egocentric(&Pose { x: 1.0, z: 1.0, yaw: 0, pitch: 0 }, [1.0, 0.5, 3.0]);
+    assert!((ahead[0]).abs() < 1e-5 && (ahead[2] - 2.0).abs() < 1e-5 && ahead[1] == 0.5);
+    // Facing +x (yaw 90), a point at +x is ahead and a point at +z is to the left.
+    let p = Pose { x: 0.0, z: 0.0, yaw: 90, pitch: 0 };
+    let a = egocentric(&p, [2.0, 0.0, 0.0]);
+    let l = egocentric(&p, [0.0, 0.0, 2.0]);
+    assert!((a[2] - 2.0).abs() < 1e-5 && a[0].abs() < 1e-5);
+    assert!((l[0] + 2.0).abs() < 1e-5, "{l:?}");
+}
+
+#[test]
+fn a_checkpoint_round_trips_with_vb_pp_names() {
+    let dev = Device::Cpu;
+    let c = small();
+    let (p, vm) = fresh(c.clone(), &dev).unwrap();
+    let dir = std::env::temp_dir().join(format!("sagenav-policy-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("policy.safetensors");
+    vm.save(&path).unwrap();
+    let bytes = std::fs::read(&path).unwrap();
+    let vb = VarBuilder::from_buffered_safetensors(bytes, DType::F32, &dev).unwrap();
+    let q = policy::Policy::new(c.clone(), vb).unwrap();
+    let (g, wp, v) = (graph(&c, 0.0), WaypointInput { x: pattern(c.node_dim(), 3.0) }, pattern(CELLS * c.visual_dim(), 1.0));
+    let a: Vec<f32> = p.step(&v, &g, &wp, &p.initial_state().unwrap(), false).unwrap().logits.flatten_all().unwrap().to_vec1().unwrap();
+    let b: Vec<f32> = q.step(&v, &g, &wp, &q.initial_state().unwrap(), false).unwrap().logits.flatten_all().unwrap().to_vec1().unwrap();
+    assert_eq!(a, b);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
