@@ -11,6 +11,7 @@ pub mod eval;
 pub mod metrics;
 pub mod prior;
 pub mod task;
+pub mod train;
 
 pub use agents::{Agent, OracleAgent, RandomAgent};
 pub use episodes::{generate_episodes, load_episodes, stratified_subset, DEFAULT_SEED, EPISODES_VERSION};

@@ -6,6 +6,7 @@ mod bench;
 mod commands;
 mod graph_cmd;
 mod plan_cmd;
+mod train_cmd;
 
 use clap::{Parser, Subcommand};
 
@@ -53,6 +54,8 @@ enum Command {
     Plan(plan_cmd::PlanArgs),
     /// Accuracy of the unseen-target prior φ over every (test scene, target) pair.
     PriorAccuracy(plan_cmd::PriorArgs),
+    /// Train the policy (imitation with DAgger; A3C is not implemented yet).
+    Train(train_cmd::TrainArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -74,5 +77,6 @@ fn main() -> anyhow::Result<()> {
         Command::Graph(a) => graph_cmd::graph(a),
         Command::Plan(a) => plan_cmd::plan(a),
         Command::PriorAccuracy(a) => plan_cmd::prior_accuracy(a),
+        Command::Train(a) => train_cmd::train(a),
     }
 }

@@ -4,3 +4,4 @@ mod episodes;
 mod explore;
 mod eval;
 mod task;
+mod train;

@@ -1,0 +1,37 @@
+//! The imitation stage: the control loop records the expert's action at every step, an
+//! expert-driven rollout (β = 1) succeeds, and repeated DAgger updates on one episode
+//! lower the cross-entropy against the expert.
+
+use std::sync::Arc;
+
+use candle::Device;
+use domain::{Benchmark, Split};
+use orchestrator::train::{dagger, episode_loss, run_episode, DaggerConfig};
+use planner::{LlmCache, Planner, PlannerConfig};
+use policy::PolicyConfig;
+use rand::SeedableRng;
+use scenegraph::Embedder;
+use sim::SimulatorService;
+
+#[test]
+fn imitation_lowers_the_loss_against_the_expert() {
+    let sim = SimulatorService::default();
+    let enc: Arc<dyn Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
+    let planner = Planner::new(None, enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
+    let cfg = PolicyConfig { embed_dim: enc.dim(), hidden: 32, e_w_dim: 16, fusion_width: 32, fused_dim: 16, lstm_dim: 32, dropout: 0.0, ..PolicyConfig::default() };
+    let (net, vars) = policy::fresh(cfg, &Device::Cpu).unwrap();
+    let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
+    let ep = eps.iter().find(|e| e.optimal_actions >= 4 && e.optimal_actions <= 10).unwrap().clone();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let mut rec = Vec::new();
+    let o = run_episode(&sim, &enc, &planner, &net, &ep, 1.0, &mut rng, Some(&mut rec)).unwrap();
+    assert!(o.success, "the expert succeeds");
+    assert_eq!(rec.len() as u32, o.steps);
+    assert_eq!(rec.last().unwrap().expert, 5, "the expert's last action is Done");
+    let before = episode_loss(&net, &rec).unwrap().to_scalar::<f32>().unwrap();
+    let dc = DaggerConfig { iterations: 15, episodes_per_iteration: 1, beta0: 1.0, decay: 1.0, lr: 3e-3, seed: 0 };
+    let reports = dagger(&sim, &enc, &planner, &net, &vars, std::slice::from_ref(&ep), &dc, |_| {}).unwrap();
+    let after = episode_loss(&net, &rec).unwrap().to_scalar::<f32>().unwrap();
+    assert_eq!(reports.len(), 15);
+    assert!(after < 0.5 * before, "loss {before} → {after}");
+}
