@@ -1,6 +1,7 @@
 //! The learned policy of SAGE-Nav (§IV-C–E, DESIGN.md §6): the HSGE R-GCN encoder, the
 //! GAFN gated fusion and a 2-layer LSTM actor-critic, in candle.
 
+pub mod clip;
 pub mod gafn;
 pub mod hsge;
 pub mod input;

@@ -173,3 +173,23 @@ fn a_checkpoint_round_trips_with_vb_pp_names() {
     assert_eq!(a, b);
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn the_clip_encoder_turns_a_frame_into_a_seven_by_seven_patch_grid() {
+    let dev = Device::Cpu;
+    let vm = VarMap::new();
+    let clip = policy::clip::ClipEncoder::new(VarBuilder::from_varmap(&vm, DType::F32, &dev)).unwrap();
+    let (w, h) = (64, 48);
+    let frame = |phase: usize| -> Vec<u8> { (0..w * h * 3).map(|i| ((i * 7 + phase * 31) % 256) as u8).collect() };
+    let a = clip.encode(&frame(0), w, h).unwrap();
+    assert_eq!(a.dims(), &[CELLS, 512]);
+    let b = clip.encode(&frame(1), w, h).unwrap();
+    let va: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
+    let vb2: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
+    assert!(va.iter().all(|v| v.is_finite()));
+    assert_ne!(va, vb2, "different frames, different features");
+    assert!(clip.encode(&[0u8; 10], w, h).is_err());
+    // The real architecture: ViT-B/32's parameter count, about 88 M.
+    let params: usize = vm.all_vars().iter().map(|v| v.elem_count()).sum();
+    assert!((87_000_000..89_000_000).contains(&params), "{params} parameters");
+}
