@@ -54,7 +54,7 @@ enum Command {
     Plan(plan_cmd::PlanArgs),
     /// Accuracy of the unseen-target prior φ over every (test scene, target) pair.
     PriorAccuracy(plan_cmd::PriorArgs),
-    /// Train the policy (imitation with DAgger; A3C is not implemented yet).
+    /// Train the policy: imitation with DAgger, then A3C fine-tuning.
     Train(train_cmd::TrainArgs),
 }
 

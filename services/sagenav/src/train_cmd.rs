@@ -1,5 +1,5 @@
-//! `sagenav train`: the imitation (DAgger) stage of policy training, with periodic
-//! validation, a learning-curve CSV, and a safetensors checkpoint with its JSON config.
+//! `sagenav train`: imitation (DAgger), then optional A3C fine-tuning; validation by the
+//! policy alone, a learning-curve CSV, and a safetensors checkpoint with its JSON config.
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -32,6 +32,15 @@ pub struct TrainArgs {
     pub val_episodes: usize,
     #[arg(long, default_value_t = 1e-3)]
     pub lr: f64,
+    /// Then fine-tune with A3C for this many seconds (0: imitation only).
+    #[arg(long, default_value_t = 0.0)]
+    pub a3c_seconds: f64,
+    /// A3C worker threads.
+    #[arg(long, default_value_t = 2)]
+    pub workers: usize,
+    /// Start from this checkpoint directory instead of fresh weights.
+    #[arg(long)]
+    pub init: Option<PathBuf>,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// Checkpoint directory (policy.safetensors, config.json, curve.csv).
@@ -48,7 +57,11 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     let planner = Planner::new(None, enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
     let config = PolicyConfig { embed_dim: enc.dim(), without, ..PolicyConfig::default() };
     let dev = candle::Device::Cpu;
-    let (net, vars) = policy::fresh(config.clone(), &dev)?;
+    let (net, mut vars) = policy::fresh(config.clone(), &dev)?;
+    if let Some(dir) = &a.init {
+        let path = dir.join("policy.safetensors");
+        vars.load(&path).with_context(|| format!("--init: loading {}", path.display()))?;
+    }
     let train_eps = orchestrator::load_episodes(sim.scenes_store(), a.benchmark, Split::Train, a.seed)?;
     let val_eps = orchestrator::stratified_subset(&orchestrator::load_episodes(sim.scenes_store(), a.benchmark, Split::Val, orchestrator::DEFAULT_SEED)?, a.val_episodes);
     // Shuffle the training episodes deterministically so iterations mix scenes.
@@ -67,6 +80,15 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
             r.iteration, r.beta, r.steps, r.mean_loss, r.rollout_steps_per_s, r.train_steps_per_s, r.rollout_success
         );
     })?;
+    let a3c = if a.a3c_seconds > 0.0 {
+        let cfg = orchestrator::train::A3cConfig { workers: a.workers, seconds: a.a3c_seconds, seed: a.seed, ..Default::default() };
+        eprintln!("A3C: {} workers for {:.0} s", cfg.workers, cfg.seconds);
+        let r = orchestrator::train::a3c(&sim, &enc, &planner, &net, &vars, &train_eps, &cfg)?;
+        eprintln!("A3C: {} episodes, {} updates, {:.0} steps/s, success {:.2}, mean return {:.2}", r.episodes, r.updates, r.steps_per_s, r.successes as f64 / r.episodes.max(1) as f64, r.mean_return);
+        Some(r)
+    } else {
+        None
+    };
     let train_s = t0.elapsed().as_secs_f64();
     let t1 = Instant::now();
     let outcomes = evaluate_policy(&sim, &enc, &planner, &net, &val_eps, a.seed)?;
@@ -75,7 +97,8 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     let out = json!({
         "benchmark": a.benchmark.name(),
         "variant": without.tag(),
-        "stage": "dagger",
+        "stage": if a3c.is_some() { "dagger+a3c" } else { "dagger" },
+        "a3c": a3c,
         "iterations": reports,
         "train_seconds": (train_s * 10.0).round() / 10.0,
         "val_episodes": outcomes.len(),

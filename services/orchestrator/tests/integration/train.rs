@@ -35,3 +35,46 @@ fn imitation_lowers_the_loss_against_the_expert() {
     assert_eq!(reports.len(), 15);
     assert!(after < 0.5 * before, "loss {before} → {after}");
 }
+
+#[test]
+fn the_reward_pays_for_progress_and_success_and_charges_for_time() {
+    let sim = SimulatorService::default();
+    let enc: Arc<dyn Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
+    let planner = Planner::new(None, enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
+    let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
+    let ep = eps.iter().find(|e| e.optimal_actions >= 4).unwrap();
+    // The expert: every step pays at least the time penalty back; Done pays 5.
+    let mut env = orchestrator::train::EpisodeEnv::new(&sim, &enc, &planner, ep).unwrap();
+    let mut total = 0.0;
+    while !env.done {
+        let seen = env.observe().unwrap();
+        total += env.step(seen.expert);
+    }
+    assert!(env.success);
+    assert!(total > 5.0 - 0.01 * ep.optimal_actions as f32, "{total}");
+    // Done away from the target ends the episode with the time penalty only.
+    let mut env = orchestrator::train::EpisodeEnv::new(&sim, &enc, &planner, ep).unwrap();
+    env.observe().unwrap();
+    assert_eq!(env.step(domain::Action::Done), -0.01);
+    assert!(env.done && !env.success);
+    // Turning in place earns nothing but the penalty.
+    let mut env = orchestrator::train::EpisodeEnv::new(&sim, &enc, &planner, ep).unwrap();
+    env.observe().unwrap();
+    assert!((env.step(domain::Action::RotateLeft) + 0.01).abs() < 1e-6);
+}
+
+#[test]
+fn a3c_workers_update_the_shared_network() {
+    let sim = SimulatorService::default();
+    let enc: Arc<dyn Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
+    let planner = Planner::new(None, enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
+    let cfg = PolicyConfig { embed_dim: enc.dim(), hidden: 32, e_w_dim: 16, fusion_width: 32, fused_dim: 16, lstm_dim: 32, dropout: 0.0, ..PolicyConfig::default() };
+    let (net, vars) = policy::fresh(cfg, &Device::Cpu).unwrap();
+    let before: Vec<f32> = vars.data().lock().unwrap()["pi.weight"].as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+    let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
+    let a3c = orchestrator::train::A3cConfig { workers: 2, seconds: 3.0, lr: 1e-3, ..Default::default() };
+    let r = orchestrator::train::a3c(&sim, &enc, &planner, &net, &vars, &eps[..4], &a3c).unwrap();
+    assert!(r.updates >= 2 && r.steps >= r.updates, "{r:?}");
+    let after: Vec<f32> = vars.data().lock().unwrap()["pi.weight"].as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+    assert_ne!(before, after, "the shared weights moved");
+}
