@@ -54,6 +54,15 @@ fn action_index(a: Action) -> usize {
     Action::ALL.iter().position(|&b| b == a).expect("action in ALL")
 }
 
+/// The parts every training episode runs on: the simulator, the text encoder and the
+/// (heuristic or cached) planner.
+#[derive(Clone, Copy)]
+pub struct Harness<'a> {
+    pub sim: &'a SimulatorService,
+    pub encoder: &'a Arc<dyn Embedder>,
+    pub planner: &'a Planner,
+}
+
 /// What the policy sees at one step.
 pub struct Seen {
     pub visual: Vec<f32>,
@@ -88,7 +97,8 @@ pub struct EpisodeEnv<'a> {
 pub const REWARD_LAMBDA: f32 = 0.1;
 
 impl<'a> EpisodeEnv<'a> {
-    pub fn new(sim: &'a SimulatorService, encoder: &'a Arc<dyn Embedder>, planner: &'a Planner, ep: &'a Episode) -> Result<Self, ServiceError> {
+    pub fn new(h: Harness<'a>, ep: &'a Episode) -> Result<Self, ServiceError> {
+        let Harness { sim, encoder, planner } = h;
         let scene = sim.scenes_store().get(&ep.scene)?;
         let field = scene.field(ep.target);
         let s = scene.state(&ep.start)?;
@@ -165,18 +175,15 @@ impl<'a> EpisodeEnv<'a> {
 
 /// Runs the control loop for one episode. With `beta = 1` the expert drives (and the
 /// policy still sees every step); with `beta = 0` the policy's greedy action does.
-#[allow(clippy::too_many_arguments)]
 pub fn run_episode(
-    sim: &SimulatorService,
-    encoder: &Arc<dyn Embedder>,
-    planner: &Planner,
+    h: Harness<'_>,
     net: &Policy,
     ep: &Episode,
     beta: f32,
     rng: &mut ChaCha8Rng,
     mut record: Option<&mut Vec<StepRecord>>,
 ) -> Result<Outcome, ServiceError> {
-    let mut env = EpisodeEnv::new(sim, encoder, planner, ep)?;
+    let mut env = EpisodeEnv::new(h, ep)?;
     let mut state: Recurrent = net.initial_state().map_err(internal)?;
     while !env.done {
         let seen = env.observe()?;
@@ -234,9 +241,7 @@ pub struct IterationReport {
 
 /// DAgger over `episodes` (cycled), calling `progress` after each iteration.
 pub fn dagger(
-    sim: &SimulatorService,
-    encoder: &Arc<dyn Embedder>,
-    planner: &Planner,
+    h: Harness<'_>,
     net: &Policy,
     vars: &candle_nn::VarMap,
     episodes: &[Episode],
@@ -256,7 +261,7 @@ pub fn dagger(
             next += 1;
             let mut rec = Vec::new();
             let t0 = Instant::now();
-            let o = run_episode(sim, encoder, planner, net, ep, beta, &mut rng, Some(&mut rec))?;
+            let o = run_episode(h, net, ep, beta, &mut rng, Some(&mut rec))?;
             rollout_s += t0.elapsed().as_secs_f64();
             successes += usize::from(o.success);
             let t1 = Instant::now();
@@ -282,9 +287,9 @@ pub fn dagger(
 }
 
 /// Success rate of the policy alone (β = 0) over `episodes`.
-pub fn evaluate_policy(sim: &SimulatorService, encoder: &Arc<dyn Embedder>, planner: &Planner, net: &Policy, episodes: &[Episode], seed: u64) -> Result<Vec<Outcome>, ServiceError> {
+pub fn evaluate_policy(h: Harness<'_>, net: &Policy, episodes: &[Episode], seed: u64) -> Result<Vec<Outcome>, ServiceError> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    episodes.iter().map(|ep| run_episode(sim, encoder, planner, net, ep, 0.0, &mut rng, None)).collect()
+    episodes.iter().map(|ep| run_episode(h, net, ep, 0.0, &mut rng, None)).collect()
 }
 
 /// Settings of the A3C stage (DESIGN.md §7).
@@ -361,9 +366,7 @@ fn segment_loss(cfg: &A3cConfig, logits: &[Tensor], values: &[Tensor], actions: 
 /// `rollout` steps (or at the episode's end) computes its segment's gradient and applies
 /// it under the optimizer's lock. Stops after `cfg.seconds`.
 pub fn a3c(
-    sim: &SimulatorService,
-    encoder: &Arc<dyn Embedder>,
-    planner: &Planner,
+    h: Harness<'_>,
     net: &Policy,
     vars: &candle_nn::VarMap,
     episodes: &[Episode],
@@ -384,7 +387,7 @@ pub fn a3c(
                 let mut run = || -> Result<(), ServiceError> {
                     while t0.elapsed().as_secs_f64() < cfg.seconds {
                         let ep = &episodes[next.fetch_add(1, Ordering::Relaxed) % episodes.len()];
-                        let mut env = EpisodeEnv::new(sim, encoder, planner, ep)?;
+                        let mut env = EpisodeEnv::new(h, ep)?;
                         let mut state = net.initial_state().map_err(internal)?;
                         let mut ret = 0.0f32;
                         while !env.done {

@@ -116,10 +116,7 @@ pub fn plan_to_wire(plan: &crate::Plan, acct: &Accounting) -> pb::PlanResponse {
 pub async fn serve(listener: tokio::net::TcpListener, planner: Arc<Planner>, shutdown: impl std::future::Future<Output = ()> + Send) -> Result<(), tonic::transport::Error> {
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<PlannerServer<PlannerGrpc>>().await;
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
-        .build_v1()
-        .expect("the embedded descriptor set is valid");
+    let reflection = sim::grpc::reflection_service();
     let svc = PlannerServer::new(PlannerGrpc::new(planner)).max_decoding_message_size(MAX_REQUEST_BYTES);
     tonic::transport::Server::builder()
         .timeout(PLAN_DEADLINE)

@@ -8,7 +8,7 @@ use std::time::Instant;
 use anyhow::Context;
 use clap::Args;
 use domain::{Benchmark, Split};
-use orchestrator::train::{dagger, evaluate_policy, DaggerConfig};
+use orchestrator::train::{dagger, evaluate_policy, DaggerConfig, Harness};
 use planner::{LlmCache, Planner, PlannerConfig};
 use policy::{PolicyConfig, Without};
 use scenegraph::{Embedder, TextEncoder};
@@ -73,8 +73,9 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     }
     let train_eps: Vec<_> = order.into_iter().map(|i| train_eps[i].clone()).collect();
     let cfg = DaggerConfig { iterations: a.iterations, episodes_per_iteration: a.episodes_per_iteration, beta0: 1.0, decay: 0.8, lr: a.lr, seed: a.seed };
+    let h = Harness { sim: &sim, encoder: &enc, planner: &planner };
     let t0 = Instant::now();
-    let reports = dagger(&sim, &enc, &planner, &net, &vars, &train_eps, &cfg, |r| {
+    let reports = dagger(h, &net, &vars, &train_eps, &cfg, |r| {
         eprintln!(
             "iteration {:>3}  β {:.2}  steps {:>5}  loss {:.3}  rollout {:.0} steps/s  train {:.0} steps/s  episode success {:.2}",
             r.iteration, r.beta, r.steps, r.mean_loss, r.rollout_steps_per_s, r.train_steps_per_s, r.rollout_success
@@ -83,7 +84,7 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     let a3c = if a.a3c_seconds > 0.0 {
         let cfg = orchestrator::train::A3cConfig { workers: a.workers, seconds: a.a3c_seconds, seed: a.seed, ..Default::default() };
         eprintln!("A3C: {} workers for {:.0} s", cfg.workers, cfg.seconds);
-        let r = orchestrator::train::a3c(&sim, &enc, &planner, &net, &vars, &train_eps, &cfg)?;
+        let r = orchestrator::train::a3c(h, &net, &vars, &train_eps, &cfg)?;
         eprintln!("A3C: {} episodes, {} updates, {:.0} steps/s, success {:.2}, mean return {:.2}", r.episodes, r.updates, r.steps_per_s, r.successes as f64 / r.episodes.max(1) as f64, r.mean_return);
         Some(r)
     } else {
@@ -91,7 +92,7 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     };
     let train_s = t0.elapsed().as_secs_f64();
     let t1 = Instant::now();
-    let outcomes = evaluate_policy(&sim, &enc, &planner, &net, &val_eps, a.seed)?;
+    let outcomes = evaluate_policy(h, &net, &val_eps, a.seed)?;
     let val_s = t1.elapsed().as_secs_f64();
     let sr = outcomes.iter().filter(|o| o.success).count() as f64 / outcomes.len().max(1) as f64;
     let out = json!({

@@ -281,6 +281,14 @@ impl SimulatorRpc for SimulatorGrpc {
     }
 }
 
+/// The reflection service every SageNav server registers: the whole v1 contract.
+pub fn reflection_service() -> tonic_reflection::server::v1::ServerReflectionServer<impl tonic_reflection::server::v1::ServerReflection> {
+    tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .expect("the embedded descriptor set is valid")
+}
+
 /// Serves the simulator, with health and reflection, on an already bound listener until
 /// `shutdown` resolves.
 pub async fn serve(
@@ -290,10 +298,7 @@ pub async fn serve(
 ) -> Result<(), tonic::transport::Error> {
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<SimulatorServer<SimulatorGrpc>>().await;
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
-        .build_v1()
-        .expect("the embedded descriptor set is valid");
+    let reflection = reflection_service();
     let sim = SimulatorServer::new(SimulatorGrpc::new(service))
         .max_decoding_message_size(MAX_REQUEST_BYTES)
         .max_encoding_message_size(MAX_RESPONSE_BYTES);
