@@ -7,7 +7,8 @@
 //! action taken is the expert's with probability β (decaying per iteration), else the
 //! policy's own, so later iterations learn to recover from the policy's mistakes. The
 //! loss is the cross-entropy against the expert over whole episodes, back-propagated
-//! through the LSTM. Stage two, [`a3c`], fine-tunes with asynchronous workers.
+//! through the LSTM. DAgger's dataset aggregation is not implemented yet: each update
+//! uses the latest episode only. Stage two, [`a3c`], fine-tunes with asynchronous workers.
 
 use std::collections::BTreeSet;
 use std::sync::Arc;
