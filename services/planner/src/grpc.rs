@@ -12,7 +12,6 @@ use proto::planner::planner_server::{Planner as PlannerRpc, PlannerServer};
 use tokio_stream::wrappers::TcpListenerStream;
 use tonic::{Request, Response, Status};
 
-use crate::llm::{sanitize_label, MAX_MEMBERS};
 use crate::planner::{Accounting, Planner};
 use crate::PlanRequest;
 
@@ -73,13 +72,10 @@ impl PlannerRpc for PlannerGrpc {
         if r.member_labels.len() > 256 {
             return Err(invalid("member_labels", "more than 256 labels"));
         }
-        let mut m: Vec<String> = r.member_labels.iter().map(|l| sanitize_label(&crate::llm::words(l))).filter(|s| !s.is_empty()).collect();
+        let m = crate::planner::normalize_members(r.member_labels.iter().map(String::as_str));
         if m.is_empty() {
             return Err(invalid("member_labels", "no label has a letter or digit"));
         }
-        m.sort();
-        m.dedup();
-        m.truncate(MAX_MEMBERS);
         let planner = self.planner.clone();
         let (summary, acct) = tokio::task::spawn_blocking(move || {
             let mut acct = Accounting::default();

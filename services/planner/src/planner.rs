@@ -4,7 +4,7 @@
 //! An LLM answer that fails validation is retried once; a second failure, or a backend
 //! that is down, makes the heuristic answer that part, and the plan records why.
 
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::BTreeMap;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -39,13 +39,19 @@ pub struct Planner {
     pub config: PlannerConfig,
 }
 
-/// A group's members as the prompt shows them: its category names, as words, sanitized.
-pub fn members(group: &Node) -> Vec<String> {
-    let mut m: Vec<String> = group.label.split(", ").map(|s| sanitize_label(&words(s))).filter(|s| !s.is_empty()).collect();
+/// Member labels as a prompt shows them: THOR names as words, sanitized, sorted, unique,
+/// at most [`MAX_MEMBERS`].
+pub fn normalize_members<'a>(labels: impl IntoIterator<Item = &'a str>) -> Vec<String> {
+    let mut m: Vec<String> = labels.into_iter().map(|s| sanitize_label(&words(s))).filter(|s| !s.is_empty()).collect();
     m.sort();
     m.dedup();
     m.truncate(MAX_MEMBERS);
     m
+}
+
+/// A group's members: its label's category names.
+pub fn members(group: &Node) -> Vec<String> {
+    normalize_members(group.label.split(", "))
 }
 
 /// The heuristic D(c): the first two members, "sink and toaster area".
@@ -198,9 +204,4 @@ pub fn softmax(scores: impl Iterator<Item = (u64, f32)>) -> BTreeMap<u64, f32> {
     let max = v.iter().map(|s| s.1).fold(f32::NEG_INFINITY, f32::max);
     let z: f32 = v.iter().map(|s| (s.1 - max).exp()).sum();
     v.into_iter().map(|(id, s)| (id, (s - max).exp() / z)).collect()
-}
-
-/// Visited set helper for callers holding ids in a slice.
-pub fn visited_set(ids: &[u64]) -> BTreeSet<u64> {
-    ids.iter().copied().collect()
 }
