@@ -1,8 +1,16 @@
 //! Reference agents: `random` (uniform over the six actions, the paper's Random row) and
-//! `oracle` (the simulator's shortest-path expert, which must score SR = SPL = 100).
+//! `oracle` (the simulator's shortest-path expert, which must score SR = SPL = 100), and
+//! the learned `sage-nav` agent.
+
+use std::sync::Arc;
 
 use async_trait::async_trait;
-use domain::{Action, Episode, Result, SessionId, Simulator};
+use domain::{Action, Episode, ObserveOptions, Result, ServiceError, SessionId, Simulator};
+use planner::Planner;
+use policy::{Policy, Recurrent, Without};
+use scenegraph::{Embedder, NoiseConfig};
+
+use crate::navigator::Navigator;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -54,5 +62,58 @@ impl Agent for OracleAgent {
     fn reset(&mut self, _episode: &Episode) {}
     async fn act(&mut self, sim: &dyn Simulator, session: SessionId, episode: &Episode) -> Result<Action> {
         Ok(sim.shortest_path(session, episode.target).await?.next_action.unwrap_or(Action::Done))
+    }
+}
+
+/// SAGE-Nav: the learned policy driving every step, on inputs from the scene graph built
+/// online and the planner's waypoints (`crate::navigator`). Greedy unless `sample`.
+pub struct SageNavAgent {
+    net: Arc<Policy>,
+    encoder: Arc<dyn Embedder>,
+    planner: Arc<Planner>,
+    without: Without,
+    noise: NoiseConfig,
+    sample: bool,
+    seed: u64,
+    rng: ChaCha8Rng,
+    episode: Option<(Navigator, Recurrent)>,
+}
+
+impl SageNavAgent {
+    pub fn new(net: Arc<Policy>, encoder: Arc<dyn Embedder>, planner: Arc<Planner>, without: Without, noise: NoiseConfig, sample: bool, seed: u64) -> Self {
+        SageNavAgent { net, encoder, planner, without, noise, sample, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None }
+    }
+}
+
+fn internal(e: impl std::fmt::Display) -> ServiceError {
+    ServiceError::Internal(e.to_string())
+}
+
+#[async_trait]
+impl Agent for SageNavAgent {
+    fn name(&self) -> &'static str {
+        "sage-nav"
+    }
+    fn reset(&mut self, episode: &Episode) {
+        self.rng = ChaCha8Rng::seed_from_u64(self.seed ^ sim::fnv1a(episode.id.as_bytes()));
+        self.episode = None;
+    }
+    async fn act(&mut self, sim: &dyn Simulator, session: SessionId, episode: &Episode) -> Result<Action> {
+        let obs = sim.observe(session, ObserveOptions { resolution: 64, frame: false }).await?;
+        if self.episode.is_none() {
+            let nav = Navigator::new(self.encoder.clone(), episode.target, self.noise.clone(), sim::fnv1a(episode.id.as_bytes()), self.without)?;
+            self.episode = Some((nav, self.net.initial_state().map_err(internal)?));
+        }
+        let (nav, state) = self.episode.as_mut().expect("episode state");
+        let inputs = nav.perceive(&self.planner, &obs.features, &obs.pose)?;
+        let out = self.net.step(&inputs.visual, &inputs.graph, &inputs.waypoint, state, false).map_err(internal)?;
+        *state = out.state;
+        let i = if self.sample {
+            let probs: Vec<f32> = candle_nn::ops::softmax(&out.logits, 1).and_then(|p| p.flatten_all()?.to_vec1()).map_err(internal)?;
+            policy::sample_index(&probs, self.rng.random())
+        } else {
+            policy::argmax(&out.logits).map_err(internal)?
+        };
+        Ok(Action::ALL[i])
     }
 }

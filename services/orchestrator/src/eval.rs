@@ -22,6 +22,8 @@ pub struct EvalOptions {
     pub commit: String,
     pub episodes_version: String,
     pub noise: String,
+    /// For learned agents: the checkpoint (path, SHA-256), variant and planner.
+    pub policy: Option<Value>,
 }
 
 /// The result of an evaluation.
@@ -66,6 +68,7 @@ impl EvalReport {
                 "commit": self.options.commit,
                 "episodes_version": self.options.episodes_version,
                 "noise": self.options.noise,
+                "policy": self.options.policy,
             },
             "timing": {
                 "wall_s": (self.wall_s * 1000.0).round() / 1000.0,

@@ -9,11 +9,12 @@ pub mod episodes;
 pub mod explore;
 pub mod eval;
 pub mod metrics;
+pub mod navigator;
 pub mod prior;
 pub mod task;
 pub mod train;
 
-pub use agents::{Agent, OracleAgent, RandomAgent};
+pub use agents::{Agent, OracleAgent, RandomAgent, SageNavAgent};
 pub use episodes::{generate_episodes, load_episodes, stratified_subset, DEFAULT_SEED, EPISODES_VERSION};
 pub use eval::{evaluate, EvalOptions, EvalReport};
 pub use metrics::{Bucket, EpisodeMetrics, Summary};

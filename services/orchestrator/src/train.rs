@@ -1,42 +1,45 @@
 //! Training the policy, stage one: imitation of the shortest-path expert with DAgger.
 //!
-//! Each episode runs the whole control loop as at test time: observe → detect →
+//! Each episode runs the whole control loop as at test time ([`crate::navigator`]): observe → detect →
 //! integrate into a graph built online → plan (the heuristic planner, so training never
-//! waits on an LLM; replanned every [`REPLAN_EVERY`] steps and when the waypoint is
+//! waits on an LLM; replanned every [`crate::navigator::REPLAN_EVERY`] steps and when the waypoint is
 //! reached) → policy step. At every visited state the expert's action is recorded. The
-//! action taken is the expert's with probability β (decaying per iteration), else the
+//! action taken is the expert's with probability β (halving every `beta_half_life` episodes), else the
 //! policy's own, so later iterations learn to recover from the policy's mistakes. The
 //! loss is the cross-entropy against the expert over whole episodes, back-propagated
-//! through the LSTM. DAgger's dataset aggregation is not implemented yet: each update
-//! uses the latest episode only. Stage two, [`a3c`], fine-tunes with asynchronous workers.
+//! through the LSTM, on minibatches drawn from every episode collected so far (DAgger's
+//! dataset aggregation) while a collector thread keeps playing. Stage two, [`a3c`], fine-tunes with asynchronous workers.
 
-use std::collections::BTreeSet;
 use std::sync::Arc;
 use std::time::Instant;
 
 use candle::{Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
-use domain::{Action, Episode, ObserveOptions, ServiceError};
-use planner::{PlanRequest, Planner};
-use policy::{semantic_map, GraphInput, Policy, Recurrent, WaypointInput};
+use domain::{Action, CellStats, Episode, ObserveOptions, ServiceError};
+use planner::Planner;
+use policy::{semantic_map, GraphInput, Policy, Recurrent, WaypointInput, Without};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use scenegraph::{Embedder, GraphConfig, NoiseConfig, Perceiver, SceneGraph, SubgraphConfig};
+use scenegraph::{Embedder, NoiseConfig};
 use serde::Serialize;
 use sim::oracle::transition;
 use sim::SimulatorService;
 
-/// Steps between replans.
-pub const REPLAN_EVERY: u32 = 20;
-/// A waypoint this close (metres, on the floor) counts as reached.
-pub const WAYPOINT_REACHED_M: f32 = 1.0;
+use crate::navigator::{Inputs, Navigator};
 
-/// One recorded step: what the policy saw and what the expert did.
+/// One recorded step: what the policy saw (the visual cells, kept compact and expanded
+/// into F_v when trained on) and what the expert did.
 pub struct StepRecord {
-    pub visual: Vec<f32>,
+    pub cells: Vec<CellStats>,
     pub graph: GraphInput,
     pub waypoint: WaypointInput,
     pub expert: usize,
+}
+
+/// One recorded episode: the target's embedding and the steps.
+pub struct EpisodeRecord {
+    pub goal: Arc<[f32]>,
+    pub steps: Vec<StepRecord>,
 }
 
 /// One episode's outcome.
@@ -62,36 +65,42 @@ pub struct Harness<'a> {
     pub sim: &'a SimulatorService,
     pub encoder: &'a Arc<dyn Embedder>,
     pub planner: &'a Planner,
+    /// The variant's switches (H-GP and unseen-target reasoning act on the inputs).
+    pub without: Without,
 }
 
 /// What the policy sees at one step.
 pub struct Seen {
     pub visual: Vec<f32>,
+    /// The observation's cells F_v was built from.
+    pub cells: Vec<CellStats>,
     pub graph: GraphInput,
     pub waypoint: WaypointInput,
     /// The expert's action here (Done in a success state).
     pub expert: Action,
 }
 
-/// One episode's world as the control loop drives it: observe → detect → integrate →
-/// plan (heuristic; every [`REPLAN_EVERY`] steps or when the waypoint is reached), and
-/// the task's reward and termination (DESIGN.md §7).
+/// One episode's world as the control loop drives it: the simulator's state, the
+/// [`Navigator`] (perception, graph, plan), and the task's reward and termination
+/// (DESIGN.md §7).
 pub struct EpisodeEnv<'a> {
     sim: &'a SimulatorService,
-    encoder: &'a Arc<dyn Embedder>,
     planner: &'a Planner,
     ep: &'a Episode,
     scene: Arc<sim::Scene>,
     field: Arc<sim::oracle::DistanceField>,
     s: sim::State,
-    graph: SceneGraph,
-    perceiver: Perceiver,
-    q: Arc<[f32]>,
-    waypoints: Vec<(Vec<f32>, [f32; 3])>,
-    last_plan: Option<u32>,
+    nav: Navigator,
     pub t: u32,
     pub done: bool,
     pub success: bool,
+}
+
+impl EpisodeEnv<'_> {
+    /// The target's embedding.
+    pub fn goal(&self) -> Arc<[f32]> {
+        self.nav.goal()
+    }
 }
 
 /// The reward's distance coefficient λ.
@@ -99,28 +108,11 @@ pub const REWARD_LAMBDA: f32 = 0.1;
 
 impl<'a> EpisodeEnv<'a> {
     pub fn new(h: Harness<'a>, ep: &'a Episode) -> Result<Self, ServiceError> {
-        let Harness { sim, encoder, planner } = h;
-        let scene = sim.scenes_store().get(&ep.scene)?;
+        let scene = h.sim.scenes_store().get(&ep.scene)?;
         let field = scene.field(ep.target);
         let s = scene.state(&ep.start)?;
-        let q = encoder.embed(ep.target.name()).map_err(internal)?;
-        Ok(EpisodeEnv {
-            sim,
-            encoder,
-            planner,
-            ep,
-            scene,
-            field,
-            s,
-            graph: SceneGraph::new(GraphConfig::default(), encoder.clone()),
-            perceiver: Perceiver::new(NoiseConfig::off(), sim::fnv1a(ep.id.as_bytes())),
-            q,
-            waypoints: Vec::new(),
-            last_plan: None,
-            t: 0,
-            done: false,
-            success: false,
-        })
+        let nav = Navigator::new(h.encoder.clone(), ep.target, NoiseConfig::default_level(), sim::fnv1a(ep.id.as_bytes()), h.without)?;
+        Ok(EpisodeEnv { sim: h.sim, planner: h.planner, ep, scene, field, s, nav, t: 0, done: false, success: false })
     }
 
     /// Observes, updates the graph and the plan, and returns the policy's inputs.
@@ -128,28 +120,8 @@ impl<'a> EpisodeEnv<'a> {
         let world = &self.scene.world;
         let (features, _) = self.sim.observe_state(&self.scene, self.s, ObserveOptions { resolution: 64, frame: false })?;
         let pose = world.grid.pose(self.s);
-        let dets = self.perceiver.detect(&features, &pose);
-        self.graph.integrate(&pose, &dets, &features.scan).map_err(internal)?;
-        let sub = self.graph.subgraph(self.ep.target.name(), &SubgraphConfig::default()).map_err(internal)?;
-        let here = [pose.x, 0.0, pose.z];
-        self.waypoints.retain(|(_, p)| ((p[0] - here[0]).powi(2) + (p[2] - here[2]).powi(2)).sqrt() > WAYPOINT_REACHED_M);
-        if self.waypoints.is_empty() || self.last_plan.is_none_or(|p| self.t - p >= REPLAN_EVERY) {
-            let visited = BTreeSet::new();
-            let (plan, _) = self.planner.plan(&PlanRequest { target: self.ep.target, target_embedding: &self.q, subgraph: &sub, agent: here, visited: &visited });
-            let emb = |id: Option<u64>| id.and_then(|id| sub.nodes.iter().find(|n| n.node.id == id)).map(|n| n.node.embedding.clone());
-            self.waypoints = plan.waypoints.iter().map(|w| (if w.is_virtual { self.q.to_vec() } else { emb(w.node).unwrap_or_else(|| self.q.to_vec()) }, w.position)).collect();
-            self.last_plan = Some(self.t);
-        }
-        let waypoint = match self.waypoints.first() {
-            Some((e, p)) => WaypointInput::new(e, &pose, *p),
-            None => WaypointInput::target_only(&self.q),
-        };
-        Ok(Seen {
-            visual: semantic_map(&features, self.encoder.as_ref()).map_err(internal)?,
-            graph: GraphInput::from_subgraph(&sub, &pose, self.encoder.dim()),
-            waypoint,
-            expert: self.field.expert(world, self.s).unwrap_or(Action::Done),
-        })
+        let Inputs { visual, cells, graph, waypoint } = self.nav.perceive(self.planner, &features, &pose)?;
+        Ok(Seen { visual, cells, graph, waypoint, expert: self.field.expert(world, self.s).unwrap_or(Action::Done) })
     }
 
     /// Takes an action; returns the reward
@@ -182,109 +154,267 @@ pub fn run_episode(
     ep: &Episode,
     beta: f32,
     rng: &mut ChaCha8Rng,
-    mut record: Option<&mut Vec<StepRecord>>,
+    mut record: Option<&mut EpisodeRecord>,
 ) -> Result<Outcome, ServiceError> {
     let mut env = EpisodeEnv::new(h, ep)?;
+    if let Some(r) = record.as_deref_mut() {
+        r.goal = env.goal();
+    }
     let mut state: Recurrent = net.initial_state().map_err(internal)?;
     while !env.done {
         let seen = env.observe()?;
         let out = net.step(&seen.visual, &seen.graph, &seen.waypoint, &state, false).map_err(internal)?;
         state = out.state;
-        let action = if rng.random::<f32>() < beta { seen.expert } else { Action::ALL[policy::argmax(&out.logits).map_err(internal)?] };
+        let mut action = if rng.random::<f32>() < beta { seen.expert } else { Action::ALL[policy::argmax(&out.logits).map_err(internal)?] };
+        // While recording, a premature Done is labelled and overridden by the expert's
+        // action instead of ending the episode: otherwise the data would hold few states
+        // past the expert's typical episode length, and the policy learns to stop by the clock.
+        if record.is_some() && action == Action::Done && seen.expert != Action::Done {
+            action = seen.expert;
+        }
         let expert = action_index(seen.expert);
         if let Some(r) = record.as_deref_mut() {
-            r.push(StepRecord { visual: seen.visual, graph: seen.graph, waypoint: seen.waypoint, expert });
+            r.steps.push(StepRecord { cells: seen.cells, graph: seen.graph, waypoint: seen.waypoint, expert });
         }
         env.step(action);
     }
     Ok(Outcome { episode: ep.id.clone(), success: env.success, steps: env.t })
 }
 
-/// Cross-entropy of the policy against the expert over one episode's steps, unrolled
-/// through the LSTM from its initial state.
-pub fn episode_loss(net: &Policy, steps: &[StepRecord]) -> candle::Result<Tensor> {
+/// Summed cross-entropy of the policy against the expert over one episode's steps,
+/// unrolled through the LSTM from its initial state.
+pub fn episode_loss_sum(net: &Policy, encoder: &dyn Embedder, ep: &EpisodeRecord) -> candle::Result<Tensor> {
     let mut state = net.initial_state()?;
-    let mut logits = Vec::with_capacity(steps.len());
-    for r in steps {
-        let out = net.step(&r.visual, &r.graph, &r.waypoint, &state, true)?;
+    let mut logits = Vec::with_capacity(ep.steps.len());
+    for r in &ep.steps {
+        let visual = semantic_map(&r.cells, encoder, &ep.goal).map_err(candle::Error::wrap)?;
+        let out = net.step(&visual, &r.graph, &r.waypoint, &state, true)?;
         state = out.state;
         logits.push(out.logits);
     }
     let logits = Tensor::cat(&logits, 0)?;
-    let targets: Vec<u32> = steps.iter().map(|r| r.expert as u32).collect();
-    candle_nn::loss::cross_entropy(&logits, &Tensor::new(targets.as_slice(), &Device::Cpu)?)
+    let targets: Vec<u32> = ep.steps.iter().map(|r| r.expert as u32).collect();
+    candle_nn::loss::cross_entropy(&logits, &Tensor::new(targets.as_slice(), &Device::Cpu)?)? * ep.steps.len() as f64
 }
 
 /// Settings of the imitation stage.
 #[derive(Debug, Clone, Serialize)]
 pub struct DaggerConfig {
-    pub iterations: usize,
-    pub episodes_per_iteration: usize,
-    /// β at iteration i is `beta0 · decay^i`.
-    pub beta0: f32,
-    pub decay: f32,
+    /// Stop after collecting this many episodes …
+    pub max_episodes: usize,
+    /// … or after this many seconds of wall clock, whichever comes first.
+    pub seconds: f64,
+    /// β (the chance the expert's action is taken) halves every this many episodes.
+    pub beta_half_life: f64,
     pub lr: f64,
+    /// Episodes per gradient step, drawn uniformly from the aggregated dataset.
+    pub batch_episodes: usize,
+    /// The dataset keeps at most this many steps (oldest episodes dropped first).
+    pub buffer_steps: usize,
+    /// Validate the policy alone on the validation episodes every this many collected episodes.
+    pub validate_every: usize,
+    /// Steps trained on per step collected: the collector waits when it runs ahead.
+    pub replay: f64,
+    /// Learner threads, each computing gradients on its own minibatch and applying
+    /// them to the shared weights under the optimizer's lock.
+    pub learners: usize,
     pub seed: u64,
 }
 
-/// What one iteration measured.
-#[derive(Debug, Clone, Serialize)]
-pub struct IterationReport {
-    pub iteration: usize,
-    pub beta: f32,
-    pub steps: usize,
-    pub mean_loss: f32,
-    pub rollout_steps_per_s: f64,
-    pub train_steps_per_s: f64,
-    /// Success rate of this iteration's episodes (expert and policy actions mixed by β).
-    pub rollout_success: f32,
+impl Default for DaggerConfig {
+    fn default() -> Self {
+        DaggerConfig { max_episodes: 2000, seconds: 3600.0, beta_half_life: 150.0, lr: 1e-3, batch_episodes: 4, buffer_steps: 60_000, validate_every: 200, replay: 2.0, learners: 2, seed: 1 }
+    }
 }
 
-/// DAgger over `episodes` (cycled), calling `progress` after each iteration.
+/// A progress report, written after every validation and at the end.
+#[derive(Debug, Clone, Serialize)]
+pub struct DaggerReport {
+    pub seconds: f64,
+    pub episodes: usize,
+    pub steps_collected: usize,
+    pub updates: usize,
+    pub beta: f32,
+    /// Mean per-step cross-entropy of the updates since the last report.
+    pub mean_loss: f32,
+    /// Success of the episodes collected since the last report (β-mixed actions).
+    pub rollout_success: f32,
+    /// Success of the policy alone on the validation episodes.
+    pub val_sr: f32,
+    pub rollout_steps_per_s: f64,
+    pub train_steps_per_s: f64,
+}
+
+/// The aggregated dataset.
+#[derive(Default)]
+struct Dataset {
+    episodes: std::collections::VecDeque<Arc<EpisodeRecord>>,
+    steps: usize,
+}
+
+/// Accumulators between two reports.
+#[derive(Default)]
+struct Window {
+    loss_sum: f64,
+    loss_steps: usize,
+    train_s: f64,
+    rollout_steps: usize,
+    rollout_s: f64,
+    rollout_episodes: usize,
+    rollout_successes: usize,
+}
+
+/// DAgger with dataset aggregation. A collector plays episodes (the expert's
+/// action with probability β, else the policy's greedy one; the expert's label is
+/// recorded at every state) into a bounded dataset of whole episodes, while learner
+/// threads take gradient steps on minibatches drawn from all of it, `replay` steps
+/// trained per step collected. Every
+/// `validate_every` episodes the collector measures the policy alone on `val`; the
+/// weights with the best validation SR are restored at the end. `progress` sees each
+/// report as it is made.
 pub fn dagger(
     h: Harness<'_>,
     net: &Policy,
     vars: &candle_nn::VarMap,
     episodes: &[Episode],
+    val: &[Episode],
     cfg: &DaggerConfig,
-    mut progress: impl FnMut(&IterationReport),
-) -> Result<Vec<IterationReport>, ServiceError> {
-    let mut opt = AdamW::new(vars.all_vars(), ParamsAdamW { lr: cfg.lr, weight_decay: 0.0, ..Default::default() }).map_err(internal)?;
-    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
-    let mut reports = Vec::new();
-    let mut next = 0usize;
-    for it in 0..cfg.iterations {
-        let beta = cfg.beta0 * cfg.decay.powi(it as i32);
-        let (mut steps, mut loss_sum, mut successes) = (0usize, 0.0f32, 0usize);
-        let (mut rollout_s, mut train_s) = (0.0f64, 0.0f64);
-        for _ in 0..cfg.episodes_per_iteration {
-            let ep = &episodes[next % episodes.len()];
-            next += 1;
-            let mut rec = Vec::new();
-            let t0 = Instant::now();
-            let o = run_episode(h, net, ep, beta, &mut rng, Some(&mut rec))?;
-            rollout_s += t0.elapsed().as_secs_f64();
-            successes += usize::from(o.success);
-            let t1 = Instant::now();
-            let loss = episode_loss(net, &rec).map_err(internal)?;
-            opt.backward_step(&loss).map_err(internal)?;
-            train_s += t1.elapsed().as_secs_f64();
-            loss_sum += loss.to_scalar::<f32>().map_err(internal)? * rec.len() as f32;
-            steps += rec.len();
-        }
-        let r = IterationReport {
-            iteration: it,
+    progress: impl Fn(&DaggerReport) + Sync,
+) -> Result<Vec<DaggerReport>, ServiceError> {
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+    use std::sync::Mutex;
+    let opt = Mutex::new(AdamW::new(vars.all_vars(), ParamsAdamW { lr: cfg.lr, weight_decay: 0.0, ..Default::default() }).map_err(internal)?);
+    let trained = AtomicUsize::new(0);
+    let data = Mutex::new(Dataset::default());
+    let window = Mutex::new(Window::default());
+    let stop = AtomicBool::new(false);
+    let updates = AtomicUsize::new(0);
+    let reports = Mutex::new(Vec::new());
+    let best: Mutex<Option<(f32, Vec<Tensor>)>> = Mutex::new(None);
+    let t0 = Instant::now();
+    let snapshot = || -> candle::Result<Vec<Tensor>> { vars.all_vars().iter().map(|v| v.as_tensor().copy()).collect() };
+    let report = |episodes: usize, steps: usize, beta: f32, val_sr: f32| {
+        let mut w = window.lock().expect("window lock");
+        let r = DaggerReport {
+            seconds: t0.elapsed().as_secs_f64(),
+            episodes,
+            steps_collected: steps,
+            updates: updates.load(Ordering::Relaxed),
             beta,
-            steps,
-            mean_loss: loss_sum / steps.max(1) as f32,
-            rollout_steps_per_s: steps as f64 / rollout_s.max(1e-9),
-            train_steps_per_s: steps as f64 / train_s.max(1e-9),
-            rollout_success: successes as f32 / cfg.episodes_per_iteration.max(1) as f32,
+            mean_loss: (w.loss_sum / w.loss_steps.max(1) as f64) as f32,
+            rollout_success: w.rollout_successes as f32 / w.rollout_episodes.max(1) as f32,
+            val_sr,
+            rollout_steps_per_s: w.rollout_steps as f64 / w.rollout_s.max(1e-9),
+            train_steps_per_s: w.loss_steps as f64 / w.train_s.max(1e-9),
         };
+        *w = Window::default();
         progress(&r);
-        reports.push(r);
+        reports.lock().expect("reports lock").push(r);
+    };
+    let validate = || -> Result<f32, ServiceError> {
+        let outcomes = evaluate_policy(h, net, val, cfg.seed)?;
+        let sr = outcomes.iter().filter(|o| o.success).count() as f32 / outcomes.len().max(1) as f32;
+        let mut b = best.lock().expect("best lock");
+        if b.as_ref().is_none_or(|(s, _)| sr > *s) {
+            *b = Some((sr, snapshot().map_err(internal)?));
+        }
+        Ok(sr)
+    };
+    let collector = || -> Result<(), ServiceError> {
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+        let (mut n, mut steps) = (0usize, 0usize);
+        let beta = |n: usize| 0.5f64.powf(n as f64 / cfg.beta_half_life.max(1e-9)) as f32;
+        while n < cfg.max_episodes && t0.elapsed().as_secs_f64() < cfg.seconds {
+            // Let the learners catch up (the first minibatch is collected freely).
+            let warmup = cfg.batch_episodes;
+            if n > warmup && steps as f64 * cfg.replay > trained.load(Ordering::Relaxed) as f64 {
+                std::thread::sleep(std::time::Duration::from_millis(20));
+                continue;
+            }
+            let ep = &episodes[n % episodes.len()];
+            let mut rec = EpisodeRecord { goal: Arc::from(Vec::new()), steps: Vec::new() };
+            let t = Instant::now();
+            let o = run_episode(h, net, ep, beta(n), &mut rng, Some(&mut rec))?;
+            {
+                let mut w = window.lock().expect("window lock");
+                w.rollout_s += t.elapsed().as_secs_f64();
+                w.rollout_steps += rec.steps.len();
+                w.rollout_episodes += 1;
+                w.rollout_successes += usize::from(o.success);
+            }
+            n += 1;
+            steps += rec.steps.len();
+            {
+                let mut d = data.lock().expect("dataset lock");
+                d.steps += rec.steps.len();
+                d.episodes.push_back(Arc::new(rec));
+                while d.steps > cfg.buffer_steps && d.episodes.len() > 1 {
+                    let old = d.episodes.pop_front().expect("non-empty");
+                    d.steps -= old.steps.len();
+                }
+            }
+            if cfg.validate_every > 0 && n % cfg.validate_every == 0 {
+                let sr = validate()?;
+                report(n, steps, beta(n), sr);
+            }
+        }
+        let sr = validate()?;
+        report(n, steps, beta(n), sr);
+        Ok(())
+    };
+    let learner = |id: u64| -> Result<(), ServiceError> {
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5eed ^ id.wrapping_mul(7919));
+        while !stop.load(Ordering::Relaxed) {
+            let batch: Vec<Arc<EpisodeRecord>> = {
+                let d = data.lock().expect("dataset lock");
+                if d.episodes.len() < cfg.batch_episodes.max(1) {
+                    Vec::new()
+                } else {
+                    (0..cfg.batch_episodes.max(1)).map(|_| d.episodes[rng.random_range(0..d.episodes.len())].clone()).collect()
+                }
+            };
+            if batch.is_empty() {
+                std::thread::sleep(std::time::Duration::from_millis(20));
+                continue;
+            }
+            let t = Instant::now();
+            let n: usize = batch.iter().map(|e| e.steps.len()).sum();
+            let mut total: Option<Tensor> = None;
+            for e in batch.iter().filter(|e| !e.steps.is_empty()) {
+                let l = episode_loss_sum(net, h.encoder.as_ref(), e).map_err(internal)?;
+                total = Some(match total {
+                    Some(t) => (t + l).map_err(internal)?,
+                    None => l,
+                });
+            }
+            let Some(total) = total else { continue };
+            let loss = (total / n.max(1) as f64).map_err(internal)?;
+            let grads = loss.backward().map_err(internal)?;
+            opt.lock().expect("optimizer lock").step(&grads).map_err(internal)?;
+            updates.fetch_add(1, Ordering::Relaxed);
+            trained.fetch_add(n, Ordering::Relaxed);
+            let mut w = window.lock().expect("window lock");
+            w.loss_sum += loss.to_scalar::<f32>().map_err(internal)? as f64 * n as f64;
+            w.loss_steps += n;
+            w.train_s += t.elapsed().as_secs_f64();
+        }
+        Ok(())
+    };
+    let (c, l) = std::thread::scope(|scope| {
+        let learner = &learner;
+        let ls: Vec<_> = (0..cfg.learners.max(1) as u64).map(|i| scope.spawn(move || learner(i))).collect();
+        let c = collector();
+        stop.store(true, Ordering::Relaxed);
+        (c, ls.into_iter().map(|l| l.join().expect("learner thread")).collect::<Result<Vec<()>, _>>())
+    });
+    c?;
+    l?;
+    if let Some((_, weights)) = best.into_inner().expect("best lock") {
+        for (v, w) in vars.all_vars().iter().zip(weights) {
+            v.set(&w).map_err(internal)?;
+        }
     }
-    Ok(reports)
+    Ok(reports.into_inner().expect("reports lock"))
 }
 
 /// Success rate of the policy alone (β = 0) over `episodes`.
@@ -324,19 +454,6 @@ pub struct A3cReport {
     pub mean_return: f32,
     pub steps_per_s: f64,
     pub seconds: f64,
-}
-
-/// Samples an action index from logits.
-fn sample(probs: &[f32], rng: &mut ChaCha8Rng) -> usize {
-    let u: f32 = rng.random();
-    let mut acc = 0.0;
-    for (i, p) in probs.iter().enumerate() {
-        acc += p;
-        if u < acc {
-            return i;
-        }
-    }
-    probs.len() - 1
 }
 
 /// One n-step segment's loss: policy gradient with the advantage, value regression to
@@ -397,7 +514,7 @@ pub fn a3c(
                                 let seen = env.observe()?;
                                 let out = net.step(&seen.visual, &seen.graph, &seen.waypoint, &state, true).map_err(internal)?;
                                 let probs: Vec<f32> = candle_nn::ops::softmax(&out.logits, 1).and_then(|p| p.flatten_all()?.to_vec1()).map_err(internal)?;
-                                let a = sample(&probs, &mut rng);
+                                let a = policy::sample_index(&probs, rng.random());
                                 let r = env.step(Action::ALL[a]);
                                 ret += r;
                                 logits.push(out.logits);

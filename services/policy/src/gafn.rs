@@ -2,16 +2,24 @@
 //!
 //! F_v (the 49 visual cells) and HSGE's tokens are projected to 128-D;
 //! `F_a = CrossAttn(Q = F_v, K = V = tokens)`; per cell `α_t = cos(F_v, E_w)`;
-//! `λ = σ(MLP([F_v; F_a; E_w; α_t]))·(1 − η·σ(κ·α_t))`; `F_f = λ⊙F_v + (1−λ)⊙F_a`,
-//! mean-pooled over the cells and projected to the 64-D output. The attention runs
+//! `λ = σ(MLP([F_v; F_a; E_w; α_t]))·(1 − η·σ(κ·α_t))`; `F_f = λ⊙F_v + (1−λ)⊙F_a`;
+//! each cell of F_f squeezed to [`CELL_CODE`] values and the 7×7 layout flattened and
+//! projected to the 64-D output. Flattening, not mean pooling, keeps *where* in the view
+//! a cell is: mean pooling would dilute the one cell that shows the target 49-fold and
+//! forget whether it is to the left or the right. The attention runs
 //! over four keys (three level pools and the waypoint), not one: over a single key
 //! softmax is 1 and cross-attention would be the identity.
 
 use candle::{Module, Result, Tensor, D};
 use candle_nn::{linear, Linear, VarBuilder};
 
+/// Values per cell kept when F_f is flattened.
+pub const CELL_CODE: usize = 8;
+
 pub struct GafnConfig {
     pub visual_dim: usize,
+    /// Cells of F_v (49).
+    pub cells: usize,
     pub token_dim: usize,
     pub e_w_dim: usize,
     pub width: usize,
@@ -22,6 +30,11 @@ pub struct GafnConfig {
     pub kappa: f64,
 }
 
+/// The alignment penalty `1 − η·σ(κ·α)`, elementwise.
+pub fn damping(alignment: &Tensor, eta: f64, kappa: f64) -> Result<Tensor> {
+    1.0 - (candle_nn::ops::sigmoid(&(alignment * kappa)?)? * eta)?
+}
+
 pub struct Gafn {
     q: Linear,
     k: Linear,
@@ -30,6 +43,7 @@ pub struct Gafn {
     e_w: Linear,
     gate1: Linear,
     gate2: Linear,
+    squeeze: Linear,
     out: Linear,
     width: usize,
     eta: f64,
@@ -59,11 +73,21 @@ impl Gafn {
             e_w: linear(c.e_w_dim, w, vb.pp("e_w"))?,
             gate1: linear(3 * w + 1, w, vb.pp("gate1"))?,
             gate2: linear(w, w, vb.pp("gate2"))?,
-            out: linear(w, c.out, vb.pp("out"))?,
+            squeeze: linear(w, CELL_CODE, vb.pp("squeeze"))?,
+            out: linear(c.cells * CELL_CODE, c.out, vb.pp("out"))?,
             width: w,
             eta: c.eta,
             kappa: c.kappa,
         })
+    }
+
+    /// λ = σ(MLP([F_v; F_a; E_w; α_t]))·(1 − η·σ(κ·α_t)), `(cells, width)`, from the
+    /// projected `f_v`, `f_a` (`(cells, width)`), `e` (`(1, width)`) and `alignment` (`(cells, 1)`).
+    pub fn gate(&self, f_v: &Tensor, f_a: &Tensor, e: &Tensor, alignment: &Tensor) -> Result<Tensor> {
+        let cells = f_v.dim(0)?;
+        let gate_in = Tensor::cat(&[f_v, f_a, &e.broadcast_as((cells, self.width))?.contiguous()?, alignment], D::Minus1)?;
+        let raw = candle_nn::ops::sigmoid(&self.gate2.forward(&self.gate1.forward(&gate_in)?.relu()?)?)?;
+        raw.broadcast_mul(&damping(alignment, self.eta, self.kappa)?)
     }
 
     /// `visual`: `(cells, visual_dim)`; `tokens`: `(k, token_dim)`; `e_w`: `(1, e_w_dim)`.
@@ -80,14 +104,10 @@ impl Gafn {
         let dot = f_v.broadcast_mul(&e)?.sum_keepdim(D::Minus1)?;
         let norms = f_v.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?.broadcast_mul(&e.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?)?;
         let alignment = (dot / (norms + 1e-6)?)?; // (cells, 1)
-        let cells = f_v.dim(0)?;
-        let gate_in = Tensor::cat(&[&f_v, &f_a, &e.broadcast_as((cells, self.width))?.contiguous()?, &alignment], D::Minus1)?;
-        let raw = candle_nn::ops::sigmoid(&self.gate2.forward(&self.gate1.forward(&gate_in)?.relu()?)?)?;
-        let damp = (1.0 - (candle_nn::ops::sigmoid(&(&alignment * self.kappa)?)? * self.eta)?)?; // (cells, 1)
-        let gate = raw.broadcast_mul(&damp)?;
+        let gate = self.gate(&f_v, &f_a, &e, &alignment)?;
         let one_minus = (1.0 - &gate)?;
         let fused = ((&gate * &f_v)? + (one_minus * &f_a)?)?;
-        let fused = self.out.forward(&fused.mean_keepdim(0)?)?;
+        let fused = self.out.forward(&self.squeeze.forward(&fused)?.flatten_all()?.unsqueeze(0)?)?;
         Ok(GafnOut { fused, gate, alignment, attention })
     }
 }

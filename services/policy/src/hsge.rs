@@ -68,24 +68,31 @@ impl Norm {
     }
 }
 
-struct RgcnLayer {
+/// One R-GCN layer: `m_i = W_self·h_i + b + Σ_r W_r · mean_{j ∈ N_r(i)} h_j`, then
+/// LayerNorm → ReLU → Dropout.
+pub struct RgcnLayer {
     relations: Vec<Linear>,
     self_loop: Linear,
     norm: Norm,
 }
 
 impl RgcnLayer {
-    fn new(dim: usize, vb: VarBuilder) -> Result<Self> {
+    pub fn new(dim: usize, vb: VarBuilder) -> Result<Self> {
         let relations = (0..RELATIONS).map(|r| linear_no_bias(dim, dim, vb.pp(format!("rel{r}")))).collect::<Result<_>>()?;
         Ok(RgcnLayer { relations, self_loop: linear(dim, dim, vb.pp("self"))?, norm: Norm::new(dim, vb.pp("norm"))? })
     }
 
-    fn forward(&self, h: &Tensor, adj: &Tensor, dropout: f32, train: bool) -> Result<Tensor> {
+    /// The messages `m`, before normalization: `h` is `(n, dim)`, `adj` from [`adjacency`].
+    pub fn messages(&self, h: &Tensor, adj: &Tensor) -> Result<Tensor> {
         let mut m = self.self_loop.forward(h)?;
         for (r, w) in self.relations.iter().enumerate() {
             m = (m + adj.get(r)?.matmul(&w.forward(h)?)?)?;
         }
-        let out = self.norm.forward(&m)?.relu()?;
+        Ok(m)
+    }
+
+    pub fn forward(&self, h: &Tensor, adj: &Tensor, dropout: f32, train: bool) -> Result<Tensor> {
+        let out = self.norm.forward(&self.messages(h, adj)?)?.relu()?;
         if train && dropout > 0.0 { candle_nn::ops::dropout(&out, dropout) } else { Ok(out) }
     }
 }

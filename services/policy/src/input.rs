@@ -6,13 +6,14 @@
 //! DESIGN.md §6 asks: absolute room coordinates tell a step nothing about which way to
 //! turn, while "1.2 m ahead, 0.5 m to the left" does.
 
-use domain::{Features, Pose, FEATURE_GRID};
+use domain::{CellStats, Pose, FEATURE_GRID};
 use scenegraph::{Embedder, Level, Relation, Subgraph};
 
 /// Width of ψ(p).
 pub const POS_DIM: usize = 32;
-/// Depth statistics appended to each visual cell: mean, min, and hit fraction.
-pub const DEPTH_STATS: usize = 3;
+/// Statistics appended to each visual cell's embedding: mean depth, min depth, the
+/// fraction of the cell covered, and its goal relevance.
+pub const CELL_STATS: usize = 4;
 /// Cells of F_v.
 pub const CELLS: usize = FEATURE_GRID * FEATURE_GRID;
 
@@ -99,21 +100,29 @@ impl WaypointInput {
 }
 
 /// F_v: per cell, the coverage-weighted mean embedding of the categories seen in it
-/// (walls and floor included: they say where free space is),
-/// then mean depth / 5 m, min depth / 5 m and the fraction of the cell covered —
-/// `CELLS × (dim + 3)`, row-major. The frozen analogue of CLIP's 7×7 patch grid.
-pub fn semantic_map(features: &Features, embedder: &dyn Embedder) -> scenegraph::Result<Vec<f32>> {
+/// (walls and floor included: they say where free space is), then mean depth / 5 m,
+/// min depth / 5 m, the fraction of the cell covered, and the cell's *goal relevance*
+/// `Σ_c share_c · max(cos(e_c, q), 0)⁴` for the target embedding `q` —
+/// `CELLS × (dim + 4)`, row-major. The frozen analogue of CLIP's 7×7 patch grid plus the
+/// goal-similarity map CLIP-based navigators compute from it; the fourth power keeps a
+/// related category (cosine ≈ 0.5 → 0.06) well below the target itself (1.0).
+pub fn semantic_map(cells: &[CellStats], embedder: &dyn Embedder, goal: &[f32]) -> scenegraph::Result<Vec<f32>> {
     let dim = embedder.dim();
-    let mut out = Vec::with_capacity(CELLS * (dim + DEPTH_STATS));
+    let goal_norm = goal.iter().map(|g| g * g).sum::<f32>().sqrt().max(1e-6);
+    let mut out = Vec::with_capacity(CELLS * (dim + CELL_STATS));
     for i in 0..CELLS {
         let mut v = vec![0.0f32; dim];
-        let (mut covered, mut depth_mean, mut depth_min) = (0.0f32, 0.0, 0.0);
-        if let Some(cell) = features.cells.get(i) {
+        let (mut covered, mut relevance, mut depth_mean, mut depth_min) = (0.0f32, 0.0f32, 0.0, 0.0);
+        if let Some(cell) = cells.get(i) {
             for &(cat, share) in &cell.coverage {
                 let e = embedder.embed(cat.name())?;
-                for (a, b) in v.iter_mut().zip(e.iter()) {
+                let (mut dot, mut norm) = (0.0f32, 0.0f32);
+                for ((a, b), g) in v.iter_mut().zip(e.iter()).zip(goal.iter().chain(std::iter::repeat(&0.0))) {
                     *a += share * b;
+                    dot += b * g;
+                    norm += b * b;
                 }
+                relevance += share * (dot / (norm.sqrt().max(1e-6) * goal_norm)).max(0.0).powi(4);
                 covered += share;
             }
             if covered > 0.0 {
@@ -123,7 +132,7 @@ pub fn semantic_map(features: &Features, embedder: &dyn Embedder) -> scenegraph:
             depth_min = cell.depth_min / 5.0;
         }
         out.extend_from_slice(&v);
-        out.extend_from_slice(&[depth_mean, depth_min, covered.min(1.0)]);
+        out.extend_from_slice(&[depth_mean, depth_min, covered.min(1.0), relevance.min(1.0)]);
     }
     Ok(out)
 }

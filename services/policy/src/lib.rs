@@ -1,11 +1,14 @@
 //! The learned policy of SAGE-Nav (§IV-C–E, DESIGN.md §6): the HSGE R-GCN encoder, the
 //! GAFN gated fusion and a 2-layer LSTM actor-critic, in candle.
 
+pub mod checkpoint;
 pub mod clip;
 pub mod gafn;
+pub mod grpc;
 pub mod hsge;
 pub mod input;
 pub mod model;
 
+pub use checkpoint::{Checkpoint, CheckpointError};
 pub use input::{egocentric, position_code, semantic_map, GraphInput, GraphNode, WaypointInput, CELLS, POS_DIM};
-pub use model::{argmax, fresh, Policy, PolicyConfig, Recurrent, StepOut, Without, ACTIONS};
+pub use model::{argmax, fresh, sample_index, Policy, PolicyConfig, Recurrent, StepOut, Without, ACTIONS};

@@ -12,9 +12,9 @@ use candle_nn::rnn::{LSTMConfig, LSTMState, LSTM, RNN};
 use candle_nn::{linear, Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
-use crate::gafn::{Gafn, GafnConfig};
+use crate::gafn::{Gafn, GafnConfig, CELL_CODE};
 use crate::hsge::Hsge;
-use crate::input::{GraphInput, WaypointInput, CELLS, DEPTH_STATS, POS_DIM};
+use crate::input::{GraphInput, WaypointInput, CELLS, CELL_STATS, POS_DIM};
 
 /// The modules a variant goes without (Table IV; combinable).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -86,9 +86,9 @@ impl PolicyConfig {
         self.embed_dim + POS_DIM
     }
 
-    /// Visual cell width: embedding plus depth statistics.
+    /// Visual cell width: embedding plus the cell statistics.
     pub fn visual_dim(&self) -> usize {
-        self.embed_dim + DEPTH_STATS
+        self.embed_dim + CELL_STATS
     }
 }
 
@@ -136,9 +136,9 @@ impl Policy {
         // Without HSGE, E_w is the waypoint projection's width.
         let e_w_dim = if c.without.hsge { c.hidden } else { c.e_w_dim };
         let (gafn, concat) = if c.without.gafn {
-            (None, Some((linear(c.visual_dim(), c.fusion_width, vb.pp("concat_visual"))?, linear(c.fusion_width + e_w_dim, c.fused_dim, vb.pp("concat_out"))?)))
+            (None, Some((linear(c.visual_dim(), CELL_CODE, vb.pp("concat_visual"))?, linear(CELLS * CELL_CODE + e_w_dim, c.fused_dim, vb.pp("concat_out"))?)))
         } else {
-            let g = GafnConfig { visual_dim: c.visual_dim(), token_dim: c.hidden, e_w_dim, width: c.fusion_width, out: c.fused_dim, eta: c.eta, kappa: c.kappa };
+            let g = GafnConfig { visual_dim: c.visual_dim(), cells: CELLS, token_dim: c.hidden, e_w_dim, width: c.fusion_width, out: c.fused_dim, eta: c.eta, kappa: c.kappa };
             (Some(Gafn::new(&g, vb.pp("gafn"))?), None)
         };
         let lstm_in = c.fused_dim + e_w_dim;
@@ -156,8 +156,9 @@ impl Policy {
         Ok(Recurrent { layers: [self.lstm[0].zero_state(1)?, self.lstm[1].zero_state(1)?] })
     }
 
-    /// One control step. `visual` is F_v, `CELLS × visual_dim` values, row-major.
-    pub fn step(&self, visual: &[f32], graph: &GraphInput, waypoint: &WaypointInput, state: &Recurrent, train: bool) -> Result<StepOut> {
+    /// The LSTM's input for one step, `(1, fused + e_w)`: HSGE and GAFN (or their
+    /// ablation stand-ins) over one sample. `visual` is F_v, `CELLS × visual_dim`, row-major.
+    pub fn features(&self, visual: &[f32], graph: &GraphInput, waypoint: &WaypointInput, train: bool) -> Result<Tensor> {
         let c = &self.config;
         if visual.len() != CELLS * c.visual_dim() {
             candle::bail!("visual has {} values, expected {} × {}", visual.len(), CELLS, c.visual_dim());
@@ -184,21 +185,73 @@ impl Policy {
         let fused = match (&self.gafn, &self.concat) {
             (Some(g), _) => g.forward(&f_v, &tokens, &e_w)?.fused,
             (None, Some((vis, out))) => {
-                let v = vis.forward(&f_v)?.mean_keepdim(0)?;
+                let v = vis.forward(&f_v)?.flatten_all()?.unsqueeze(0)?;
                 out.forward(&Tensor::cat(&[&v, &e_w], D::Minus1)?)?
             }
             _ => candle::bail!("policy built without a fusion"),
         };
-        let x = Tensor::cat(&[&fused, &e_w], D::Minus1)?;
-        let s0 = self.lstm[0].step(&x, &state.layers[0])?;
-        let s1 = self.lstm[1].step(&s0.h, &state.layers[1])?;
-        Ok(StepOut { logits: self.pi.forward(&s1.h)?, value: self.v.forward(&s1.h)?, state: Recurrent { layers: [s0, s1] } })
+        Tensor::cat(&[&fused, &e_w], D::Minus1)
+    }
+
+    /// The recurrent core and the heads over a batch: `x` is `(B, fused + e_w)`, one
+    /// state per row (each `(1, lstm)`).
+    fn core(&self, x: &Tensor, states: &[&Recurrent]) -> Result<Vec<StepOut>> {
+        let stack = |layer: usize, h: bool| -> Result<Tensor> {
+            let parts: Vec<&Tensor> = states.iter().map(|s| if h { &s.layers[layer].h } else { &s.layers[layer].c }).collect();
+            Tensor::cat(&parts, 0)
+        };
+        let s0 = LSTMState { h: stack(0, true)?, c: stack(0, false)? };
+        let s1 = LSTMState { h: stack(1, true)?, c: stack(1, false)? };
+        let s0 = self.lstm[0].step(x, &s0)?;
+        let s1 = self.lstm[1].step(&s0.h, &s1)?;
+        let (logits, value) = (self.pi.forward(&s1.h)?, self.v.forward(&s1.h)?);
+        (0..states.len())
+            .map(|i| {
+                let row = |t: &Tensor| t.narrow(0, i, 1);
+                Ok(StepOut {
+                    logits: row(&logits)?,
+                    value: row(&value)?,
+                    state: Recurrent { layers: [LSTMState { h: row(&s0.h)?, c: row(&s0.c)? }, LSTMState { h: row(&s1.h)?, c: row(&s1.c)? }] },
+                })
+            })
+            .collect()
+    }
+
+    /// One control step of one episode.
+    pub fn step(&self, visual: &[f32], graph: &GraphInput, waypoint: &WaypointInput, state: &Recurrent, train: bool) -> Result<StepOut> {
+        let x = self.features(visual, graph, waypoint, train)?;
+        Ok(self.core(&x, &[state])?.remove(0))
+    }
+
+    /// One step of many episodes: the encoders per sample, the LSTM and heads once over
+    /// the batch (inference; dropout off).
+    pub fn step_batch(&self, inputs: &[(&[f32], &GraphInput, &WaypointInput)], states: &[&Recurrent]) -> Result<Vec<StepOut>> {
+        if inputs.len() != states.len() {
+            candle::bail!("{} inputs but {} states", inputs.len(), states.len());
+        }
+        if inputs.is_empty() {
+            return Ok(Vec::new());
+        }
+        let xs = inputs.iter().map(|(v, g, w)| self.features(v, g, w, false)).collect::<Result<Vec<_>>>()?;
+        self.core(&Tensor::cat(&xs, 0)?, states)
     }
 
     /// A zero F_v of the right size (for tests and warm-up).
     pub fn blank_visual(&self) -> Vec<f32> {
         vec![0.0; CELLS * self.config.visual_dim()]
     }
+}
+
+/// The index a uniform draw `u ∈ [0, 1)` selects from a probability vector.
+pub fn sample_index(probs: &[f32], u: f32) -> usize {
+    let mut acc = 0.0;
+    probs
+        .iter()
+        .position(|p| {
+            acc += p;
+            u < acc
+        })
+        .unwrap_or(probs.len().saturating_sub(1))
 }
 
 /// Greedy action index from logits.

@@ -25,6 +25,8 @@ pub enum BenchKind {
     Tspp(TsppBenchArgs),
     /// Plan latency per backend and the LLM cache hit rate over a benchmark's episodes.
     Planner(crate::plan_cmd::PlannerBenchArgs),
+    /// Policy act latency and throughput, batches of 1, 16 and 64, in process and over gRPC.
+    Policy(crate::bench_policy::PolicyBenchArgs),
 }
 
 #[derive(Args)]
@@ -66,6 +68,7 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
         BenchKind::SceneGraph(s) => scene_graph_bench(s),
         BenchKind::Tspp(t) => tspp_bench(t),
         BenchKind::Planner(p) => crate::plan_cmd::planner_bench(p),
+        BenchKind::Policy(p) => crate::bench_policy::policy_bench(p),
     }
 }
 

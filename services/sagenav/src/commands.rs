@@ -1,12 +1,13 @@
 //! Subcommand implementations: thin wrappers that parse, call the libraries and print.
 
 use std::path::PathBuf;
+use std::sync::Arc;
 
 use anyhow::{bail, Context};
 use clap::Args;
 use domain::{Benchmark, Pose, Split};
 use orchestrator::{
-    evaluate, generate_episodes, load_episodes, stratified_subset, Agent, EvalOptions, OracleAgent, RandomAgent, DEFAULT_SEED,
+    evaluate, generate_episodes, load_episodes, stratified_subset, Agent, EvalOptions, OracleAgent, RandomAgent, SageNavAgent, DEFAULT_SEED,
     EPISODES_VERSION,
 };
 use sim::{image, render as rendering, SceneStore, SimulatorService};
@@ -101,6 +102,9 @@ pub fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
 pub enum AgentKind {
     Random,
     Oracle,
+    /// The learned policy (checkpoint from `models/policy/`, or --checkpoint).
+    #[value(name = "sage-nav")]
+    SageNav,
 }
 
 #[derive(Args)]
@@ -120,6 +124,20 @@ pub struct EvalArgs {
     /// Keep only episodes whose target is one of the six zero-shot unseen categories.
     #[arg(long)]
     pub zero_shot: bool,
+    /// sage-nav: modules the variant goes without (hgp, hsge, gafn, unseen; comma-separated).
+    #[arg(long, default_value = "")]
+    pub without: String,
+    /// sage-nav: the checkpoint directory (default: the variant's under `models/policy/`).
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// sage-nav: sample actions from the policy instead of taking the greedy one.
+    #[arg(long)]
+    pub sample: bool,
+    /// sage-nav: detector noise, `off` or `default`.
+    #[arg(long, default_value = "default")]
+    pub noise: String,
+    #[command(flatten)]
+    pub planner: crate::plan_cmd::BackendArgs,
     /// Print one JSON object on stdout instead of the table.
     #[arg(long)]
     pub json: bool,
@@ -138,9 +156,30 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
     if episodes.is_empty() {
         bail!("no episodes selected");
     }
-    let mut agent: Box<dyn Agent> = match a.agent {
-        AgentKind::Random => Box::new(RandomAgent::new(seed)),
-        AgentKind::Oracle => Box::new(OracleAgent),
+    let (mut agent, policy, noise): (Box<dyn Agent>, _, _) = match a.agent {
+        // The reference agents read no detections.
+        AgentKind::Random => (Box::new(RandomAgent::new(seed)), None, "off".to_string()),
+        AgentKind::Oracle => (Box::new(OracleAgent), None, "off".to_string()),
+        AgentKind::SageNav => {
+            let without = policy::Without::parse(&a.without).map_err(anyhow::Error::msg)?;
+            let zero_shot = a.zero_shot;
+            let dir = a.checkpoint.clone().unwrap_or_else(|| policy::checkpoint::default_dir(a.benchmark.name(), without, zero_shot));
+            let ck = policy::checkpoint::load(&dir, &candle::Device::Cpu)?;
+            if ck.policy.config.without.hsge != without.hsge || ck.policy.config.without.gafn != without.gafn {
+                bail!("--without {}: checkpoint {} was trained as {}", without.tag(), dir.display(), ck.policy.config.without.tag());
+            }
+            let noise_cfg = scenegraph::NoiseConfig::named(&a.noise).with_context(|| format!("--noise takes off or default, got {:?}", a.noise))?;
+            let enc: Arc<dyn scenegraph::Embedder> = Arc::new(scenegraph::TextEncoder::load_default().context("loading MiniLM (run `sagenav models fetch`)")?);
+            let planner = Arc::new(a.planner.planner(enc.clone())?);
+            let provenance = serde_json::json!({
+                "checkpoint": dir.display().to_string(),
+                "sha256": ck.sha256,
+                "variant": without.tag(),
+                "planner": a.planner.backend,
+                "greedy": !a.sample,
+            });
+            (Box::new(SageNavAgent::new(Arc::new(ck.policy), enc, planner, without, noise_cfg, a.sample, seed)) as Box<dyn Agent>, Some(provenance), a.noise.clone())
+        }
     };
     let options = EvalOptions {
         benchmark: a.benchmark.to_string(),
@@ -149,8 +188,8 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
         zero_shot: a.zero_shot,
         commit: COMMIT.to_string(),
         episodes_version: EPISODES_VERSION.to_string(),
-        // The reference agents read no detections; noise applies once perception exists.
-        noise: "off".to_string(),
+        noise,
+        policy,
     };
     let pb = progress_bar(episodes.len() as u64, "eval");
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
@@ -208,6 +247,7 @@ pub enum ServiceKind {
     Simulator,
     SceneGraph,
     Planner,
+    Policy,
 }
 
 #[derive(Args)]
@@ -224,6 +264,18 @@ pub struct ServeArgs {
     /// The planner's language model (planner only).
     #[command(flatten)]
     pub llm: crate::plan_cmd::BackendArgs,
+    /// Policy only: the checkpoint directory (default: the variant's under `models/policy/`).
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Policy only: the variant to serve when no --checkpoint is given (e.g. `hsge,gafn`).
+    #[arg(long, default_value = "")]
+    pub without: String,
+    /// Policy only: the benchmark whose checkpoint to serve when no --checkpoint is given.
+    #[arg(long, default_value = "ithor")]
+    pub benchmark: Benchmark,
+    /// Policy only: sessions idle this many seconds are evicted.
+    #[arg(long, default_value_t = 300, env = "SAGENAV__POLICY__IDLE_TIMEOUT_S")]
+    pub idle_timeout_s: u64,
 }
 
 pub fn serve(a: ServeArgs) -> anyhow::Result<()> {
@@ -250,6 +302,14 @@ pub fn serve(a: ServeArgs) -> anyhow::Result<()> {
                 let planner = std::sync::Arc::new(a.llm.planner(encoder)?);
                 tracing::info!(%addr, backend = planner.backend_name(), "planner serving (gRPC, health, reflection)");
                 planner::grpc::serve(listener, planner, shutdown_signal()).await?;
+            }
+            ServiceKind::Policy => {
+                let without = policy::Without::parse(&a.without).map_err(anyhow::Error::msg)?;
+                let dir = a.checkpoint.clone().unwrap_or_else(|| policy::checkpoint::default_dir(a.benchmark.name(), without, false));
+                let ck = policy::checkpoint::load(&dir, &candle::Device::Cpu)?;
+                tracing::info!(%addr, checkpoint = %dir.display(), variant = %ck.policy.config.without.tag(), sha256 = %ck.sha256, "policy serving (gRPC, health, reflection)");
+                let service = policy::grpc::PolicyGrpc::new(Arc::new(ck.policy), ck.sha256, std::time::Duration::from_secs(a.idle_timeout_s));
+                policy::grpc::serve(listener, service, shutdown_signal()).await?;
             }
         }
         tracing::info!("shut down");

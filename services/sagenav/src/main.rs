@@ -3,6 +3,7 @@
 //! Run with: `cargo run --release --bin sagenav -- --help`
 
 mod bench;
+mod bench_policy;
 mod commands;
 mod graph_cmd;
 mod plan_cmd;

@@ -22,7 +22,7 @@ use sim::{split_scenes, SimulatorService};
 pub struct BackendArgs {
     /// `embedded` (Gemma 3 270M in process), `openai` (an OpenAI-compatible server at
     /// --llm-url) or `heuristic` (no LLM: graph scores only).
-    #[arg(long, default_value = "embedded", env = "SAGENAV__PLANNER__BACKEND")]
+    #[arg(long, visible_alias = "planner", default_value = "embedded", env = "SAGENAV__PLANNER__BACKEND")]
     pub backend: String,
     /// Base URL of the OpenAI-compatible server.
     #[arg(long, env = "SAGENAV__PLANNER__LLM_URL")]

@@ -22,12 +22,28 @@ pub struct TrainArgs {
     /// Modules the variant goes without: hgp, hsge, gafn, unseen (comma-separated).
     #[arg(long, default_value = "")]
     pub without: String,
-    /// DAgger iterations.
-    #[arg(long, default_value_t = 10)]
-    pub iterations: usize,
-    #[arg(long, default_value_t = 8)]
-    pub episodes_per_iteration: usize,
-    /// Validation episodes run by the policy alone after training (a stratified subset).
+    /// Imitation: stop after collecting this many episodes …
+    #[arg(long, default_value_t = 2000)]
+    pub episodes: usize,
+    /// … or after this many minutes of wall clock (the budget), whichever comes first.
+    #[arg(long, default_value_t = 60.0)]
+    pub minutes: f64,
+    /// β, the chance the expert's action is taken, halves every this many episodes.
+    #[arg(long, default_value_t = 150.0)]
+    pub beta_half_life: f64,
+    /// Episodes per gradient step.
+    #[arg(long, default_value_t = 4)]
+    pub batch: usize,
+    /// Steps trained on per step collected.
+    #[arg(long, default_value_t = 2.0)]
+    pub replay: f64,
+    /// Learner threads.
+    #[arg(long, default_value_t = 2)]
+    pub learners: usize,
+    /// Validate every this many collected episodes (the best weights are kept).
+    #[arg(long, default_value_t = 200)]
+    pub validate_every: usize,
+    /// Validation episodes run by the policy alone (a stratified subset of val).
     #[arg(long, default_value_t = 40)]
     pub val_episodes: usize,
     #[arg(long, default_value_t = 1e-3)]
@@ -43,7 +59,11 @@ pub struct TrainArgs {
     pub init: Option<PathBuf>,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Checkpoint directory (policy.safetensors, config.json, curve.csv).
+    /// Train on the zero-shot split: the six unseen categories are never targets.
+    #[arg(long)]
+    pub zero_shot: bool,
+    /// Checkpoint directory (policy.safetensors, config.json, curve.csv, curve.svg);
+    /// default `models/policy/<benchmark>[-zeroshot]-<variant>`.
     #[arg(long)]
     pub out: Option<PathBuf>,
     #[arg(long)]
@@ -62,9 +82,12 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
         let path = dir.join("policy.safetensors");
         vars.load(&path).with_context(|| format!("--init: loading {}", path.display()))?;
     }
-    let train_eps = orchestrator::load_episodes(sim.scenes_store(), a.benchmark, Split::Train, a.seed)?;
+    let mut train_eps = orchestrator::load_episodes(sim.scenes_store(), a.benchmark, Split::Train, a.seed)?;
+    if a.zero_shot {
+        train_eps.retain(|e| !e.unseen);
+    }
     let val_eps = orchestrator::stratified_subset(&orchestrator::load_episodes(sim.scenes_store(), a.benchmark, Split::Val, orchestrator::DEFAULT_SEED)?, a.val_episodes);
-    // Shuffle the training episodes deterministically so iterations mix scenes.
+    // Shuffle the training episodes deterministically so consecutive episodes mix scenes.
     let mut order: Vec<usize> = (0..train_eps.len()).collect();
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(a.seed);
     for i in (1..order.len()).rev() {
@@ -72,13 +95,25 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
         order.swap(i, j);
     }
     let train_eps: Vec<_> = order.into_iter().map(|i| train_eps[i].clone()).collect();
-    let cfg = DaggerConfig { iterations: a.iterations, episodes_per_iteration: a.episodes_per_iteration, beta0: 1.0, decay: 0.8, lr: a.lr, seed: a.seed };
-    let h = Harness { sim: &sim, encoder: &enc, planner: &planner };
+    let cfg = DaggerConfig {
+        max_episodes: a.episodes,
+        seconds: a.minutes * 60.0,
+        beta_half_life: a.beta_half_life,
+        lr: a.lr,
+        batch_episodes: a.batch,
+        validate_every: a.validate_every,
+        replay: a.replay,
+        learners: a.learners,
+        seed: a.seed,
+        ..DaggerConfig::default()
+    };
+    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without };
     let t0 = Instant::now();
-    let reports = dagger(h, &net, &vars, &train_eps, &cfg, |r| {
+    eprintln!("{} {}: imitation for up to {} episodes or {:.0} min; validating on {} val episodes every {}", a.benchmark, without.tag(), a.episodes, a.minutes, val_eps.len(), a.validate_every);
+    let reports = dagger(h, &net, &vars, &train_eps, &val_eps, &cfg, |r| {
         eprintln!(
-            "iteration {:>3}  β {:.2}  steps {:>5}  loss {:.3}  rollout {:.0} steps/s  train {:.0} steps/s  episode success {:.2}",
-            r.iteration, r.beta, r.steps, r.mean_loss, r.rollout_steps_per_s, r.train_steps_per_s, r.rollout_success
+            "[{:>6.0} s] episodes {:>5}  steps {:>6}  updates {:>5}  β {:.2}  loss {:.3}  rollout success {:.2}  val SR {:.1}%  rollout {:.0} steps/s  train {:.0} steps/s",
+            r.seconds, r.episodes, r.steps_collected, r.updates, r.beta, r.mean_loss, r.rollout_success, r.val_sr * 100.0, r.rollout_steps_per_s, r.train_steps_per_s
         );
     })?;
     let a3c = if a.a3c_seconds > 0.0 {
@@ -98,30 +133,61 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     let out = json!({
         "benchmark": a.benchmark.name(),
         "variant": without.tag(),
+        "zero_shot": a.zero_shot,
+        "command": std::env::args().skip(1).collect::<Vec<_>>().join(" "),
         "stage": if a3c.is_some() { "dagger+a3c" } else { "dagger" },
         "a3c": a3c,
-        "iterations": reports,
+        "reports": reports,
         "train_seconds": (train_s * 10.0).round() / 10.0,
         "val_episodes": outcomes.len(),
         "val_sr": (sr * 1e4).round() / 100.0,
         "val_seconds": (val_s * 10.0).round() / 10.0,
         "val_steps_per_s": (outcomes.iter().map(|o| o.steps as f64).sum::<f64>() / val_s.max(1e-9)).round(),
     });
-    if let Some(dir) = &a.out {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-        vars.save(dir.join("policy.safetensors"))?;
-        std::fs::write(dir.join("config.json"), serde_json::to_string_pretty(&json!({"policy": config, "training": out}))?)?;
-        let mut csv = String::from("iteration,beta,steps,mean_loss,rollout_success\n");
-        for r in &reports {
-            csv.push_str(&format!("{},{:.4},{},{:.5},{:.4}\n", r.iteration, r.beta, r.steps, r.mean_loss, r.rollout_success));
-        }
-        std::fs::write(dir.join("curve.csv"), csv)?;
-        eprintln!("wrote {}", dir.display());
+    let dir = a.out.clone().unwrap_or_else(|| policy::checkpoint::default_dir(a.benchmark.name(), without, a.zero_shot));
+    policy::checkpoint::save(&dir, &config, &vars, out.clone())?;
+    let mut csv = String::from("seconds,episodes,steps,updates,beta,mean_loss,rollout_success,val_sr\n");
+    for r in &reports {
+        csv.push_str(&format!("{:.1},{},{},{},{:.4},{:.5},{:.4},{:.4}\n", r.seconds, r.episodes, r.steps_collected, r.updates, r.beta, r.mean_loss, r.rollout_success, r.val_sr));
     }
+    std::fs::write(dir.join("curve.csv"), csv)?;
+    std::fs::write(dir.join("curve.svg"), learning_curve_svg(&reports))?;
+    eprintln!("wrote {}", dir.display());
     if a.json {
         println!("{}", serde_json::to_string(&out)?);
     } else {
-        println!("{} {}: DAgger {} iterations in {:.0} s; val SR {:.2}% over {} episodes", a.benchmark, without.tag(), a.iterations, train_s, sr * 100.0, outcomes.len());
+        println!("{} {}: trained {:.0} s; val SR {:.2}% over {} episodes", a.benchmark, without.tag(), train_s, sr * 100.0, outcomes.len());
     }
     Ok(())
+}
+
+/// The learning curve as SVG: validation SR and mean training loss against episodes.
+fn learning_curve_svg(reports: &[orchestrator::train::DaggerReport]) -> String {
+    let (w, h, pad) = (640.0, 360.0, 48.0);
+    let max_ep = reports.iter().map(|r| r.episodes).max().unwrap_or(1).max(1) as f64;
+    let max_loss = reports.iter().map(|r| r.mean_loss as f64).fold(1e-6, f64::max);
+    let x = |e: usize| pad + (w - 2.0 * pad) * e as f64 / max_ep;
+    let y = |v: f64| h - pad - (h - 2.0 * pad) * v.clamp(0.0, 1.0);
+    let line = |f: &dyn Fn(&orchestrator::train::DaggerReport) -> f64| reports.iter().map(|r| format!("{:.1},{:.1}", x(r.episodes), y(f(r)))).collect::<Vec<_>>().join(" ");
+    format!(
+        concat!(
+            "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"12\">\n",
+            "<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n",
+            "<line x1=\"{p}\" y1=\"{b}\" x2=\"{r}\" y2=\"{b}\" stroke=\"black\"/><line x1=\"{p}\" y1=\"{p}\" x2=\"{p}\" y2=\"{b}\" stroke=\"black\"/>\n",
+            "<text x=\"{p}\" y=\"{t}\">validation SR (0–100%, blue) and training loss (0–{ml:.2}, orange) against episodes collected (0–{me})</text>\n",
+            "<polyline fill=\"none\" stroke=\"#1f77b4\" stroke-width=\"2\" points=\"{sr}\"/>\n",
+            "<polyline fill=\"none\" stroke=\"#ff7f0e\" stroke-width=\"2\" points=\"{loss}\"/>\n",
+            "</svg>\n"
+        ),
+        w = w,
+        h = h,
+        p = pad,
+        b = h - pad,
+        r = w - pad,
+        t = pad / 2.0,
+        ml = max_loss,
+        me = max_ep,
+        sr = line(&|r| r.val_sr as f64),
+        loss = line(&|r| r.mean_loss as f64 / max_loss),
+    )
 }

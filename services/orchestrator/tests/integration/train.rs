@@ -1,12 +1,12 @@
 //! The imitation stage: the control loop records the expert's action at every step, an
-//! expert-driven rollout (β = 1) succeeds, and repeated DAgger updates on one episode
-//! lower the cross-entropy against the expert.
+//! expert-driven rollout (β = 1) succeeds, and DAgger's learners, training on the
+//! aggregated episodes, lower the cross-entropy against the expert.
 
 use std::sync::Arc;
 
 use candle::Device;
 use domain::{Benchmark, Split};
-use orchestrator::train::{dagger, episode_loss, run_episode, DaggerConfig, EpisodeEnv, Harness};
+use orchestrator::train::{dagger, episode_loss_sum, run_episode, DaggerConfig, EpisodeEnv, EpisodeRecord, Harness};
 use planner::{LlmCache, Planner, PlannerConfig};
 use policy::PolicyConfig;
 use rand::SeedableRng;
@@ -23,16 +23,23 @@ fn imitation_lowers_the_loss_against_the_expert() {
     let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
     let ep = eps.iter().find(|e| e.optimal_actions >= 4 && e.optimal_actions <= 10).unwrap().clone();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-    let mut rec = Vec::new();
-    let o = run_episode(Harness { sim: &sim, encoder: &enc, planner: &planner }, &net, &ep, 1.0, &mut rng, Some(&mut rec)).unwrap();
+    let mut rec = EpisodeRecord { goal: Arc::from(Vec::new()), steps: Vec::new() };
+    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default() };
+    let o = run_episode(h, &net, &ep, 1.0, &mut rng, Some(&mut rec)).unwrap();
     assert!(o.success, "the expert succeeds");
-    assert_eq!(rec.len() as u32, o.steps);
-    assert_eq!(rec.last().unwrap().expert, 5, "the expert's last action is Done");
-    let before = episode_loss(&net, &rec).unwrap().to_scalar::<f32>().unwrap();
-    let dc = DaggerConfig { iterations: 15, episodes_per_iteration: 1, beta0: 1.0, decay: 1.0, lr: 3e-3, seed: 0 };
-    let reports = dagger(Harness { sim: &sim, encoder: &enc, planner: &planner }, &net, &vars, std::slice::from_ref(&ep), &dc, |_| {}).unwrap();
-    let after = episode_loss(&net, &rec).unwrap().to_scalar::<f32>().unwrap();
-    assert_eq!(reports.len(), 15);
+    assert_eq!(rec.steps.len() as u32, o.steps);
+    assert_eq!(rec.goal.len(), enc.dim(), "the record keeps the target's embedding");
+    assert_eq!(rec.steps.last().unwrap().expert, 5, "the expert's last action is Done");
+    let loss = |rec: &EpisodeRecord| episode_loss_sum(&net, enc.as_ref(), rec).unwrap().to_scalar::<f32>().unwrap() / rec.steps.len() as f32;
+    let before = loss(&rec);
+    // β stays ≈ 1 (the expert drives); the collector waits while the learner trains 5
+    // steps per step collected, so the amount of training does not depend on the clock.
+    let dc = DaggerConfig { max_episodes: 12, seconds: 300.0, beta_half_life: 1e9, lr: 3e-3, batch_episodes: 1, replay: 5.0, learners: 1, validate_every: 0, ..DaggerConfig::default() };
+    let reports = dagger(h, &net, &vars, std::slice::from_ref(&ep), std::slice::from_ref(&ep), &dc, |_| {}).unwrap();
+    let after = loss(&rec);
+    assert_eq!(reports.len(), 1, "one report: the final validation");
+    assert_eq!(reports[0].episodes, 12);
+    assert!(reports[0].updates >= 12, "{:?}", reports[0]);
     assert!(after < 0.5 * before, "loss {before} → {after}");
 }
 
@@ -44,7 +51,7 @@ fn the_reward_pays_for_progress_and_success_and_charges_for_time() {
     let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
     let ep = eps.iter().find(|e| e.optimal_actions >= 4).unwrap();
     // The expert: every step pays at least the time penalty back; Done pays 5.
-    let mut env = EpisodeEnv::new(Harness { sim: &sim, encoder: &enc, planner: &planner }, ep).unwrap();
+    let mut env = EpisodeEnv::new(Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default() }, ep).unwrap();
     let mut total = 0.0;
     while !env.done {
         let seen = env.observe().unwrap();
@@ -53,12 +60,12 @@ fn the_reward_pays_for_progress_and_success_and_charges_for_time() {
     assert!(env.success);
     assert!(total > 5.0 - 0.01 * ep.optimal_actions as f32, "{total}");
     // Done away from the target ends the episode with the time penalty only.
-    let mut env = EpisodeEnv::new(Harness { sim: &sim, encoder: &enc, planner: &planner }, ep).unwrap();
+    let mut env = EpisodeEnv::new(Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default() }, ep).unwrap();
     env.observe().unwrap();
     assert_eq!(env.step(domain::Action::Done), -0.01);
     assert!(env.done && !env.success);
     // Turning in place earns nothing but the penalty.
-    let mut env = EpisodeEnv::new(Harness { sim: &sim, encoder: &enc, planner: &planner }, ep).unwrap();
+    let mut env = EpisodeEnv::new(Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default() }, ep).unwrap();
     env.observe().unwrap();
     assert!((env.step(domain::Action::RotateLeft) + 0.01).abs() < 1e-6);
 }
@@ -73,7 +80,7 @@ fn a3c_workers_update_the_shared_network() {
     let before: Vec<f32> = vars.data().lock().unwrap()["pi.weight"].as_tensor().flatten_all().unwrap().to_vec1().unwrap();
     let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
     let a3c = orchestrator::train::A3cConfig { workers: 2, seconds: 3.0, lr: 1e-3, ..Default::default() };
-    let r = orchestrator::train::a3c(Harness { sim: &sim, encoder: &enc, planner: &planner }, &net, &vars, &eps[..4], &a3c).unwrap();
+    let r = orchestrator::train::a3c(Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default() }, &net, &vars, &eps[..4], &a3c).unwrap();
     assert!(r.updates >= 2 && r.steps >= r.updates, "{r:?}");
     let after: Vec<f32> = vars.data().lock().unwrap()["pi.weight"].as_tensor().flatten_all().unwrap().to_vec1().unwrap();
     assert_ne!(before, after, "the shared weights moved");

@@ -10,15 +10,17 @@ use policy::hsge::{adjacency, Hsge};
 use policy::{egocentric, fresh, GraphInput, GraphNode, PolicyConfig, WaypointInput, Without, ACTIONS, CELLS};
 use scenegraph::{Level, Relation};
 
-fn small() -> PolicyConfig {
+mod grpc;
+
+pub(crate) fn small() -> PolicyConfig {
     PolicyConfig { embed_dim: 16, hidden: 24, e_w_dim: 12, fusion_width: 20, fused_dim: 10, lstm_dim: 18, dropout: 0.0, ..PolicyConfig::default() }
 }
 
-fn pattern(n: usize, seed: f32) -> Vec<f32> {
+pub(crate) fn pattern(n: usize, seed: f32) -> Vec<f32> {
     (0..n).map(|i| ((i as f32 * 0.37 + seed) * 1.7).sin()).collect()
 }
 
-fn graph(c: &PolicyConfig, seed: f32) -> GraphInput {
+pub(crate) fn graph(c: &PolicyConfig, seed: f32) -> GraphInput {
     let levels = [Level::Object, Level::Object, Level::Object, Level::Group, Level::Group, Level::Room];
     let nodes = levels.iter().enumerate().map(|(i, &level)| GraphNode { level, x: pattern(c.node_dim(), seed + i as f32) }).collect();
     let edges = vec![
@@ -75,7 +77,7 @@ fn the_gate_stays_inside_its_alignment_bound_and_attention_chooses_among_keys() 
     let dev = Device::Cpu;
     let vm = VarMap::new();
     let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
-    let cfg = GafnConfig { visual_dim: 19, token_dim: 24, e_w_dim: 12, width: 20, out: 10, eta: 0.5, kappa: 2.0 };
+    let cfg = GafnConfig { visual_dim: 19, cells: CELLS, token_dim: 24, e_w_dim: 12, width: 20, out: 10, eta: 0.5, kappa: 2.0 };
     let g = Gafn::new(&cfg, vb).unwrap();
     let visual = Tensor::from_vec(pattern(CELLS * 19, 0.3), (CELLS, 19), &dev).unwrap();
     let tokens = Tensor::from_vec(pattern(4 * 24, 2.0), (4, 24), &dev).unwrap();
@@ -92,6 +94,7 @@ fn the_gate_stays_inside_its_alignment_bound_and_attention_chooses_among_keys() 
     let att: Vec<Vec<f32>> = o.attention.to_vec2().unwrap();
     assert!(att.iter().all(|r| r.len() == 4 && (r.iter().sum::<f32>() - 1.0).abs() < 1e-5));
     assert!(att.iter().any(|r| (r[0] - att[0][0]).abs() > 1e-4), "every cell attends alike: attention is not choosing");
+    assert!(att.iter().all(|r| r.iter().filter(|&&w| w > 0.05).count() >= 2), "attention collapsed onto one key");
 }
 
 #[test]
@@ -192,4 +195,117 @@ fn the_clip_encoder_turns_a_frame_into_a_seven_by_seven_patch_grid() {
     // The real architecture: ViT-B/32's parameter count, about 88 M.
     let params: usize = vm.all_vars().iter().map(|v| v.elem_count()).sum();
     assert!((87_000_000..89_000_000).contains(&params), "{params} parameters");
+}
+
+#[test]
+fn rgcn_messages_on_a_four_node_graph_match_the_hand_computation() {
+    use policy::hsge::RgcnLayer;
+    let dev = Device::Cpu;
+    let t = |v: &[f32], shape: (usize, usize)| Tensor::from_slice(v, shape, &dev).unwrap();
+    // W_self = I (bias 0), W_near = 2I, W_child_of = [[0,1],[1,0]], W_parent_of = 0.
+    let weights = std::collections::HashMap::from([
+        ("self.weight".to_string(), t(&[1., 0., 0., 1.], (2, 2))),
+        ("self.bias".to_string(), Tensor::zeros(2, DType::F32, &dev).unwrap()),
+        ("rel0.weight".to_string(), t(&[2., 0., 0., 2.], (2, 2))),
+        ("rel1.weight".to_string(), t(&[0., 1., 1., 0.], (2, 2))),
+        ("rel2.weight".to_string(), t(&[0., 0., 0., 0.], (2, 2))),
+        ("norm.weight".to_string(), Tensor::ones(2, DType::F32, &dev).unwrap()),
+        ("norm.bias".to_string(), Tensor::zeros(2, DType::F32, &dev).unwrap()),
+    ]);
+    let layer = RgcnLayer::new(2, VarBuilder::from_tensors(weights, DType::F32, &dev)).unwrap();
+    let node = |level| GraphNode { level, x: vec![0.0; 2] };
+    // Edges deliver `from`'s state to `to`. A self edge is ignored (the self loop has its own weight).
+    let g = GraphInput {
+        nodes: vec![node(Level::Object), node(Level::Object), node(Level::Object), node(Level::Group)],
+        edges: vec![(0, 1, Relation::Near), (2, 1, Relation::Near), (1, 3, Relation::ChildOf), (3, 0, Relation::ParentOf), (2, 2, Relation::Near)],
+    };
+    let h = t(&[1., 0., 0., 1., 1., 1., 2., 0.], (4, 2));
+    let m: Vec<Vec<f32>> = layer.messages(&h, &adjacency(&g, &dev).unwrap()).unwrap().to_vec2().unwrap();
+    // node 0: itself, and a ParentOf message with zero weight → (1, 0)
+    // node 1: itself (0, 1) + 2 · mean((1, 0), (1, 1)) = (0, 1) + (2, 1) → (2, 2)
+    // node 2: itself → (1, 1)
+    // node 3: itself (2, 0) + swap(h1) = (2, 0) + (1, 0) → (3, 0)
+    assert_eq!(m, vec![vec![1., 0.], vec![2., 2.], vec![1., 1.], vec![3., 0.]]);
+}
+
+#[test]
+fn the_alignment_penalty_falls_as_alignment_rises_and_the_gate_falls_with_it() {
+    use policy::gafn::damping;
+    let dev = Device::Cpu;
+    let alphas = [-1.0f32, -0.5, 0.0, 0.5, 1.0];
+    let a = Tensor::from_slice(&alphas, (5, 1), &dev).unwrap();
+    let d: Vec<f32> = damping(&a, 0.5, 2.0).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    assert!((d[2] - 0.75).abs() < 1e-6, "1 − 0.5·σ(0) = 0.75, got {}", d[2]);
+    assert!((d[4] - (1.0 - 0.5 / (1.0 + (-2.0f32).exp()))).abs() < 1e-6);
+    assert!(d.windows(2).all(|w| w[1] < w[0]), "penalty must fall as α rises: {d:?}");
+    // With the MLP's weight on α_t zeroed, λ differs between cells only by the penalty.
+    let vm = VarMap::new();
+    let cfg = GafnConfig { visual_dim: 6, cells: 5, token_dim: 4, e_w_dim: 3, width: 8, out: 2, eta: 0.5, kappa: 2.0 };
+    let g = Gafn::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &dev)).unwrap();
+    {
+        let data = vm.data().lock().unwrap();
+        let w = &data["gate1.weight"];
+        let mut rows: Vec<Vec<f32>> = w.as_tensor().to_vec2().unwrap();
+        rows.iter_mut().for_each(|r| r[3 * 8] = 0.0);
+        w.set(&Tensor::new(rows, &dev).unwrap()).unwrap();
+    }
+    let row = Tensor::from_vec(pattern(8, 0.4), (1, 8), &dev).unwrap();
+    let same = |r: &Tensor| r.broadcast_as((5, 8)).unwrap().contiguous().unwrap();
+    let (f_v, f_a, e) = (same(&row), same(&Tensor::from_vec(pattern(8, 1.1), (1, 8), &dev).unwrap()), Tensor::from_vec(pattern(8, 2.3), (1, 8), &dev).unwrap());
+    let lambda: Vec<Vec<f32>> = g.gate(&f_v, &f_a, &e, &a).unwrap().to_vec2().unwrap();
+    for k in 0..8 {
+        for c in 1..5 {
+            assert!(lambda[c][k] < lambda[c - 1][k], "λ must fall as α rises (unit {k})");
+            assert!((lambda[c][k] / lambda[0][k] - d[c] / d[0]).abs() < 1e-5, "λ's ratio is the penalty's");
+        }
+    }
+}
+
+#[test]
+fn a_batched_step_equals_the_steps_one_by_one() {
+    let dev = Device::Cpu;
+    let c = small();
+    let (p, _vm) = fresh(c.clone(), &dev).unwrap();
+    let inputs: Vec<(Vec<f32>, GraphInput, WaypointInput)> =
+        (0..3).map(|i| (pattern(CELLS * c.visual_dim(), i as f32), graph(&c, i as f32 * 0.5), WaypointInput { x: pattern(c.node_dim(), 3.0 + i as f32) })).collect();
+    // Distinct, non-zero states: each sample has taken one step already.
+    let states: Vec<_> = inputs.iter().map(|(v, g, w)| p.step(v, g, w, &p.initial_state().unwrap(), false).unwrap().state).collect();
+    let one: Vec<_> = inputs.iter().zip(&states).map(|((v, g, w), s)| p.step(v, g, w, s, false).unwrap()).collect();
+    let refs: Vec<_> = inputs.iter().map(|(v, g, w)| (v.as_slice(), g, w)).collect();
+    let batch = p.step_batch(&refs, &states.iter().collect::<Vec<_>>()).unwrap();
+    assert_eq!(batch.len(), 3);
+    let flat = |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
+    for (a, b) in one.iter().zip(&batch) {
+        for (x, y) in flat(&a.logits).iter().zip(flat(&b.logits)).chain(flat(&a.state.layers[1].c).iter().zip(flat(&b.state.layers[1].c))) {
+            assert!((x - y).abs() < 1e-5, "{x} vs {y}");
+        }
+    }
+    assert!(p.step_batch(&refs, &states.iter().take(2).collect::<Vec<_>>()).is_err(), "3 inputs, 2 states");
+}
+
+#[test]
+fn a_saved_checkpoint_loads_with_its_config_and_digest_and_a_mismatch_names_the_checkpoint() {
+    use sha2::Digest;
+    let dev = Device::Cpu;
+    let c = small();
+    let (p, vm) = fresh(c.clone(), &dev).unwrap();
+    let dir = std::env::temp_dir().join(format!("sagenav-ckpt-{}", std::process::id()));
+    policy::checkpoint::save(&dir, &c, &vm, serde_json::json!({"command": "test"})).unwrap();
+    let ck = policy::checkpoint::load(&dir, &dev).unwrap();
+    assert_eq!(ck.policy.config, c);
+    assert_eq!(ck.training["command"], "test");
+    let bytes = std::fs::read(dir.join("policy.safetensors")).unwrap();
+    assert_eq!(ck.sha256, sha2::Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect::<String>());
+    let (v, g, w) = (pattern(CELLS * c.visual_dim(), 1.0), graph(&c, 0.0), WaypointInput { x: pattern(c.node_dim(), 3.0) });
+    let a = p.step(&v, &g, &w, &p.initial_state().unwrap(), false).unwrap().logits.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let b = ck.policy.step(&v, &g, &w, &ck.policy.initial_state().unwrap(), false).unwrap().logits.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert_eq!(a, b);
+    // A config that describes another network: the error names the checkpoint.
+    let other = PolicyConfig { without: Without { gafn: true, ..Without::default() }, ..c };
+    std::fs::write(dir.join("config.json"), serde_json::to_string(&serde_json::json!({"policy": other})).unwrap()).unwrap();
+    let e = policy::checkpoint::load(&dir, &dev).err().expect("mismatch").to_string();
+    assert!(e.contains(&dir.display().to_string()) && e.contains("do not fit"), "{e}");
+    std::fs::write(dir.join("config.json"), "{not json").unwrap();
+    assert!(policy::checkpoint::load(&dir, &dev).err().unwrap().to_string().contains("config.json"));
+    std::fs::remove_dir_all(&dir).unwrap();
 }

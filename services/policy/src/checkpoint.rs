@@ -1,0 +1,72 @@
+//! Checkpoints: `policy.safetensors` (tensor names are the `vb.pp` paths) with a
+//! `config.json` beside it holding the [`PolicyConfig`] and how it was trained. The
+//! checkpoints the benchmarks use live in `models/policy/<benchmark>-<variant>/`.
+
+use std::path::{Path, PathBuf};
+
+use candle::Device;
+use candle_nn::{VarBuilder, VarMap};
+use serde_json::Value;
+use sha2::{Digest, Sha256};
+
+use crate::model::{Policy, PolicyConfig, Without};
+
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    #[error("checkpoint {path}: {message}")]
+    Io { path: PathBuf, message: String },
+    #[error("checkpoint {path}: config.json: {message}")]
+    Config { path: PathBuf, message: String },
+    #[error("checkpoint {path}: weights do not fit the config: {message}")]
+    Weights { path: PathBuf, message: String },
+}
+
+/// A loaded policy, its variables and where they came from.
+pub struct Checkpoint {
+    pub policy: Policy,
+    pub vars: VarMap,
+    pub dir: PathBuf,
+    /// SHA-256 of `policy.safetensors`, hex.
+    pub sha256: String,
+    /// `config.json`'s `training` object (how the weights were made).
+    pub training: Value,
+}
+
+/// `models/` of this checkout, or `$SAGENAV_MODELS`.
+pub fn models_dir() -> PathBuf {
+    std::env::var_os("SAGENAV_MODELS").map(PathBuf::from).unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).ancestors().nth(2).expect("services/policy is two levels down").join("models"))
+}
+
+/// Where a variant's checkpoint lives: `models/policy/<benchmark>[-zeroshot]-<tag>`.
+/// Variants that share the full model's network (`hgp`, `unseen`) share its weights.
+pub fn default_dir(benchmark: &str, without: Without, zero_shot: bool) -> PathBuf {
+    let net = Without { hgp: false, unseen: false, ..without };
+    let split = if zero_shot { "-zeroshot" } else { "" };
+    models_dir().join("policy").join(format!("{benchmark}{split}-{}", net.tag()))
+}
+
+/// Writes `policy.safetensors` and `config.json` into `dir`.
+pub fn save(dir: &Path, config: &PolicyConfig, vars: &VarMap, training: Value) -> Result<(), CheckpointError> {
+    let io = |e: &dyn std::fmt::Display| CheckpointError::Io { path: dir.to_path_buf(), message: e.to_string() };
+    std::fs::create_dir_all(dir).map_err(|e| io(&e))?;
+    vars.save(dir.join("policy.safetensors")).map_err(|e| io(&e))?;
+    let json = serde_json::json!({ "policy": config, "training": training });
+    std::fs::write(dir.join("config.json"), serde_json::to_string_pretty(&json).expect("json")).map_err(|e| io(&e))
+}
+
+/// Loads a checkpoint directory. The config's switches decide the network's shape; a
+/// weight file that does not match it is an error naming the checkpoint.
+pub fn load(dir: &Path, dev: &Device) -> Result<Checkpoint, CheckpointError> {
+    let path = dir.to_path_buf();
+    let io = |e: &dyn std::fmt::Display| CheckpointError::Io { path: path.clone(), message: e.to_string() };
+    let text = std::fs::read_to_string(dir.join("config.json")).map_err(|e| io(&format!("config.json: {e} (train one with `sagenav train … --out {}`)", dir.display())))?;
+    let json: Value = serde_json::from_str(&text).map_err(|e| CheckpointError::Config { path: path.clone(), message: e.to_string() })?;
+    let config: PolicyConfig = serde_json::from_value(json.get("policy").cloned().unwrap_or(Value::Null)).map_err(|e| CheckpointError::Config { path: path.clone(), message: format!("policy: {e}") })?;
+    let weights = dir.join("policy.safetensors");
+    let bytes = std::fs::read(&weights).map_err(|e| io(&format!("policy.safetensors: {e}")))?;
+    let sha256 = Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect();
+    let mut vars = VarMap::new();
+    let policy = Policy::new(config, VarBuilder::from_varmap(&vars, candle::DType::F32, dev)).map_err(|e| CheckpointError::Weights { path: path.clone(), message: e.to_string() })?;
+    vars.load(&weights).map_err(|e| CheckpointError::Weights { path: path.clone(), message: e.to_string() })?;
+    Ok(Checkpoint { policy, vars, dir: path, sha256, training: json.get("training").cloned().unwrap_or(Value::Null) })
+}

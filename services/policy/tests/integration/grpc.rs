@@ -1,0 +1,122 @@
+//! The policy service over real gRPC on loopback: sessions keep their recurrent state,
+//! ActBatch equals Act one by one, and bad input is an error naming the field that
+//! leaves every session as it was.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use candle::Device;
+use policy::grpc::PolicyGrpc;
+use proto::policy as pb;
+use proto::policy::policy_client::PolicyClient;
+use tonic::Code;
+
+use super::{graph, pattern, small};
+
+fn input(c: &policy::PolicyConfig, seed: f32) -> pb::PolicyInput {
+    let g = graph(c, seed);
+    pb::PolicyInput {
+        visual: pattern(policy::CELLS * c.visual_dim(), seed),
+        nodes: g.nodes.iter().map(|n| pb::GraphNode { level: n.level as i32 + 1, x: n.x.clone() }).collect(),
+        edges: g.edges.iter().map(|&(f, t, r)| pb::GraphEdge { from: f as u32, to: t as u32, relation: r.index() as i32 + 1 }).collect(),
+        waypoint: pattern(c.node_dim(), seed + 3.0),
+    }
+}
+
+async fn start(idle: Duration) -> (PolicyClient<tonic::transport::Channel>, policy::PolicyConfig, tokio::sync::oneshot::Sender<()>) {
+    let c = small();
+    let (net, _vm) = policy::fresh(c.clone(), &Device::Cpu).unwrap();
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+    tokio::spawn(policy::grpc::serve(listener, PolicyGrpc::new(Arc::new(net), "abc".into(), idle), async { let _ = rx.await; }));
+    let client = loop {
+        if let Ok(c) = PolicyClient::connect(format!("http://{addr}")).await {
+            break c;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
+    (client, c, tx)
+}
+
+#[tokio::test]
+async fn sessions_carry_state_and_a_batch_equals_single_acts() {
+    let (mut client, c, _stop) = start(Duration::from_secs(300)).await;
+    let info = client.info(pb::InfoRequest {}).await.unwrap().into_inner();
+    assert_eq!((info.variant.as_str(), info.visual_dim as usize, info.node_dim as usize, info.actions.len()), ("full", c.visual_dim(), c.node_dim(), 6));
+    let mut ids = Vec::new();
+    for _ in 0..4 {
+        ids.push(client.open_session(pb::OpenSessionRequest {}).await.unwrap().into_inner().session_id);
+    }
+    let act = |id: u64, seed: f32| pb::ActRequest { session_id: id, input: Some(input(&c, seed)), sample: false };
+    // Sessions 0 and 1 take two single steps; 2 and 3 the same steps as batches.
+    let mut single = Vec::new();
+    for (k, &id) in ids[..2].iter().enumerate() {
+        client.act(act(id, k as f32)).await.unwrap();
+        single.push(client.act(act(id, 10.0 + k as f32)).await.unwrap().into_inner());
+    }
+    client.act_batch(pb::ActBatchRequest { requests: vec![act(ids[2], 0.0), act(ids[3], 1.0)] }).await.unwrap();
+    let batch = client.act_batch(pb::ActBatchRequest { requests: vec![act(ids[2], 10.0), act(ids[3], 11.0)] }).await.unwrap().into_inner().responses;
+    for (a, b) in single.iter().zip(&batch) {
+        assert!((a.probabilities.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+        assert_eq!(a.action, b.action);
+        assert_eq!(a.action_name, ["MoveAhead", "RotateLeft", "RotateRight", "LookUp", "LookDown", "Done"][a.action as usize]);
+        for (x, y) in a.probabilities.iter().zip(&b.probabilities) {
+            assert!((x - y).abs() < 1e-5, "{x} vs {y}");
+        }
+    }
+    // The second step depends on the first: a fresh session given only the second input differs.
+    let fresh = client.open_session(pb::OpenSessionRequest {}).await.unwrap().into_inner().session_id;
+    let alone = client.act(act(fresh, 10.0)).await.unwrap().into_inner();
+    assert!(alone.probabilities.iter().zip(&single[0].probabilities).any(|(x, y)| (x - y).abs() > 1e-6), "the session kept no state");
+    client.close_session(pb::CloseSessionRequest { session_id: fresh }).await.unwrap();
+    assert_eq!(client.act(act(fresh, 0.0)).await.unwrap_err().code(), Code::NotFound);
+}
+
+#[tokio::test]
+async fn bad_input_names_the_field_and_loses_no_session() {
+    let (mut client, c, _stop) = start(Duration::from_secs(300)).await;
+    let id = client.open_session(pb::OpenSessionRequest {}).await.unwrap().into_inner().session_id;
+    let other = client.open_session(pb::OpenSessionRequest {}).await.unwrap().into_inner().session_id;
+    let with = |f: &dyn Fn(&mut pb::PolicyInput)| {
+        let mut i = input(&c, 0.0);
+        f(&mut i);
+        pb::ActRequest { session_id: id, input: Some(i), sample: false }
+    };
+    let cases: Vec<(pb::ActRequest, &str)> = vec![
+        (with(&|i| i.visual.pop().map(|_| ()).unwrap()), "input.visual"),
+        (with(&|i| i.visual[7] = f32::NAN), "input.visual[7]"),
+        (with(&|i| i.waypoint.push(0.0)), "input.waypoint"),
+        (with(&|i| i.nodes[2].x.truncate(3)), "input.nodes[2].x"),
+        (with(&|i| i.nodes[1].level = 0), "input.nodes[1].level"),
+        (with(&|i| i.edges[0].to = 99), "input.edges[0].to"),
+        (with(&|i| i.edges[3].relation = 9), "input.edges[3].relation"),
+        (pb::ActRequest { session_id: id, input: None, sample: false }, "input"),
+    ];
+    for (req, field) in cases {
+        let e = client.act(req).await.unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument, "{field}: {e:?}");
+        assert!(e.message().contains(field), "{field} not named in {:?}", e.message());
+    }
+    // A batch with an unknown session fails as a whole and the known one survives.
+    let ok = pb::ActRequest { session_id: other, input: Some(input(&c, 0.0)), sample: false };
+    let e = client.act_batch(pb::ActBatchRequest { requests: vec![ok.clone(), pb::ActRequest { session_id: 12345, ..ok.clone() }] }).await.unwrap_err();
+    assert_eq!(e.code(), Code::NotFound);
+    assert!(e.message().contains("requests[1].session_id"), "{}", e.message());
+    let e = client.act_batch(pb::ActBatchRequest { requests: vec![ok.clone(), ok.clone()] }).await.unwrap_err();
+    assert!(e.message().contains("appears twice"), "{}", e.message());
+    client.act(ok).await.expect("the session outlived the failed batches");
+    client.act(with(&|_| ())).await.expect("the session outlived the bad requests");
+}
+
+#[tokio::test]
+async fn idle_sessions_are_evicted() {
+    let (mut client, c, _stop) = start(Duration::from_millis(200)).await;
+    let id = client.open_session(pb::OpenSessionRequest {}).await.unwrap().into_inner().session_id;
+    assert_eq!(client.info(pb::InfoRequest {}).await.unwrap().into_inner().open_sessions, 1);
+    tokio::time::sleep(Duration::from_millis(400)).await;
+    assert_eq!(client.info(pb::InfoRequest {}).await.unwrap().into_inner().open_sessions, 0);
+    let e = client.act(pb::ActRequest { session_id: id, input: Some(input(&c, 0.0)), sample: false }).await.unwrap_err();
+    assert_eq!(e.code(), Code::NotFound);
+    assert!(e.message().contains("evicted"), "{}", e.message());
+}

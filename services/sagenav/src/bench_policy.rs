@@ -1,0 +1,196 @@
+//! `sagenav bench policy`: act latency and throughput for batches of 1, 16 and 64, in
+//! process and over loopback gRPC, on inputs recorded from a real episode.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use clap::Args;
+use domain::{Benchmark, Split};
+use orchestrator::train::{EpisodeEnv, Harness};
+use planner::{LlmCache, Planner, PlannerConfig};
+use policy::grpc::PolicyGrpc;
+use proto::policy as pb;
+use scenegraph::{Embedder, Level, Relation, TextEncoder};
+use serde_json::json;
+
+#[derive(Args)]
+pub struct PolicyBenchArgs {
+    /// Checkpoint directory (default: the full iTHOR model; fresh weights if absent —
+    /// speed does not depend on the weights' values).
+    #[arg(long)]
+    pub checkpoint: Option<std::path::PathBuf>,
+    /// Seconds to measure each configuration.
+    #[arg(long, default_value_t = 3.0)]
+    pub seconds: f64,
+    #[arg(long, value_delimiter = ',', default_value = "1,16,64")]
+    pub batches: Vec<usize>,
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn pct(v: &mut [f64], q: f64) -> f64 {
+    v.sort_by(f64::total_cmp);
+    if v.is_empty() { 0.0 } else { v[((v.len() - 1) as f64 * q).round() as usize] }
+}
+
+/// One measured configuration: per-call latencies over `seconds`.
+fn measure(seconds: f64, mut call: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<Vec<f64>> {
+    call()?; // warm-up
+    let mut lat = Vec::new();
+    let t0 = Instant::now();
+    while t0.elapsed().as_secs_f64() < seconds || lat.len() < 5 {
+        let t = Instant::now();
+        call()?;
+        lat.push(t.elapsed().as_secs_f64() * 1000.0);
+    }
+    Ok(lat)
+}
+
+fn row(transport: &str, batch: usize, mut lat: Vec<f64>) -> serde_json::Value {
+    let mean = lat.iter().sum::<f64>() / lat.len() as f64;
+    json!({
+        "transport": transport,
+        "batch": batch,
+        "p50_ms": (pct(&mut lat, 0.5) * 1000.0).round() / 1000.0,
+        "p99_ms": (pct(&mut lat, 0.99) * 1000.0).round() / 1000.0,
+        "steps_per_sec": (batch as f64 * 1000.0 / mean).round(),
+    })
+}
+
+fn level_to_wire(l: Level) -> i32 {
+    match l {
+        Level::Object => proto::scenegraph::Level::Object as i32,
+        Level::Group => proto::scenegraph::Level::Group as i32,
+        Level::Room => proto::scenegraph::Level::Room as i32,
+    }
+}
+
+fn relation_to_wire(r: Relation) -> i32 {
+    match r {
+        Relation::Near => proto::scenegraph::Relation::Near as i32,
+        Relation::ChildOf => proto::scenegraph::Relation::ChildOf as i32,
+        Relation::ParentOf => proto::scenegraph::Relation::ParentOf as i32,
+    }
+}
+
+/// The policy's inputs as the wire carries them.
+pub fn input_to_wire(visual: &[f32], graph: &policy::GraphInput, waypoint: &policy::WaypointInput) -> pb::PolicyInput {
+    pb::PolicyInput {
+        visual: visual.to_vec(),
+        nodes: graph.nodes.iter().map(|n| pb::GraphNode { level: level_to_wire(n.level), x: n.x.clone() }).collect(),
+        edges: graph.edges.iter().map(|&(f, t, r)| pb::GraphEdge { from: f as u32, to: t as u32, relation: relation_to_wire(r) }).collect(),
+        waypoint: waypoint.x.clone(),
+    }
+}
+
+pub fn policy_bench(a: PolicyBenchArgs) -> anyhow::Result<()> {
+    let dev = candle::Device::Cpu;
+    let dir = a.checkpoint.clone().unwrap_or_else(|| policy::checkpoint::default_dir("ithor", policy::Without::default(), false));
+    let (net, weights) = match policy::checkpoint::load(&dir, &dev) {
+        Ok(ck) => (ck.policy, format!("{} (sha256 {})", dir.display(), &ck.sha256[..12])),
+        Err(e) if a.checkpoint.is_none() => {
+            eprintln!("{e}; measuring fresh weights of the default network");
+            let enc_dim = 384;
+            (policy::fresh(policy::PolicyConfig { embed_dim: enc_dim, ..Default::default() }, &dev)?.0, "fresh".to_string())
+        }
+        Err(e) => return Err(e.into()),
+    };
+    let net = Arc::new(net);
+    // Real inputs: the first steps of expert-driven validation episodes.
+    let sim = sim::SimulatorService::default();
+    let enc: Arc<dyn Embedder> = Arc::new(TextEncoder::load_default().context("loading MiniLM (run `sagenav models fetch`)")?);
+    let planner = Planner::new(None, enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
+    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: net.config.without };
+    let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED)?;
+    let mut inputs = Vec::new();
+    for ep in eps.iter().step_by(7) {
+        let mut env = EpisodeEnv::new(h, ep)?;
+        while !env.done && inputs.len() < 64 {
+            let s = env.observe()?;
+            env.step(s.expert);
+            inputs.push((s.visual, s.graph, s.waypoint));
+        }
+        if inputs.len() >= 64 {
+            break;
+        }
+    }
+    let mean_nodes = inputs.iter().map(|i| i.1.nodes.len()).sum::<usize>() as f64 / inputs.len() as f64;
+    let c = &net.config;
+    let dims = json!({
+        "visual": [policy::CELLS, c.visual_dim()], "node_dim": c.node_dim(), "hidden": c.hidden, "e_w": c.e_w_dim,
+        "fusion": c.fusion_width, "fused": c.fused_dim, "lstm": c.lstm_dim, "variant": c.without.tag(),
+        "mean_graph_nodes": (mean_nodes * 10.0).round() / 10.0, "weights": weights,
+        "threads": std::env::var("CANDLE_NUM_THREADS").unwrap_or_default(),
+    });
+    let mut rows = Vec::new();
+    for &b in &a.batches {
+        let batch: Vec<(&[f32], &policy::GraphInput, &policy::WaypointInput)> = (0..b).map(|i| {
+            let x = &inputs[i % inputs.len()];
+            (x.0.as_slice(), &x.1, &x.2)
+        }).collect();
+        let mut states: Vec<policy::Recurrent> = (0..b).map(|_| net.initial_state()).collect::<candle::Result<_>>()?;
+        let lat = measure(a.seconds, || {
+            let refs: Vec<&policy::Recurrent> = states.iter().collect();
+            let outs = net.step_batch(&batch, &refs)?;
+            states = outs.into_iter().map(|o| o.state).collect();
+            Ok(())
+        })?;
+        rows.push(row("inproc", b, lat));
+    }
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    let grpc_rows: anyhow::Result<Vec<serde_json::Value>> = rt.block_on(async {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+        let addr = listener.local_addr()?;
+        let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+        let service = PolicyGrpc::new(net.clone(), String::new(), Duration::from_secs(600));
+        let server = tokio::spawn(policy::grpc::serve(listener, service, async { let _ = rx.await; }));
+        let mut client = pb::policy_client::PolicyClient::connect(format!("http://{addr}")).await?.max_decoding_message_size(policy::grpc::MAX_REQUEST_BYTES).max_encoding_message_size(policy::grpc::MAX_REQUEST_BYTES);
+        let mut out = Vec::new();
+        for &b in &a.batches {
+            let mut ids = Vec::new();
+            for _ in 0..b {
+                ids.push(client.open_session(pb::OpenSessionRequest {}).await?.into_inner().session_id);
+            }
+            let reqs: Vec<pb::ActRequest> = ids.iter().enumerate().map(|(i, &id)| {
+                let x = &inputs[i % inputs.len()];
+                pb::ActRequest { session_id: id, input: Some(input_to_wire(&x.0, &x.1, &x.2)), sample: false }
+            }).collect();
+            // Measure on the runtime's own clock: each call awaited in turn.
+            reqs.first().context("empty batch")?;
+            let mut lat = Vec::new();
+            let t0 = Instant::now();
+            let mut warm = true;
+            while t0.elapsed().as_secs_f64() < a.seconds || lat.len() < 5 {
+                let t = Instant::now();
+                if b == 1 {
+                    client.act(reqs[0].clone()).await?;
+                } else {
+                    client.act_batch(pb::ActBatchRequest { requests: reqs.clone() }).await?;
+                }
+                if !warm {
+                    lat.push(t.elapsed().as_secs_f64() * 1000.0);
+                }
+                warm = false;
+            }
+            for id in ids {
+                client.close_session(pb::CloseSessionRequest { session_id: id }).await?;
+            }
+            out.push(row("grpc", b, lat));
+        }
+        let _ = tx.send(());
+        server.await??;
+        Ok(out)
+    });
+    rows.extend(grpc_rows?);
+    if a.json {
+        println!("{}", serde_json::to_string(&json!({ "dimensions": dims, "results": rows }))?);
+    } else {
+        println!("policy act: {}\n", dims);
+        println!("| transport | batch | p50 ms | p99 ms | steps/s |\n|---|---|---|---|---|");
+        for r in &rows {
+            println!("| {} | {} | {} | {} | {} |", r["transport"].as_str().unwrap_or(""), r["batch"], r["p50_ms"], r["p99_ms"], r["steps_per_sec"]);
+        }
+    }
+    Ok(())
+}
