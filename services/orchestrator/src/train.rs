@@ -245,6 +245,24 @@ pub struct DaggerReport {
     pub train_steps_per_s: f64,
 }
 
+/// Copies every variable of `from` into the same-named variable of `to`.
+fn copy_weights(from: &candle_nn::VarMap, to: &candle_nn::VarMap) -> candle::Result<()> {
+    let src = from.data().lock().expect("varmap lock");
+    let dst = to.data().lock().expect("varmap lock");
+    for (name, v) in src.iter() {
+        let d = dst.get(name).ok_or_else(|| candle::Error::Msg(format!("no variable {name} to copy into")))?;
+        d.set(&v.as_tensor().copy()?)?;
+    }
+    Ok(())
+}
+
+/// An independent copy of the network with the current weights.
+fn frozen_copy(net: &Policy, vars: &candle_nn::VarMap) -> candle::Result<(Policy, candle_nn::VarMap)> {
+    let (copy, copy_vars) = policy::fresh(net.config.clone(), net.device())?;
+    copy_weights(vars, &copy_vars)?;
+    Ok((copy, copy_vars))
+}
+
 /// The aggregated dataset.
 #[derive(Default)]
 struct Dataset {
@@ -290,9 +308,8 @@ pub fn dagger(
     let stop = AtomicBool::new(false);
     let updates = AtomicUsize::new(0);
     let reports = Mutex::new(Vec::new());
-    let best: Mutex<Option<(f32, Vec<Tensor>)>> = Mutex::new(None);
+    let best: Mutex<Option<(f32, candle_nn::VarMap)>> = Mutex::new(None);
     let t0 = Instant::now();
-    let snapshot = || -> candle::Result<Vec<Tensor>> { vars.all_vars().iter().map(|v| v.as_tensor().copy()).collect() };
     let report = |episodes: usize, steps: usize, beta: f32, val_sr: f32| {
         let mut w = window.lock().expect("window lock");
         let r = DaggerReport {
@@ -311,12 +328,18 @@ pub fn dagger(
         progress(&r);
         reports.lock().expect("reports lock").push(r);
     };
+    // Validation runs on a frozen copy taken under the optimizer's lock, so the weights
+    // validated (and kept, if best) are one consistent set while the learners go on.
     let validate = || -> Result<f32, ServiceError> {
-        let outcomes = evaluate_policy(h, net, val, cfg.seed)?;
+        let (copy, copy_vars) = {
+            let _updates_paused = opt.lock().expect("optimizer lock");
+            frozen_copy(net, vars).map_err(internal)?
+        };
+        let outcomes = evaluate_policy(h, &copy, val, cfg.seed)?;
         let sr = outcomes.iter().filter(|o| o.success).count() as f32 / outcomes.len().max(1) as f32;
         let mut b = best.lock().expect("best lock");
         if b.as_ref().is_none_or(|(s, _)| sr > *s) {
-            *b = Some((sr, snapshot().map_err(internal)?));
+            *b = Some((sr, copy_vars));
         }
         Ok(sr)
     };
@@ -410,9 +433,7 @@ pub fn dagger(
     c?;
     l?;
     if let Some((_, weights)) = best.into_inner().expect("best lock") {
-        for (v, w) in vars.all_vars().iter().zip(weights) {
-            v.set(&w).map_err(internal)?;
-        }
+        copy_weights(&weights, vars).map_err(internal)?;
     }
     Ok(reports.into_inner().expect("reports lock"))
 }
