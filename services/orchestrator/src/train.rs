@@ -306,6 +306,8 @@ pub fn dagger(
     let data = Mutex::new(Dataset::default());
     let window = Mutex::new(Window::default());
     let stop = AtomicBool::new(false);
+    // Set by a learner that failed, so the collector does not wait for it.
+    let learner_failed = AtomicBool::new(false);
     let updates = AtomicUsize::new(0);
     let reports = Mutex::new(Vec::new());
     let best: Mutex<Option<(f32, candle_nn::VarMap)>> = Mutex::new(None);
@@ -347,7 +349,7 @@ pub fn dagger(
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
         let (mut n, mut steps) = (0usize, 0usize);
         let beta = |n: usize| 0.5f64.powf(n as f64 / cfg.beta_half_life.max(1e-9)) as f32;
-        while n < cfg.max_episodes && t0.elapsed().as_secs_f64() < cfg.seconds {
+        while n < cfg.max_episodes && t0.elapsed().as_secs_f64() < cfg.seconds && !learner_failed.load(Ordering::Relaxed) {
             // Let the learners catch up (the first minibatch is collected freely).
             let warmup = cfg.batch_episodes;
             if n > warmup && steps as f64 * cfg.replay > trained.load(Ordering::Relaxed) as f64 {
@@ -425,7 +427,18 @@ pub fn dagger(
     };
     let (c, l) = std::thread::scope(|scope| {
         let learner = &learner;
-        let ls: Vec<_> = (0..cfg.learners.max(1) as u64).map(|i| scope.spawn(move || learner(i))).collect();
+        let (learner_failed, stop) = (&learner_failed, &stop);
+        let ls: Vec<_> = (0..cfg.learners.max(1) as u64)
+            .map(|i| {
+                scope.spawn(move || {
+                    let r = learner(i);
+                    if r.is_err() {
+                        learner_failed.store(true, Ordering::Relaxed);
+                    }
+                    r
+                })
+            })
+            .collect();
         let c = collector();
         stop.store(true, Ordering::Relaxed);
         (c, ls.into_iter().map(|l| l.join().expect("learner thread")).collect::<Result<Vec<()>, _>>())
