@@ -11,6 +11,7 @@ use policy::{Policy, Recurrent, Without};
 use scenegraph::{Embedder, NoiseConfig};
 
 use crate::navigator::Navigator;
+use crate::planning::{PlanRecord, Timing};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -23,6 +24,18 @@ pub trait Agent: Send {
     fn reset(&mut self, episode: &Episode);
     /// The next action. `session` lets privileged agents (the oracle) query the simulator.
     async fn act(&mut self, sim: &dyn Simulator, session: SessionId, episode: &Episode) -> Result<Action>;
+    /// The current episode's plans and, per step, the plan it used (planning agents only).
+    fn trace(&self) -> Option<Trace> {
+        None
+    }
+}
+
+/// What a planning agent did in its current episode.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Trace {
+    pub plans: Vec<PlanRecord>,
+    /// For each step, the id of the plan whose waypoint it used.
+    pub step_plans: Vec<Option<u32>>,
 }
 
 /// Uniformly random actions, reseeded per episode from the run seed and the episode id.
@@ -71,17 +84,21 @@ pub struct SageNavAgent {
     net: Arc<Policy>,
     encoder: Arc<dyn Embedder>,
     planner: Arc<Planner>,
+    timing: Timing,
     without: Without,
     noise: NoiseConfig,
     sample: bool,
     seed: u64,
     rng: ChaCha8Rng,
     episode: Option<(Navigator, Recurrent)>,
+    step_plans: Vec<Option<u32>>,
 }
 
 impl SageNavAgent {
-    pub fn new(net: Arc<Policy>, encoder: Arc<dyn Embedder>, planner: Arc<Planner>, without: Without, noise: NoiseConfig, sample: bool, seed: u64) -> Self {
-        SageNavAgent { net, encoder, planner, without, noise, sample, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None }
+    /// `timing` says how plans reach the loop: in steps (deterministic) or from a worker.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(net: Arc<Policy>, encoder: Arc<dyn Embedder>, planner: Arc<Planner>, timing: Timing, without: Without, noise: NoiseConfig, sample: bool, seed: u64) -> Self {
+        SageNavAgent { net, encoder, planner, timing, without, noise, sample, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new() }
     }
 }
 
@@ -97,15 +114,17 @@ impl Agent for SageNavAgent {
     fn reset(&mut self, episode: &Episode) {
         self.rng = ChaCha8Rng::seed_from_u64(self.seed ^ sim::fnv1a(episode.id.as_bytes()));
         self.episode = None;
+        self.step_plans.clear();
     }
     async fn act(&mut self, sim: &dyn Simulator, session: SessionId, episode: &Episode) -> Result<Action> {
         let obs = sim.observe(session, ObserveOptions { resolution: 64, frame: false }).await?;
         if self.episode.is_none() {
-            let nav = Navigator::new(self.encoder.clone(), episode.target, self.noise.clone(), sim::fnv1a(episode.id.as_bytes()), self.without)?;
+            let nav = Navigator::new(self.encoder.clone(), episode.target, self.noise.clone(), sim::fnv1a(episode.id.as_bytes()), self.without, self.timing.clone())?;
             self.episode = Some((nav, self.net.initial_state().map_err(internal)?));
         }
         let (nav, state) = self.episode.as_mut().expect("episode state");
-        let inputs = nav.perceive(&self.planner, &obs.features, &obs.pose)?;
+        let inputs = nav.perceive(self.planner.as_ref(), &obs.features, &obs.pose)?;
+        self.step_plans.push(inputs.plan);
         let out = self.net.step(&inputs.visual, &inputs.graph, &inputs.waypoint, state, false).map_err(internal)?;
         *state = out.state;
         let i = if self.sample {
@@ -115,5 +134,9 @@ impl Agent for SageNavAgent {
             policy::argmax(&out.logits).map_err(internal)?
         };
         Ok(Action::ALL[i])
+    }
+    fn trace(&self) -> Option<Trace> {
+        let plans = self.episode.as_ref().map(|(nav, _)| nav.history().to_vec()).unwrap_or_default();
+        Some(Trace { plans, step_plans: self.step_plans.clone() })
     }
 }

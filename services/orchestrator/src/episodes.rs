@@ -5,7 +5,7 @@
 
 use std::collections::HashSet;
 
-use domain::{Benchmark, Category, Episode, RoomType, ServiceError, Split};
+use domain::{Benchmark, Category, Episode, Pose, RoomType, ServiceError, Split};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use sim::oracle::largest_component;
@@ -184,4 +184,46 @@ pub fn stratified_subset(episodes: &[Episode], n: usize) -> Vec<Episode> {
     // Keep the list's own order.
     let ids: HashSet<&str> = out.iter().map(|e| e.id.as_str()).collect();
     episodes.iter().filter(|e| ids.contains(e.id.as_str())).cloned().collect()
+}
+
+/// One episode outside the fixed lists (`POST /api/episodes`): from `start`, or from a
+/// start drawn with `seed` where the target can be reached. The errors name the field.
+pub fn single_episode(scene: &Scene, target: Category, start: Option<Pose>, seed: u64) -> Result<Episode, ServiceError> {
+    let spec = &scene.world.spec;
+    if !spec.objects.iter().any(|o| o.category == target) {
+        return Err(ServiceError::invalid("target", format!("{target} is not in {}", spec.name)));
+    }
+    let field = scene.field(target);
+    let state = match start {
+        Some(pose) => {
+            let s = scene.state(&pose).map_err(|e| ServiceError::invalid("start", e.to_string()))?;
+            if field.distance(s).is_none() {
+                return Err(ServiceError::invalid("start", format!("no {target} can be reached from {pose}")));
+            }
+            s
+        }
+        None => {
+            let component = largest_component(&scene.world);
+            let mut rng = ChaCha8Rng::seed_from_u64(seed ^ sim::fnv1a(format!("{}/{target}", spec.name).as_bytes()));
+            (0..4000)
+                .map(|_| State { cell: component[rng.random_range(0..component.len())], yaw: rng.random_range(0..8u8), pitch: 1 })
+                .find(|&s| field.distance(s).is_some_and(|d| d > 0))
+                .ok_or_else(|| ServiceError::invalid("target", format!("no start in {} reaches {target}", spec.name)))?
+        }
+    };
+    let pose = scene.world.grid.pose(state);
+    let benchmark = if spec.name.starts_with("FloorPlan_") { Benchmark::Robothor } else { Benchmark::Ithor };
+    let room = spec.room_at(pose.x, pose.z).unwrap_or(0);
+    let room_type = spec.rooms[room].room_type;
+    Ok(Episode {
+        id: format!("{}-{target}-{}", spec.name, sim::fnv1a(format!("{pose}/{seed}").as_bytes()) % 1_000_000),
+        scene: spec.name.clone(),
+        room_type,
+        target,
+        start: pose,
+        t_max: t_max(benchmark, if benchmark == Benchmark::Ithor { spec.rooms[0].room_type } else { room_type }),
+        optimal_actions: field.distance(state).unwrap_or(0),
+        geodesic_m: field.metres[state.cell as usize],
+        unseen: target.is_zero_shot_unseen(),
+    })
 }

@@ -8,7 +8,8 @@ use domain::{Episode, Simulator};
 use serde::Serialize;
 use serde_json::{json, Value};
 
-use crate::agents::Agent;
+use crate::agents::{Agent, Trace};
+use crate::store::{EpisodeRecord, Status, Store};
 use crate::metrics::{Bucket, EpisodeMetrics, Summary};
 use crate::task::{Task, TaskError};
 
@@ -34,6 +35,12 @@ pub struct EvalReport {
     pub metrics: Vec<EpisodeMetrics>,
     pub wall_s: f64,
     pub step_latency_ms: Vec<f64>,
+    /// Per episode, the planning agent's plans and which one each step used.
+    pub traces: Vec<Option<Trace>>,
+    /// Episodes taken from the database, finished by an earlier run of this configuration.
+    pub resumed: usize,
+    /// The run's key in the database, if one was used.
+    pub run: Option<String>,
 }
 
 fn percentile(sorted: &[f64], q: f64) -> f64 {
@@ -54,6 +61,11 @@ impl EvalReport {
         let mut lat = self.step_latency_ms.clone();
         lat.sort_by(f64::total_cmp);
         let steps: u64 = self.metrics.iter().map(|m| m.steps as u64).sum();
+        let n = self.metrics.len().max(1) as f64;
+        let plans = self.traces.iter().flatten().map(|t| t.plans.len()).sum::<usize>() as f64;
+        let llm = self.traces.iter().flatten().flat_map(|t| &t.plans).map(|p| p.llm_invocations as u64).sum::<u64>() as f64;
+        let failed = self.traces.iter().flatten().flat_map(|t| &t.plans).filter(|p| p.error.is_some()).count();
+        let round = |v: f64| (v * 1000.0).round() / 1000.0;
         json!({
             "benchmark": self.options.benchmark,
             "split": self.options.split,
@@ -64,6 +76,10 @@ impl EvalReport {
             "all": self.summary(Bucket::All),
             "long": self.summary(Bucket::Long),
             "long_m": self.summary(Bucket::LongM),
+            "planner_requests_per_episode": round(plans / n),
+            "llm_invocations_per_episode": round(llm / n),
+            "failed_plans": failed,
+            "run": self.run,
             "provenance": {
                 "commit": self.options.commit,
                 "episodes_version": self.options.episodes_version,
@@ -72,6 +88,7 @@ impl EvalReport {
             },
             "timing": {
                 "wall_s": (self.wall_s * 1000.0).round() / 1000.0,
+                "resumed_episodes": self.resumed,
                 "steps": steps,
                 "steps_per_sec": if self.wall_s > 0.0 { (steps as f64 / self.wall_s).round() } else { 0.0 },
                 "step_latency_ms": { "p50": percentile(&lat, 0.5), "p99": percentile(&lat, 0.99) },
@@ -105,28 +122,94 @@ impl EvalReport {
     }
 }
 
+impl EvalOptions {
+    /// What identifies a run in the database: everything that decides its results.
+    /// The commit is provenance, not identity, so a rebuilt binary resumes a run.
+    pub fn run_config(&self, agent: &str) -> Value {
+        let mut v = serde_json::to_value(self).expect("serializable");
+        if let Some(o) = v.as_object_mut() {
+            o.remove("commit");
+            o.insert("agent".into(), agent.into());
+        }
+        v
+    }
+}
+
 /// Runs `agent` over `episodes`; `progress(done, total)` after each episode.
 pub async fn evaluate(
     sim: &dyn Simulator,
     agent: &mut dyn Agent,
     episodes: &[Episode],
     options: EvalOptions,
+    progress: impl FnMut(usize, usize),
+) -> Result<EvalReport, TaskError> {
+    evaluate_stored(sim, agent, episodes, options, None, progress).await
+}
+
+/// [`evaluate`], writing each finished episode to `store` as it ends and skipping the
+/// episodes an earlier run of the same configuration finished.
+pub async fn evaluate_stored(
+    sim: &dyn Simulator,
+    agent: &mut dyn Agent,
+    episodes: &[Episode],
+    options: EvalOptions,
+    store: Option<&Store>,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<EvalReport, TaskError> {
     let started = Instant::now();
+    let run = store.map(|s| s.ensure_run(&options.run_config(agent.name()))).transpose()?;
+    let mut finished = match (store, &run) {
+        (Some(s), Some(r)) => s.finished(r)?,
+        _ => Default::default(),
+    };
+    let planner = options.policy.as_ref().and_then(|p| p["planner"].as_str()).unwrap_or("none").to_string();
+    let provenance = serde_json::json!({ "commit": options.commit, "episodes_version": options.episodes_version, "noise": options.noise, "policy": options.policy });
     let mut metrics = Vec::with_capacity(episodes.len());
     let mut lat = Vec::new();
+    let mut traces = Vec::with_capacity(episodes.len());
+    let mut resumed = 0;
     for (k, ep) in episodes.iter().enumerate() {
+        if let Some((m, t)) = finished.remove(&ep.id) {
+            metrics.push(m);
+            traces.push(t);
+            resumed += 1;
+            progress(k + 1, episodes.len());
+            continue;
+        }
         agent.reset(ep);
         let mut task = Task::start(sim, ep.clone()).await?;
+        let mut step_ms = Vec::new();
         while !task.is_over() {
             let t = Instant::now();
             let action = agent.act(sim, task.session(), ep).await?;
             task.step(action).await?;
-            lat.push(t.elapsed().as_secs_f64() * 1000.0);
+            step_ms.push(t.elapsed().as_secs_f64() * 1000.0);
         }
-        metrics.push(task.finish().await?.0);
+        let (m, actions, poses) = task.finish().await?;
+        let trace = agent.trace();
+        if let Some(s) = store {
+            s.insert(&EpisodeRecord {
+                id: None,
+                run: run.clone(),
+                benchmark: options.benchmark.clone(),
+                split: options.split.clone(),
+                agent: agent.name().to_string(),
+                planner: planner.clone(),
+                status: Status::Done,
+                episode: ep.clone(),
+                metrics: Some(m.clone()),
+                actions,
+                poses,
+                trace: trace.clone(),
+                step_ms: step_ms.clone(),
+                provenance: provenance.clone(),
+                error: None,
+            })?;
+        }
+        lat.extend(step_ms);
+        metrics.push(m);
+        traces.push(trace);
         progress(k + 1, episodes.len());
     }
-    Ok(EvalReport { options, agent: agent.name().to_string(), metrics, wall_s: started.elapsed().as_secs_f64(), step_latency_ms: lat })
+    Ok(EvalReport { options, agent: agent.name().to_string(), metrics, wall_s: started.elapsed().as_secs_f64(), step_latency_ms: lat, traces, resumed, run })
 }

@@ -5,17 +5,23 @@
 //! [`Task`] owns both, and agents are separate from either.
 
 pub mod agents;
+pub mod api;
 pub mod episodes;
 pub mod explore;
 pub mod eval;
 pub mod metrics;
 pub mod navigator;
+pub mod planning;
 pub mod prior;
+pub mod runner;
+pub mod store;
 pub mod task;
 pub mod train;
 
-pub use agents::{Agent, OracleAgent, RandomAgent, SageNavAgent};
+pub use agents::{Agent, OracleAgent, RandomAgent, SageNavAgent, Trace};
 pub use episodes::{generate_episodes, load_episodes, stratified_subset, DEFAULT_SEED, EPISODES_VERSION};
-pub use eval::{evaluate, EvalOptions, EvalReport};
+pub use eval::{evaluate, evaluate_stored, EvalOptions, EvalReport};
+pub use store::{Store, StoreError};
+pub use planning::{PlanRecord, PlanSource, PlanWorker, Timing, Trigger};
 pub use metrics::{Bucket, EpisodeMetrics, Summary};
 pub use task::{Task, TaskError};

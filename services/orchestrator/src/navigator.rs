@@ -1,21 +1,26 @@
 //! The SAGE-Nav control loop's per-step perception and planning, shared by training and
 //! evaluation: detect → integrate into the scene graph built online → compact subgraph
-//! → plan (every [`REPLAN_EVERY`] steps, or when the waypoint is reached) → the policy's
-//! inputs. The planner is called at most once per replan and its answer is used until
-//! the next one, so the policy never waits on reasoning between replans.
+//! → the policy's inputs. Plans are asked for on the triggers of DESIGN §8 (episode
+//! start, waypoint reached, no progress for [`DEADLOCK_STEPS`], a drifted summary) and
+//! arrive by the episode's [`Timing`]; the step never waits for one.
 
 use std::collections::BTreeSet;
-use std::sync::Arc;
+use std::sync::{mpsc, Arc};
 
 use domain::{CellStats, Category, Features, Pose, ServiceError};
-use planner::{PlanRequest, Planner};
+use planner::{Accounting, Plan};
 use policy::{semantic_map, GraphInput, WaypointInput, Without};
-use scenegraph::{Embedder, GraphConfig, NoiseConfig, Perceiver, SceneGraph, SubgraphConfig};
+use scenegraph::{Embedder, GraphConfig, Level, NoiseConfig, Perceiver, SceneGraph, Subgraph, SubgraphConfig};
 
-/// Steps between replans.
-pub const REPLAN_EVERY: u32 = 20;
-/// A waypoint this close (metres, on the floor) counts as reached.
-pub const WAYPOINT_REACHED_M: f32 = 1.0;
+use crate::planning::{PlanJob, PlanRecord, PlanSource, Timing, Trigger};
+
+/// A waypoint this close (metres, on the floor) counts as reached (DESIGN §8: 1.5 m).
+pub const WAYPOINT_REACHED_M: f32 = 1.5;
+/// Steps without progress toward the active waypoint (or without any waypoint) that
+/// count as a deadlock and ask for a new plan.
+pub const DEADLOCK_STEPS: u32 = 20;
+/// Getting this much closer (metres) to the active waypoint counts as progress.
+pub const PROGRESS_M: f32 = 0.25;
 
 fn internal(e: impl std::fmt::Display) -> ServiceError {
     ServiceError::Internal(e.to_string())
@@ -29,6 +34,16 @@ pub struct Inputs {
     pub cells: Vec<CellStats>,
     pub graph: GraphInput,
     pub waypoint: WaypointInput,
+    /// The plan this step's waypoint came from (`None` before the first arrives).
+    pub plan: Option<u32>,
+}
+
+/// A plan asked for and not yet in use.
+enum Pending {
+    /// Computed; usable from step `ready_at`.
+    Ready { id: u32, ready_at: u32, reply: Result<(Plan, Accounting), ServiceError> },
+    /// On the worker.
+    Waiting { id: u32, rx: mpsc::Receiver<Result<(Plan, Accounting), ServiceError>> },
 }
 
 /// Per-episode perception, graph and plan state.
@@ -39,15 +54,21 @@ pub struct Navigator {
     target: Category,
     q: Arc<[f32]>,
     without: Without,
+    timing: Timing,
+    step: u32,
+    /// The active plan's id and its remaining waypoints (embedding, position).
+    active: Option<u32>,
     waypoints: Vec<(Vec<f32>, [f32; 3])>,
-    since_plan: Option<u32>,
-    /// Planner calls so far.
-    pub plans: u32,
+    pending: Option<Pending>,
+    /// Closest distance to the active waypoint so far, and steps since it last improved.
+    best: f32,
+    stalled: u32,
+    history: Vec<PlanRecord>,
 }
 
 impl Navigator {
     /// `seed` seeds the detector's noise (use the episode id's hash for reproducibility).
-    pub fn new(encoder: Arc<dyn Embedder>, target: Category, noise: NoiseConfig, seed: u64, without: Without) -> Result<Self, ServiceError> {
+    pub fn new(encoder: Arc<dyn Embedder>, target: Category, noise: NoiseConfig, seed: u64, without: Without, timing: Timing) -> Result<Self, ServiceError> {
         let q = encoder.embed(target.name()).map_err(internal)?;
         Ok(Navigator {
             graph: SceneGraph::new(GraphConfig::default(), encoder.clone()),
@@ -56,9 +77,14 @@ impl Navigator {
             target,
             q,
             without,
+            timing,
+            step: 0,
+            active: None,
             waypoints: Vec::new(),
-            since_plan: None,
-            plans: 0,
+            pending: None,
+            best: f32::INFINITY,
+            stalled: 0,
+            history: Vec::new(),
         })
     }
 
@@ -67,38 +93,139 @@ impl Navigator {
         self.q.clone()
     }
 
+    /// Every plan asked for so far.
+    pub fn history(&self) -> &[PlanRecord] {
+        &self.history
+    }
+
+    /// The remaining waypoints of the active plan (floor positions).
+    pub fn waypoints(&self) -> impl Iterator<Item = [f32; 3]> + '_ {
+        self.waypoints.iter().map(|w| w.1)
+    }
+
     /// Integrates one observation and returns the policy's inputs for this step.
-    pub fn perceive(&mut self, planner: &Planner, features: &Features, pose: &Pose) -> Result<Inputs, ServiceError> {
+    /// `planner` is used only with [`Timing::Steps`]; an async worker has its own.
+    pub fn perceive(&mut self, planner: &dyn PlanSource, features: &Features, pose: &Pose) -> Result<Inputs, ServiceError> {
         let dets = self.perceiver.detect(features, pose);
         self.graph.integrate(pose, &dets, &features.scan).map_err(internal)?;
         let sub = self.graph.subgraph(self.target.name(), &SubgraphConfig::default()).map_err(internal)?;
-        let here = [pose.x, 0.0, pose.z];
-        self.waypoints.retain(|(_, p)| ((p[0] - here[0]).powi(2) + (p[2] - here[2]).powi(2)).sqrt() > WAYPOINT_REACHED_M);
-        if !self.without.hgp && (self.waypoints.is_empty() || self.since_plan.is_none_or(|t| t >= REPLAN_EVERY)) {
-            let visited = BTreeSet::new();
-            let (plan, _) = planner.plan(&PlanRequest { target: self.target, target_embedding: &self.q, subgraph: &sub, agent: here, visited: &visited });
-            let emb = |id: Option<u64>| id.and_then(|id| sub.nodes.iter().find(|n| n.node.id == id)).map(|n| n.node.embedding.clone());
-            self.waypoints = plan
-                .waypoints
-                .iter()
-                .filter(|w| !(self.without.unseen && w.is_virtual))
-                .map(|w| (if w.is_virtual { self.q.to_vec() } else { emb(w.node).unwrap_or_else(|| self.q.to_vec()) }, w.position))
-                .collect();
-            self.since_plan = Some(0);
-            self.plans += 1;
-        }
-        if let Some(t) = self.since_plan.as_mut() {
-            *t += 1;
+        if !self.without.hgp {
+            let here = [pose.x, 0.0, pose.z];
+            if let Some(trigger) = self.trigger(here, &sub) {
+                if self.pending.is_none() {
+                    self.request(trigger, planner, sub.clone(), here);
+                }
+            }
+            self.poll();
         }
         let waypoint = match self.waypoints.first() {
             Some((e, p)) if !self.without.hgp => WaypointInput::new(e, pose, *p),
             _ => WaypointInput::target_only(&self.q),
         };
+        self.step += 1;
         Ok(Inputs {
             visual: semantic_map(&features.cells, self.encoder.as_ref(), &self.q).map_err(internal)?,
             cells: features.cells.clone(),
             graph: GraphInput::from_subgraph(&sub, pose, self.encoder.dim()),
             waypoint,
+            plan: self.active,
         })
+    }
+
+    /// Drops reached waypoints and tracks progress; says whether to ask for a plan.
+    fn trigger(&mut self, here: [f32; 3], sub: &Subgraph) -> Option<Trigger> {
+        if self.step == 0 {
+            return Some(Trigger::Start);
+        }
+        let dist = |p: &[f32; 3]| ((p[0] - here[0]).powi(2) + (p[2] - here[2]).powi(2)).sqrt();
+        let before = self.waypoints.len();
+        self.waypoints.retain(|(_, p)| dist(p) > WAYPOINT_REACHED_M);
+        if self.waypoints.len() < before {
+            self.best = f32::INFINITY;
+            self.stalled = 0;
+            return Some(Trigger::Reached);
+        }
+        match self.waypoints.first() {
+            Some((_, p)) if dist(p) < self.best - PROGRESS_M => {
+                self.best = dist(p);
+                self.stalled = 0;
+            }
+            _ => self.stalled += 1,
+        }
+        if self.stalled >= DEADLOCK_STEPS {
+            self.best = f32::INFINITY;
+            self.stalled = 0;
+            return Some(Trigger::Deadlock);
+        }
+        let stale = sub.nodes.iter().any(|n| n.node.level != Level::Object && n.node.summary.is_some() && n.node.summary_stale);
+        stale.then_some(Trigger::Stale)
+    }
+
+    fn request(&mut self, trigger: Trigger, planner: &dyn PlanSource, subgraph: Subgraph, agent: [f32; 3]) {
+        let id = self.history.len() as u32 + 1;
+        self.history.push(PlanRecord {
+            id,
+            trigger,
+            requested_at: self.step,
+            applied_at: None,
+            backend: String::new(),
+            waypoints: 0,
+            planned: Vec::new(),
+            llm_invocations: 0,
+            cache_hits: 0,
+            latency_ms: 0.0,
+            error: None,
+        });
+        let job = PlanJob { target: self.target, target_embedding: self.q.clone(), subgraph, agent, visited: BTreeSet::new() };
+        self.pending = Some(match &self.timing {
+            Timing::Steps(k) => Pending::Ready { id, ready_at: self.step + k, reply: job.run(planner) },
+            Timing::Async(worker) => Pending::Waiting { id, rx: worker.submit(job) },
+        });
+    }
+
+    /// Puts an arrived plan in use; a failed one leaves the current plan in place.
+    fn poll(&mut self) {
+        let (id, reply) = match self.pending.take() {
+            Some(Pending::Ready { id, ready_at, reply }) if ready_at <= self.step => (id, reply),
+            Some(Pending::Waiting { id, rx }) => match rx.try_recv() {
+                Ok(reply) => (id, reply),
+                Err(mpsc::TryRecvError::Empty) => {
+                    self.pending = Some(Pending::Waiting { id, rx });
+                    return;
+                }
+                Err(mpsc::TryRecvError::Disconnected) => (id, Err(ServiceError::Unavailable("the planner dropped the request".into()))),
+            },
+            other => {
+                self.pending = other;
+                return;
+            }
+        };
+        let rec = &mut self.history[id as usize - 1];
+        match reply {
+            Err(e) => rec.error = Some(e.to_string()),
+            Ok((plan, acct)) => {
+                rec.applied_at = Some(self.step);
+                rec.backend = plan.backend.clone();
+                rec.llm_invocations = acct.llm_invocations;
+                rec.cache_hits = acct.cache_hits;
+                rec.latency_ms = acct.latency_ms;
+                // The LLM's summaries go back into the graph, which then says when they go stale.
+                for (&group, text) in &plan.summaries {
+                    let _ = self.graph.set_summary(group, text);
+                }
+                let emb = |node: Option<u64>| node.and_then(|id| self.graph.node(id)).map(|n| n.embedding.clone());
+                self.waypoints = plan
+                    .waypoints
+                    .iter()
+                    .filter(|w| !(self.without.unseen && w.is_virtual))
+                    .map(|w| (if w.is_virtual { self.q.to_vec() } else { emb(w.node).unwrap_or_else(|| self.q.to_vec()) }, w.position))
+                    .collect();
+                rec.waypoints = self.waypoints.len();
+                rec.planned = plan.waypoints.iter().filter(|w| !(self.without.unseen && w.is_virtual)).map(|w| (w.label.clone(), w.position)).collect();
+                self.active = Some(id);
+                self.best = f32::INFINITY;
+                self.stalled = 0;
+            }
+        }
     }
 }

@@ -14,6 +14,15 @@ pub enum TaskError {
     EpisodeOver { episode: String, reason: &'static str },
     #[error(transparent)]
     Service(#[from] ServiceError),
+    /// Writing or reading the episode database failed (the message names the file).
+    #[error("{0}")]
+    Store(String),
+}
+
+impl From<crate::store::StoreError> for TaskError {
+    fn from(e: crate::store::StoreError) -> Self {
+        TaskError::Store(e.to_string())
+    }
 }
 
 impl From<TaskError> for ServiceError {
@@ -21,6 +30,7 @@ impl From<TaskError> for ServiceError {
         match e {
             TaskError::EpisodeOver { .. } => ServiceError::FailedPrecondition(e.to_string()),
             TaskError::Service(s) => s,
+            TaskError::Store(e) => ServiceError::Internal(e),
         }
     }
 }
@@ -86,6 +96,7 @@ impl<'a> Task<'a> {
         if action == Action::Done {
             let path = self.sim.shortest_path(self.session, self.episode.target).await?;
             self.end = Some(Termination::Done { success: path.in_success_state() });
+            self.trajectory.push(self.pose); // Done does not move: one pose per action still
             return Ok(());
         }
         let r = self.sim.step(self.session, action).await?;

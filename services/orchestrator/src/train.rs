@@ -2,8 +2,8 @@
 //!
 //! Each episode runs the whole control loop as at test time ([`crate::navigator`]): observe → detect →
 //! integrate into a graph built online → plan (the heuristic planner, so training never
-//! waits on an LLM; replanned every [`crate::navigator::REPLAN_EVERY`] steps and when the waypoint is
-//! reached) → policy step. At every visited state the expert's action is recorded. The
+//! waits on an LLM; on the navigator's triggers, with the evaluation's default latency in
+//! steps) → policy step. At every visited state the expert's action is recorded. The
 //! action taken is the expert's with probability β (halving every `beta_half_life` episodes), else the
 //! policy's own, so later iterations learn to recover from the policy's mistakes. The
 //! loss is the cross-entropy against the expert over whole episodes, back-propagated
@@ -26,6 +26,7 @@ use sim::oracle::transition;
 use sim::SimulatorService;
 
 use crate::navigator::{Inputs, Navigator};
+use crate::planning::Timing;
 
 /// One recorded step: what the policy saw (the visual cells, kept compact and expanded
 /// into F_v when trained on) and what the expert did.
@@ -111,7 +112,7 @@ impl<'a> EpisodeEnv<'a> {
         let scene = h.sim.scenes_store().get(&ep.scene)?;
         let field = scene.field(ep.target);
         let s = scene.state(&ep.start)?;
-        let nav = Navigator::new(h.encoder.clone(), ep.target, NoiseConfig::default_level(), sim::fnv1a(ep.id.as_bytes()), h.without)?;
+        let nav = Navigator::new(h.encoder.clone(), ep.target, NoiseConfig::default_level(), sim::fnv1a(ep.id.as_bytes()), h.without, Timing::default())?;
         Ok(EpisodeEnv { sim: h.sim, planner: h.planner, ep, scene, field, s, nav, t: 0, done: false, success: false })
     }
 
@@ -120,7 +121,7 @@ impl<'a> EpisodeEnv<'a> {
         let world = &self.scene.world;
         let (features, _) = self.sim.observe_state(&self.scene, self.s, ObserveOptions { resolution: 64, frame: false })?;
         let pose = world.grid.pose(self.s);
-        let Inputs { visual, cells, graph, waypoint } = self.nav.perceive(self.planner, &features, &pose)?;
+        let Inputs { visual, cells, graph, waypoint, .. } = self.nav.perceive(self.planner, &features, &pose)?;
         Ok(Seen { visual, cells, graph, waypoint, expert: self.field.expert(world, self.s).unwrap_or(Action::Done) })
     }
 
@@ -258,7 +259,7 @@ fn copy_weights(from: &candle_nn::VarMap, to: &candle_nn::VarMap) -> candle::Res
 
 /// An independent copy of the network with the current weights.
 fn frozen_copy(net: &Policy, vars: &candle_nn::VarMap) -> candle::Result<(Policy, candle_nn::VarMap)> {
-    let (copy, copy_vars) = policy::fresh(net.config.clone(), net.device())?;
+    let (copy, copy_vars) = policy::fresh(net.config.clone(), net.device(), 0)?;
     copy_weights(vars, &copy_vars)?;
     Ok((copy, copy_vars))
 }

@@ -1,4 +1,5 @@
-//! Checkpoints: `policy.safetensors` (tensor names are the `vb.pp` paths) with a
+//! Checkpoints: `policy.safetensors` (tensor names are the `vb.pp` paths, stored as f16
+//! so that a full model stays small enough to commit; loaded back as f32) with a
 //! `config.json` beside it holding the [`PolicyConfig`] and how it was trained. The
 //! checkpoints the benchmarks use live in `models/policy/<benchmark>-<variant>/`.
 
@@ -49,7 +50,9 @@ pub fn default_dir(benchmark: &str, without: Without, zero_shot: bool) -> PathBu
 pub fn save(dir: &Path, config: &PolicyConfig, vars: &VarMap, training: Value) -> Result<(), CheckpointError> {
     let io = |e: &dyn std::fmt::Display| CheckpointError::Io { path: dir.to_path_buf(), message: e.to_string() };
     std::fs::create_dir_all(dir).map_err(|e| io(&e))?;
-    vars.save(dir.join("policy.safetensors")).map_err(|e| io(&e))?;
+    let tensors: Result<std::collections::HashMap<String, candle::Tensor>, candle::Error> =
+        vars.data().lock().expect("variable map lock poisoned").iter().map(|(name, var)| Ok((name.clone(), var.as_tensor().to_dtype(candle::DType::F16)?))).collect();
+    candle::safetensors::save(&tensors.map_err(|e| io(&e))?, dir.join("policy.safetensors")).map_err(|e| io(&e))?;
     let json = serde_json::json!({ "policy": config, "training": training });
     std::fs::write(dir.join("config.json"), serde_json::to_string_pretty(&json).expect("json")).map_err(|e| io(&e))
 }
@@ -65,8 +68,14 @@ pub fn load(dir: &Path, dev: &Device) -> Result<Checkpoint, CheckpointError> {
     let weights = dir.join("policy.safetensors");
     let bytes = std::fs::read(&weights).map_err(|e| io(&format!("policy.safetensors: {e}")))?;
     let sha256 = Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect();
-    let mut vars = VarMap::new();
-    let policy = Policy::new(config, VarBuilder::from_varmap(&vars, candle::DType::F32, dev)).map_err(|e| CheckpointError::Weights { path: path.clone(), message: e.to_string() })?;
-    vars.load(&weights).map_err(|e| CheckpointError::Weights { path: path.clone(), message: e.to_string() })?;
+    let vars = VarMap::new();
+    let bad = |message: String| CheckpointError::Weights { path: path.clone(), message };
+    let policy = Policy::new(config, VarBuilder::from_varmap(&vars, candle::DType::F32, dev)).map_err(|e| bad(e.to_string()))?;
+    let stored = candle::safetensors::load_buffer(&bytes, dev).map_err(|e| bad(e.to_string()))?;
+    for (name, var) in vars.data().lock().expect("variable map lock poisoned").iter() {
+        let t = stored.get(name).ok_or_else(|| bad(format!("no tensor `{name}`")))?;
+        let t = t.to_dtype(candle::DType::F32).map_err(|e| bad(format!("`{name}`: {e}")))?;
+        var.set(&t).map_err(|e| bad(format!("`{name}`: {e}")))?;
+    }
     Ok(Checkpoint { policy, vars, dir: path, sha256, training: json.get("training").cloned().unwrap_or(Value::Null) })
 }

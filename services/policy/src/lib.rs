@@ -11,4 +11,4 @@ pub mod model;
 
 pub use checkpoint::{Checkpoint, CheckpointError};
 pub use input::{egocentric, position_code, semantic_map, GraphInput, GraphNode, WaypointInput, CELLS, POS_DIM};
-pub use model::{argmax, fresh, sample_index, Policy, PolicyConfig, Recurrent, StepOut, Without, ACTIONS};
+pub use model::{argmax, fresh, sample_index, seeded, Policy, PolicyConfig, Recurrent, StepOut, Without, ACTIONS};

@@ -259,9 +259,76 @@ pub fn argmax(logits: &Tensor) -> Result<usize> {
     Ok(logits.flatten_all()?.argmax(0)?.to_scalar::<u32>()? as usize)
 }
 
-/// A freshly initialized policy and its variables (for training or tests).
-pub fn fresh(config: PolicyConfig, dev: &Device) -> Result<(Policy, candle_nn::VarMap)> {
+/// A freshly initialized policy and its variables (for training or tests). The same
+/// seed gives the same weights: see [`seeded`].
+pub fn fresh(config: PolicyConfig, dev: &Device, seed: u64) -> Result<(Policy, candle_nn::VarMap)> {
     let vm = candle_nn::VarMap::new();
-    let vb = VarBuilder::from_varmap(&vm, DType::F32, dev);
-    Ok((Policy::new(config, vb)?, vm))
+    let policy = Policy::new(config, seeded(&vm, seed, dev))?;
+    Ok((policy, vm))
+}
+
+/// A `VarBuilder` that creates missing variables in `vars` from a seeded generator,
+/// with the distribution each layer asks for (candle's `Init`). candle cannot seed its
+/// CPU generator, so without this two fresh networks differ, and so would any result
+/// that depends on initial weights. Each variable's draw is seeded by its name, so it
+/// does not depend on the order layers are built in.
+pub fn seeded(vars: &candle_nn::VarMap, seed: u64, dev: &Device) -> VarBuilder<'static> {
+    VarBuilder::from_backend(Box::new(SeededVars { vars: vars.clone(), seed }), DType::F32, dev.clone())
+}
+
+struct SeededVars {
+    vars: candle_nn::VarMap,
+    seed: u64,
+}
+
+impl candle_nn::var_builder::SimpleBackend for SeededVars {
+    fn get(&self, shape: candle::Shape, name: &str, init: candle_nn::Init, dtype: DType, dev: &Device) -> Result<Tensor> {
+        use candle_nn::init::{Init, NormalOrUniform};
+        use rand::{RngExt, SeedableRng};
+        let mut data = self.vars.data().lock().expect("variable map lock poisoned");
+        if let Some(v) = data.get(name) {
+            if v.shape() != &shape {
+                candle::bail!("shape mismatch on {name}: {shape:?} <> {:?}", v.shape());
+            }
+            return Ok(v.as_tensor().clone());
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(self.seed ^ sim::fnv1a(name.as_bytes()));
+        let n = shape.elem_count();
+        let mut normal = |mean: f64, std: f64| -> Vec<f32> {
+            (0..n)
+                .map(|_| {
+                    // Box–Muller.
+                    let (u1, u2): (f64, f64) = (rng.random::<f64>().max(f64::MIN_POSITIVE), rng.random());
+                    (mean + std * (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
+                })
+                .collect()
+        };
+        let values: Vec<f32> = match init {
+            Init::Const(c) => vec![c as f32; n],
+            Init::Randn { mean, stdev } => normal(mean, stdev),
+            Init::Uniform { lo, up } => (0..n).map(|_| rng.random_range(lo..up) as f32).collect(),
+            Init::Kaiming { dist, fan, non_linearity } => {
+                let std = non_linearity.gain() / (fan.for_shape(&shape) as f64).sqrt();
+                match dist {
+                    NormalOrUniform::Uniform => {
+                        let b = 3f64.sqrt() * std;
+                        (0..n).map(|_| rng.random_range(-b..b) as f32).collect()
+                    }
+                    NormalOrUniform::Normal => normal(0.0, std),
+                }
+            }
+        };
+        let var = candle::Var::from_tensor(&Tensor::from_vec(values, shape, dev)?.to_dtype(dtype)?)?;
+        let t = var.as_tensor().clone();
+        data.insert(name.to_string(), var);
+        Ok(t)
+    }
+
+    fn get_unchecked(&self, name: &str, _dtype: DType, _dev: &Device) -> Result<Tensor> {
+        candle::bail!("{name}: a seeded builder creates variables, it cannot look one up without its shape")
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.vars.data().lock().expect("variable map lock poisoned").contains_key(name)
+    }
 }

@@ -27,6 +27,8 @@ pub enum BenchKind {
     Planner(crate::plan_cmd::PlannerBenchArgs),
     /// Policy act latency and throughput, batches of 1, 16 and 64, in process and over gRPC.
     Policy(crate::bench_policy::PolicyBenchArgs),
+    /// Control-loop step latency with the planner normal, slow and down.
+    Loop(crate::bench_loop::LoopBenchArgs),
 }
 
 #[derive(Args)]
@@ -69,6 +71,7 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
         BenchKind::Tspp(t) => tspp_bench(t),
         BenchKind::Planner(p) => crate::plan_cmd::planner_bench(p),
         BenchKind::Policy(p) => crate::bench_policy::policy_bench(p),
+        BenchKind::Loop(l) => crate::bench_loop::loop_bench(l),
     }
 }
 

@@ -84,18 +84,23 @@ pub fn input_to_wire(visual: &[f32], graph: &policy::GraphInput, waypoint: &poli
     }
 }
 
-pub fn policy_bench(a: PolicyBenchArgs) -> anyhow::Result<()> {
+/// The checkpoint asked for, or else the full iTHOR model, or else (speed does not
+/// depend on the weights' values) fresh weights of the default network; and what it was.
+pub fn load_or_fresh(checkpoint: Option<&std::path::Path>) -> anyhow::Result<(policy::Policy, String)> {
     let dev = candle::Device::Cpu;
-    let dir = a.checkpoint.clone().unwrap_or_else(|| policy::checkpoint::default_dir("ithor", policy::Without::default(), false));
-    let (net, weights) = match policy::checkpoint::load(&dir, &dev) {
-        Ok(ck) => (ck.policy, format!("{} (sha256 {})", dir.display(), &ck.sha256[..12])),
-        Err(e) if a.checkpoint.is_none() => {
+    let dir = checkpoint.map(std::path::Path::to_path_buf).unwrap_or_else(|| policy::checkpoint::default_dir("ithor", policy::Without::default(), false));
+    match policy::checkpoint::load(&dir, &dev) {
+        Ok(ck) => Ok((ck.policy, format!("{} (sha256 {})", dir.display(), &ck.sha256[..12]))),
+        Err(e) if checkpoint.is_none() => {
             eprintln!("{e}; measuring fresh weights of the default network");
-            let enc_dim = 384;
-            (policy::fresh(policy::PolicyConfig { embed_dim: enc_dim, ..Default::default() }, &dev)?.0, "fresh".to_string())
+            Ok((policy::fresh(policy::PolicyConfig { embed_dim: 384, ..Default::default() }, &dev, 0)?.0, "fresh".to_string()))
         }
-        Err(e) => return Err(e.into()),
-    };
+        Err(e) => Err(e.into()),
+    }
+}
+
+pub fn policy_bench(a: PolicyBenchArgs) -> anyhow::Result<()> {
+    let (net, weights) = load_or_fresh(a.checkpoint.as_deref())?;
     let net = Arc::new(net);
     // Real inputs: the first steps of expert-driven validation episodes.
     let sim = sim::SimulatorService::default();

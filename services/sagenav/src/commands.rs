@@ -7,7 +7,7 @@ use anyhow::{bail, Context};
 use clap::Args;
 use domain::{Benchmark, Pose, Split};
 use orchestrator::{
-    evaluate, generate_episodes, load_episodes, stratified_subset, Agent, EvalOptions, OracleAgent, RandomAgent, SageNavAgent, DEFAULT_SEED,
+    generate_episodes, load_episodes, stratified_subset, Agent, EvalOptions, OracleAgent, RandomAgent, SageNavAgent, DEFAULT_SEED,
     EPISODES_VERSION,
 };
 use sim::{image, render as rendering, SceneStore, SimulatorService};
@@ -138,6 +138,17 @@ pub struct EvalArgs {
     pub noise: String,
     #[command(flatten)]
     pub planner: crate::plan_cmd::BackendArgs,
+    /// sage-nav: the planner's modelled latency in control steps (a plan asked for at
+    /// step t is used from step t + k), which keeps results independent of its speed.
+    #[arg(long, default_value_t = orchestrator::planning::DEFAULT_LATENCY_STEPS)]
+    pub plan_latency_steps: u32,
+    /// The SQLite database each finished episode is written to. Running the same
+    /// configuration again resumes: finished episodes are read back, not re-run.
+    #[arg(long, default_value = "results/sagenav.sqlite", env = "SAGENAV__STORE__PATH")]
+    pub db: PathBuf,
+    /// Write nothing to the database and resume nothing.
+    #[arg(long)]
+    pub no_db: bool,
     /// Print one JSON object on stdout instead of the table.
     #[arg(long)]
     pub json: bool,
@@ -177,8 +188,10 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
                 "variant": without.tag(),
                 "planner": a.planner.backend,
                 "greedy": !a.sample,
+                "plan_latency_steps": a.plan_latency_steps,
             });
-            (Box::new(SageNavAgent::new(Arc::new(ck.policy), enc, planner, without, noise_cfg, a.sample, seed)) as Box<dyn Agent>, Some(provenance), a.noise.clone())
+            let timing = orchestrator::Timing::Steps(a.plan_latency_steps);
+            (Box::new(SageNavAgent::new(Arc::new(ck.policy), enc, planner, timing, without, noise_cfg, a.sample, seed)) as Box<dyn Agent>, Some(provenance), a.noise.clone())
         }
     };
     let options = EvalOptions {
@@ -193,8 +206,12 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
     };
     let pb = progress_bar(episodes.len() as u64, "eval");
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
-    let report = rt.block_on(evaluate(&service, agent.as_mut(), &episodes, options, |done, _| pb.set_position(done as u64)))?;
+    let store = if a.no_db { None } else { Some(orchestrator::Store::open(&a.db)?) };
+    let report = rt.block_on(orchestrator::evaluate_stored(&service, agent.as_mut(), &episodes, options, store.as_ref(), |done, _| pb.set_position(done as u64)))?;
     pb.finish_and_clear();
+    if report.resumed > 0 {
+        eprintln!("resumed run {}: {} of {} episodes were already in {}", report.run.as_deref().unwrap_or("?"), report.resumed, episodes.len(), a.db.display());
+    }
     if a.json {
         println!("{}", serde_json::to_string(&report.to_json())?);
     } else {

@@ -3,11 +3,13 @@
 //! Run with: `cargo run --release --bin sagenav -- --help`
 
 mod bench;
+mod bench_loop;
 mod bench_policy;
 mod commands;
 mod graph_cmd;
 mod plan_cmd;
 mod train_cmd;
+mod up;
 
 use clap::{Parser, Subcommand};
 
@@ -35,6 +37,8 @@ fn apply_llm_threads(n: usize) {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Run the whole system in one process: episodes continuously, the dashboard and REST API.
+    Up(up::UpArgs),
     /// Evaluate an agent on a benchmark's fixed episode list.
     Eval(commands::EvalArgs),
     /// Write the egocentric RGB image at a pose as PNG.
@@ -68,6 +72,7 @@ fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     apply_llm_threads(cli.llm_threads);
     match cli.command {
+        Command::Up(a) => up::up(a),
         Command::Eval(a) => commands::eval(a),
         Command::Render(a) => commands::render(a),
         Command::Map(a) => commands::map(a),

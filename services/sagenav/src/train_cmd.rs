@@ -77,7 +77,7 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     let planner = Planner::new(None, enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
     let config = PolicyConfig { embed_dim: enc.dim(), without, ..PolicyConfig::default() };
     let dev = candle::Device::Cpu;
-    let (net, mut vars) = policy::fresh(config.clone(), &dev)?;
+    let (net, mut vars) = policy::fresh(config.clone(), &dev, a.seed)?;
     if let Some(dir) = &a.init {
         let path = dir.join("policy.safetensors");
         vars.load(&path).with_context(|| format!("--init: loading {}", path.display()))?;

@@ -5,8 +5,13 @@ use std::process::{Command, Output};
 
 use serde_json::Value;
 
+/// This test process's own episode database, so that tests never write into the tree.
+fn db() -> std::path::PathBuf {
+    std::env::temp_dir().join(format!("sagenav-cli-{}", std::process::id())).join("episodes.sqlite")
+}
+
 fn sagenav(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_sagenav")).args(args).output().expect("run sagenav")
+    Command::new(env!("CARGO_BIN_EXE_sagenav")).args(args).env("SAGENAV__STORE__PATH", db()).output().expect("run sagenav")
 }
 
 fn json(args: &[&str]) -> Value {
@@ -32,6 +37,23 @@ fn eval_json_is_identical_between_runs_outside_timing() {
     }
     assert_eq!(a["episodes"], 80);
     assert_eq!(without_timing(a), without_timing(b));
+}
+
+#[test]
+fn a_second_eval_resumes_from_the_database() {
+    let args = ["eval", "--benchmark", "ithor", "--split", "val", "--agent", "random", "--episodes", "12", "--json"];
+    let first = sagenav(&args);
+    assert!(first.status.success());
+    let second = sagenav(&args);
+    assert!(String::from_utf8_lossy(&second.stderr).contains("12 of 12 episodes were already in"), "{}", String::from_utf8_lossy(&second.stderr));
+    let (a, b): (Value, Value) = (serde_json::from_slice(&first.stdout).unwrap(), serde_json::from_slice(&second.stdout).unwrap());
+    assert_eq!(b["timing"]["resumed_episodes"], 12);
+    assert_eq!(without_timing(a), without_timing(b), "resumed results are the same results");
+    // --no-db neither reads nor writes it.
+    let mut fresh = args.to_vec();
+    fresh.push("--no-db");
+    let c: Value = serde_json::from_slice(&sagenav(&fresh).stdout).unwrap();
+    assert_eq!(c["timing"]["resumed_episodes"], 0);
 }
 
 #[test]

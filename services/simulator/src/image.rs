@@ -86,6 +86,11 @@ fn labels(spec: &SceneSpec) -> Vec<&crate::scene::Object> {
 
 /// An SVG top-down map with rooms, furniture and labelled objects, and optional poses.
 pub fn map_svg(spec: &SceneSpec, path: &[Pose]) -> String {
+    map_svg_marked(spec, path, &[])
+}
+
+/// [`map_svg`] with numbered marks (planned waypoints: floor position and label) on top.
+pub fn map_svg_marked(spec: &SceneSpec, path: &[Pose], marks: &[([f32; 3], String)]) -> String {
     let g = MapGeom::new(spec);
     let mut s = String::new();
     let _ = writeln!(s, r#"<svg xmlns="http://www.w3.org/2000/svg" width="{}" height="{}" viewBox="0 0 {} {}" font-family="sans-serif">"#, g.w, g.h, g.w, g.h);
@@ -124,6 +129,16 @@ pub fn map_svg(spec: &SceneSpec, path: &[Pose]) -> String {
         let (x, y) = g.px(last.x, last.z);
         let (sy, cy) = (last.yaw as f32).to_radians().sin_cos();
         let _ = writeln!(s, r##"<circle cx="{x:.1}" cy="{y:.1}" r="{:.1}" fill="#d22"/><line x1="{x:.1}" y1="{y:.1}" x2="{:.1}" y2="{:.1}" stroke="#d22" stroke-width="3"/>"##, 0.2 * PX_PER_M, x + sy * 30.0, y - cy * 30.0);
+    }
+    for (k, (p, label)) in marks.iter().enumerate() {
+        let (x, y) = g.px(p[0], p[2]);
+        let label = label.replace('&', "&amp;").replace('<', "&lt;");
+        let _ = writeln!(
+            s,
+            r##"<g class="waypoint"><circle cx="{x:.1}" cy="{y:.1}" r="7" fill="#1565c0" stroke="#fff" stroke-width="1.5"><title>{label}</title></circle><text x="{x:.1}" y="{:.1}" font-size="9" fill="#fff" text-anchor="middle">{}</text></g>"##,
+            y + 3.0,
+            k + 1
+        );
     }
     s.push_str("</svg>\n");
     s

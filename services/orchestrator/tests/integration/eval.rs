@@ -6,7 +6,7 @@ use domain::{Benchmark, Split};
 use orchestrator::{evaluate, load_episodes, stratified_subset, EvalOptions, OracleAgent, RandomAgent, DEFAULT_SEED};
 use sim::SimulatorService;
 
-fn options(b: Benchmark) -> EvalOptions {
+pub(crate) fn options(b: Benchmark) -> EvalOptions {
     EvalOptions { benchmark: b.to_string(), split: "test".into(), seed: DEFAULT_SEED, zero_shot: false, commit: "test".into(), episodes_version: "v1".into(), noise: "off".into(), policy: None }
 }
 
@@ -56,12 +56,12 @@ async fn the_sage_nav_agent_acts_as_the_training_loop_does() {
     let enc: Arc<dyn scenegraph::Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
     let planner = Arc::new(planner::Planner::new(None, enc.clone(), Arc::new(planner::LlmCache::memory()), planner::PlannerConfig::default()));
     let cfg = policy::PolicyConfig { embed_dim: enc.dim(), hidden: 32, e_w_dim: 16, fusion_width: 32, fused_dim: 16, lstm_dim: 32, dropout: 0.0, ..Default::default() };
-    let (net, _vm) = policy::fresh(cfg, &candle::Device::Cpu).unwrap();
+    let (net, _vm) = policy::fresh(cfg, &candle::Device::Cpu, 0).unwrap();
     let net = Arc::new(net);
     let eps = stratified_subset(&load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), 4);
     let h = orchestrator::train::Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default() };
     let trained = orchestrator::train::evaluate_policy(h, &net, &eps, DEFAULT_SEED).unwrap();
-    let mut agent = orchestrator::SageNavAgent::new(net.clone(), enc.clone(), planner.clone(), Default::default(), scenegraph::NoiseConfig::default_level(), false, DEFAULT_SEED);
+    let mut agent = orchestrator::SageNavAgent::new(net.clone(), enc.clone(), planner.clone(), orchestrator::Timing::default(), Default::default(), scenegraph::NoiseConfig::default_level(), false, DEFAULT_SEED);
     let r = evaluate(&sim, &mut agent, &eps, options(Benchmark::Ithor), |_, _| {}).await.unwrap();
     assert_eq!(r.agent, "sage-nav");
     let got: Vec<(u32, bool)> = r.metrics.iter().map(|m| (m.steps, m.success)).collect();

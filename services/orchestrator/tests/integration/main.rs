@@ -3,5 +3,8 @@
 mod episodes;
 mod explore;
 mod eval;
+mod planning;
+mod store;
+mod api;
 mod task;
 mod train;

@@ -19,7 +19,7 @@ fn imitation_lowers_the_loss_against_the_expert() {
     let enc: Arc<dyn Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
     let planner = Planner::new(None, enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
     let cfg = PolicyConfig { embed_dim: enc.dim(), hidden: 32, e_w_dim: 16, fusion_width: 32, fused_dim: 16, lstm_dim: 32, dropout: 0.0, ..PolicyConfig::default() };
-    let (net, vars) = policy::fresh(cfg, &Device::Cpu).unwrap();
+    let (net, vars) = policy::fresh(cfg, &Device::Cpu, 0).unwrap();
     let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
     let ep = eps.iter().find(|e| e.optimal_actions >= 4 && e.optimal_actions <= 10).unwrap().clone();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
@@ -76,7 +76,7 @@ fn a3c_workers_update_the_shared_network() {
     let enc: Arc<dyn Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
     let planner = Planner::new(None, enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
     let cfg = PolicyConfig { embed_dim: enc.dim(), hidden: 32, e_w_dim: 16, fusion_width: 32, fused_dim: 16, lstm_dim: 32, dropout: 0.0, ..PolicyConfig::default() };
-    let (net, vars) = policy::fresh(cfg, &Device::Cpu).unwrap();
+    let (net, vars) = policy::fresh(cfg, &Device::Cpu, 0).unwrap();
     let before: Vec<f32> = vars.data().lock().unwrap()["pi.weight"].as_tensor().flatten_all().unwrap().to_vec1().unwrap();
     let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
     let a3c = orchestrator::train::A3cConfig { workers: 2, seconds: 3.0, lr: 1e-3, ..Default::default() };

@@ -25,7 +25,7 @@ fn input(c: &policy::PolicyConfig, seed: f32) -> pb::PolicyInput {
 
 async fn start(idle: Duration) -> (PolicyClient<tonic::transport::Channel>, policy::PolicyConfig, tokio::sync::oneshot::Sender<()>) {
     let c = small();
-    let (net, _vm) = policy::fresh(c.clone(), &Device::Cpu).unwrap();
+    let (net, _vm) = policy::fresh(c.clone(), &Device::Cpu, 0).unwrap();
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();

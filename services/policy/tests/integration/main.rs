@@ -42,7 +42,7 @@ fn every_table_iv_variant_steps_to_six_finite_logits_and_a_value() {
     for without in ["", "hgp", "hsge", "gafn", "hgp,hsge,gafn", "hsge,gafn", "hgp,gafn", "unseen"] {
         let mut c = small();
         c.without = Without::parse(without).unwrap();
-        let (p, _) = fresh(c.clone(), &dev).unwrap();
+        let (p, _) = fresh(c.clone(), &dev, 0).unwrap();
         let wp = if c.without.hgp { WaypointInput::target_only(&pattern(c.embed_dim, 9.0)) } else { WaypointInput { x: pattern(c.node_dim(), 9.0) } };
         let s0 = p.initial_state().unwrap();
         let out = p.step(&pattern(CELLS * c.visual_dim(), 1.0), &graph(&c, 0.0), &wp, &s0, false).unwrap();
@@ -61,9 +61,31 @@ fn every_table_iv_variant_steps_to_six_finite_logits_and_a_value() {
 }
 
 #[test]
+fn a_seed_fixes_the_initial_weights() {
+    let c = small();
+    let logits = |seed: u64| -> Vec<f32> {
+        let (p, _) = fresh(c.clone(), &Device::Cpu, seed).unwrap();
+        let wp = WaypointInput { x: pattern(c.node_dim(), 1.0) };
+        let v = pattern(p.blank_visual().len(), 0.2);
+        p.step(&v, &graph(&c, 0.0), &wp, &p.initial_state().unwrap(), false).unwrap().logits.flatten_all().unwrap().to_vec1().unwrap()
+    };
+    let vars = |seed: u64| -> Vec<(String, Vec<f32>)> {
+        let (_, vm) = fresh(c.clone(), &Device::Cpu, seed).unwrap();
+        let mut v: Vec<(String, Vec<f32>)> = vm.data().lock().unwrap().iter().map(|(k, t)| (k.clone(), t.flatten_all().unwrap().to_vec1().unwrap())).collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    };
+    for ((name, a), (_, b)) in vars(3).iter().zip(vars(3).iter()) {
+        assert_eq!(a, b, "variable {name} differs between two networks of seed 3");
+    }
+    assert_eq!(logits(3), logits(3), "the same seed, the same network");
+    assert_ne!(logits(3), logits(4), "another seed, another network");
+}
+
+#[test]
 fn wrong_input_widths_are_errors_naming_what_was_wrong() {
     let c = small();
-    let (p, _) = fresh(c.clone(), &Device::Cpu).unwrap();
+    let (p, _) = fresh(c.clone(), &Device::Cpu, 0).unwrap();
     let s = p.initial_state().unwrap();
     let wp = WaypointInput { x: pattern(c.node_dim(), 0.0) };
     let e = p.step(&[0.0; 7], &graph(&c, 0.0), &wp, &s, false).err().unwrap().to_string();
@@ -76,7 +98,8 @@ fn wrong_input_widths_are_errors_naming_what_was_wrong() {
 fn the_gate_stays_inside_its_alignment_bound_and_attention_chooses_among_keys() {
     let dev = Device::Cpu;
     let vm = VarMap::new();
-    let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+    // Fixed weights: the spread asserted below must not be the luck of the draw.
+    let vb = policy::seeded(&vm, 7, &dev);
     let cfg = GafnConfig { visual_dim: 19, cells: CELLS, token_dim: 24, e_w_dim: 12, width: 20, out: 10, eta: 0.5, kappa: 2.0 };
     let g = Gafn::new(&cfg, vb).unwrap();
     let visual = Tensor::from_vec(pattern(CELLS * 19, 0.3), (CELLS, 19), &dev).unwrap();
@@ -129,7 +152,7 @@ fn hsge_sees_the_graph_and_the_waypoint() {
 fn gradients_reach_the_graph_encoder_and_the_fusion() {
     let dev = Device::Cpu;
     let c = small();
-    let (p, vm) = fresh(c.clone(), &dev).unwrap();
+    let (p, vm) = fresh(c.clone(), &dev, 0).unwrap();
     let s = p.initial_state().unwrap();
     let out = p.step(&pattern(CELLS * c.visual_dim(), 1.0), &graph(&c, 0.0), &WaypointInput { x: pattern(c.node_dim(), 3.0) }, &s, true).unwrap();
     let loss = (out.logits.sum_all().unwrap() + out.value.sum_all().unwrap()).unwrap();
@@ -162,7 +185,7 @@ fn positions_are_egocentric() {
 fn a_checkpoint_round_trips_with_vb_pp_names() {
     let dev = Device::Cpu;
     let c = small();
-    let (p, vm) = fresh(c.clone(), &dev).unwrap();
+    let (p, vm) = fresh(c.clone(), &dev, 0).unwrap();
     let dir = std::env::temp_dir().join(format!("sagenav-policy-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("policy.safetensors");
@@ -241,7 +264,7 @@ fn the_alignment_penalty_falls_as_alignment_rises_and_the_gate_falls_with_it() {
     // With the MLP's weight on α_t zeroed, λ differs between cells only by the penalty.
     let vm = VarMap::new();
     let cfg = GafnConfig { visual_dim: 6, cells: 5, token_dim: 4, e_w_dim: 3, width: 8, out: 2, eta: 0.5, kappa: 2.0 };
-    let g = Gafn::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &dev)).unwrap();
+    let g = Gafn::new(&cfg, policy::seeded(&vm, 7, &dev)).unwrap();
     {
         let data = vm.data().lock().unwrap();
         let w = &data["gate1.weight"];
@@ -265,7 +288,7 @@ fn the_alignment_penalty_falls_as_alignment_rises_and_the_gate_falls_with_it() {
 fn a_batched_step_equals_the_steps_one_by_one() {
     let dev = Device::Cpu;
     let c = small();
-    let (p, _vm) = fresh(c.clone(), &dev).unwrap();
+    let (p, _vm) = fresh(c.clone(), &dev, 0).unwrap();
     let inputs: Vec<(Vec<f32>, GraphInput, WaypointInput)> =
         (0..3).map(|i| (pattern(CELLS * c.visual_dim(), i as f32), graph(&c, i as f32 * 0.5), WaypointInput { x: pattern(c.node_dim(), 3.0 + i as f32) })).collect();
     // Distinct, non-zero states: each sample has taken one step already.
@@ -288,7 +311,7 @@ fn a_saved_checkpoint_loads_with_its_config_and_digest_and_a_mismatch_names_the_
     use sha2::Digest;
     let dev = Device::Cpu;
     let c = small();
-    let (p, vm) = fresh(c.clone(), &dev).unwrap();
+    let (p, vm) = fresh(c.clone(), &dev, 0).unwrap();
     let dir = std::env::temp_dir().join(format!("sagenav-ckpt-{}", std::process::id()));
     policy::checkpoint::save(&dir, &c, &vm, serde_json::json!({"command": "test"})).unwrap();
     let ck = policy::checkpoint::load(&dir, &dev).unwrap();
@@ -299,7 +322,15 @@ fn a_saved_checkpoint_loads_with_its_config_and_digest_and_a_mismatch_names_the_
     let (v, g, w) = (pattern(CELLS * c.visual_dim(), 1.0), graph(&c, 0.0), WaypointInput { x: pattern(c.node_dim(), 3.0) });
     let a = p.step(&v, &g, &w, &p.initial_state().unwrap(), false).unwrap().logits.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     let b = ck.policy.step(&v, &g, &w, &ck.policy.initial_state().unwrap(), false).unwrap().logits.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    assert_eq!(a, b);
+    // Weights are stored as f16: each comes back as exactly its f16 rounding, all of them named.
+    let (orig, back) = (vm.data().lock().unwrap(), ck.vars.data().lock().unwrap());
+    assert_eq!(orig.len(), back.len());
+    for (name, var) in orig.iter() {
+        let want: Vec<f32> = var.as_tensor().to_dtype(DType::F16).unwrap().to_dtype(DType::F32).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let got: Vec<f32> = back[name].as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(want, got, "{name}");
+    }
+    assert!(a.iter().zip(&b).all(|(x, y)| (x - y).abs() <= 1e-2 * x.abs().max(1.0)), "{a:?} vs {b:?}");
     // A config that describes another network: the error names the checkpoint.
     let other = PolicyConfig { without: Without { gafn: true, ..Without::default() }, ..c };
     std::fs::write(dir.join("config.json"), serde_json::to_string(&serde_json::json!({"policy": other})).unwrap()).unwrap();

@@ -1,0 +1,303 @@
+//! The episode runner behind `sagenav up` and `POST /api/episodes`: worker threads take
+//! queued episodes, run them through the task step by step, publish each step to live
+//! subscribers, and write the finished episode to the store. When the queue is empty
+//! and an autopilot is set, the workers run the next episode of a benchmark list, so
+//! the dashboard always has something running.
+
+use std::collections::{HashSet, VecDeque};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::Instant;
+
+use domain::{Action, Episode, Pose, ServiceError};
+use serde::Serialize;
+use serde_json::Value;
+use sim::SimulatorService;
+use tokio::sync::broadcast;
+
+use crate::agents::Agent;
+use crate::store::{EpisodeRecord, Status, Store};
+use crate::task::Task;
+
+/// Makes an agent by name (`random`, `oracle`, `sage-nav`) for a planner backend.
+pub type AgentFactory = Arc<dyn Fn(&str, &str) -> Result<Box<dyn Agent>, ServiceError> + Send + Sync>;
+
+/// One step of a running episode, as the live stream sends it.
+#[derive(Debug, Clone, Serialize)]
+pub struct LiveStep {
+    pub id: i64,
+    pub step: u32,
+    pub action: Action,
+    pub pose: Pose,
+    pub plan: Option<u32>,
+    pub ms: f64,
+    /// Set on the episode's last message.
+    pub status: Option<Status>,
+    pub success: Option<bool>,
+}
+
+/// An episode waiting for a worker.
+#[derive(Debug, Clone)]
+pub struct Job {
+    pub id: i64,
+    pub benchmark: String,
+    pub split: String,
+    pub episode: Episode,
+    pub agent: String,
+    pub planner: String,
+}
+
+/// Benchmark episodes to run, in a cycle, whenever nothing is queued.
+pub struct Autopilot {
+    pub benchmark: String,
+    pub split: String,
+    pub episodes: Vec<Episode>,
+    pub agent: String,
+    pub planner: String,
+    pub next: usize,
+}
+
+/// Counters `/metrics` reports.
+#[derive(Debug, Default, Clone, Serialize)]
+pub struct Stats {
+    pub episodes_done: u64,
+    pub episodes_failed: u64,
+    pub episodes_cancelled: u64,
+    pub successes: u64,
+    pub steps: u64,
+    pub plans: u64,
+    pub plans_failed: u64,
+    pub llm_invocations: u64,
+    /// The latest step latencies (ms), at most [`LATENCY_WINDOW`].
+    #[serde(skip)]
+    pub recent_ms: VecDeque<f64>,
+}
+
+pub const LATENCY_WINDOW: usize = 4096;
+
+impl Stats {
+    /// p50 and p99 over the recent window.
+    pub fn latency(&self) -> (f64, f64) {
+        let mut v: Vec<f64> = self.recent_ms.iter().copied().collect();
+        v.sort_by(f64::total_cmp);
+        let q = |q: f64| if v.is_empty() { 0.0 } else { v[((v.len() - 1) as f64 * q).round() as usize] };
+        (q(0.5), q(0.99))
+    }
+}
+
+pub struct Runner {
+    pub store: Arc<Store>,
+    pub sim: Arc<SimulatorService>,
+    factory: AgentFactory,
+    pub live: broadcast::Sender<LiveStep>,
+    queue: Mutex<VecDeque<Job>>,
+    wake: Condvar,
+    running: Mutex<HashSet<i64>>,
+    cancelled: Mutex<HashSet<i64>>,
+    autopilot: Mutex<Option<Autopilot>>,
+    pub stats: Mutex<Stats>,
+    /// Provenance written with every episode (commit, checkpoint, noise).
+    provenance: Value,
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+impl Runner {
+    pub fn new(store: Arc<Store>, sim: Arc<SimulatorService>, factory: AgentFactory, provenance: Value) -> Arc<Runner> {
+        Arc::new(Runner {
+            store,
+            sim,
+            factory,
+            live: broadcast::channel(1024).0,
+            queue: Mutex::new(VecDeque::new()),
+            wake: Condvar::new(),
+            running: Mutex::new(HashSet::new()),
+            cancelled: Mutex::new(HashSet::new()),
+            autopilot: Mutex::new(None),
+            stats: Mutex::new(Stats::default()),
+            provenance,
+        })
+    }
+
+    pub fn set_autopilot(&self, a: Option<Autopilot>) {
+        *lock(&self.autopilot) = a;
+        self.wake.notify_all();
+    }
+
+    /// Checks that an agent can be made (so a bad request fails at once, not in a worker).
+    pub fn check_agent(&self, agent: &str, planner: &str) -> Result<(), ServiceError> {
+        (self.factory)(agent, planner).map(drop)
+    }
+
+    /// Queues an episode: it is stored as `queued` at once and its id returned.
+    pub fn submit(&self, benchmark: &str, split: &str, episode: Episode, agent: &str, planner: &str) -> Result<i64, ServiceError> {
+        let rec = self.record(benchmark, split, &episode, agent, planner, Status::Queued);
+        let id = self.store.create(&rec).map_err(|e| ServiceError::Internal(e.to_string()))?;
+        lock(&self.queue).push_back(Job { id, benchmark: benchmark.into(), split: split.into(), episode, agent: agent.into(), planner: planner.into() });
+        self.wake.notify_one();
+        Ok(id)
+    }
+
+    /// Asks a queued or running episode to stop; false if it is neither.
+    pub fn cancel(&self, id: i64) -> bool {
+        let queued = lock(&self.queue).iter().any(|j| j.id == id);
+        let running = lock(&self.running).contains(&id);
+        if queued || running {
+            lock(&self.cancelled).insert(id);
+        }
+        queued || running
+    }
+
+    /// Episodes queued and running now.
+    pub fn load(&self) -> (usize, usize) {
+        (lock(&self.queue).len(), lock(&self.running).len())
+    }
+
+    fn record(&self, benchmark: &str, split: &str, episode: &Episode, agent: &str, planner: &str, status: Status) -> EpisodeRecord {
+        EpisodeRecord {
+            id: None,
+            run: None,
+            benchmark: benchmark.into(),
+            split: split.into(),
+            agent: agent.into(),
+            planner: planner.into(),
+            status,
+            episode: episode.clone(),
+            metrics: None,
+            actions: Vec::new(),
+            poses: Vec::new(),
+            trace: None,
+            step_ms: Vec::new(),
+            provenance: self.provenance.clone(),
+            error: None,
+        }
+    }
+
+    /// The next job: the queue's head, else the autopilot's next episode, else wait.
+    fn next_job(&self) -> Job {
+        let mut q = lock(&self.queue);
+        loop {
+            if let Some(j) = q.pop_front() {
+                return j;
+            }
+            let auto = lock(&self.autopilot).as_mut().filter(|a| !a.episodes.is_empty()).map(|a| {
+                let ep = a.episodes[a.next % a.episodes.len()].clone();
+                a.next += 1;
+                (a.benchmark.clone(), a.split.clone(), ep, a.agent.clone(), a.planner.clone())
+            });
+            if let Some((b, s, ep, agent, planner)) = auto {
+                drop(q);
+                match self.store.create(&self.record(&b, &s, &ep, &agent, &planner, Status::Queued)) {
+                    Ok(id) => return Job { id, benchmark: b, split: s, episode: ep, agent, planner },
+                    Err(e) => tracing::error!(target: "sagenav::runner", "storing an autopilot episode: {e}"),
+                }
+                q = lock(&self.queue);
+                continue;
+            }
+            q = self.wake.wait(q).unwrap_or_else(|p| p.into_inner());
+        }
+    }
+
+    /// Starts `n` worker threads, each with its own single-threaded runtime.
+    pub fn spawn_workers(self: &Arc<Self>, n: usize) {
+        for k in 0..n.max(1) {
+            let me = self.clone();
+            std::thread::Builder::new()
+                .name(format!("sagenav-episodes-{k}"))
+                .spawn(move || {
+                    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().expect("a worker runtime");
+                    loop {
+                        let job = me.next_job();
+                        rt.block_on(me.run_job(job));
+                    }
+                })
+                .expect("spawning an episode worker");
+        }
+    }
+
+    /// Runs one job to its end and stores it; every outcome is written, errors included.
+    pub async fn run_job(&self, job: Job) {
+        let id = job.id;
+        if lock(&self.cancelled).remove(&id) {
+            self.finish(&job, Status::Cancelled, None, None);
+            return;
+        }
+        lock(&self.running).insert(id);
+        let _ = self.store.set_status(id, Status::Running);
+        let span = tracing::info_span!("episode", trace_id = %format!("ep-{id}"), scene = %job.episode.scene, target = %job.episode.target);
+        let outcome = tracing::Instrument::instrument(self.drive(&job), span).await;
+        lock(&self.running).remove(&id);
+        let cancelled = lock(&self.cancelled).remove(&id);
+        match outcome {
+            Ok(rec) => {
+                let status = if cancelled { Status::Cancelled } else { Status::Done };
+                self.finish(&job, status, Some(rec), None);
+            }
+            Err(e) => {
+                tracing::warn!(target: "sagenav::runner", "episode {id} failed: {e}");
+                self.finish(&job, Status::Failed, None, Some(e.to_string()));
+            }
+        }
+    }
+
+    async fn drive(&self, job: &Job) -> Result<EpisodeRecord, ServiceError> {
+        let sim: &dyn domain::Simulator = self.sim.as_ref();
+        let mut agent = (self.factory)(&job.agent, &job.planner)?;
+        agent.reset(&job.episode);
+        let mut task = Task::start(sim, job.episode.clone()).await?;
+        let mut step_ms = Vec::new();
+        while !task.is_over() && !lock(&self.cancelled).contains(&job.id) {
+            let t = Instant::now();
+            let action = agent.act(sim, task.session(), &job.episode).await?;
+            task.step(action).await?;
+            let ms = t.elapsed().as_secs_f64() * 1000.0;
+            step_ms.push(ms);
+            {
+                let mut s = lock(&self.stats);
+                s.steps += 1;
+                s.recent_ms.push_back(ms);
+                if s.recent_ms.len() > LATENCY_WINDOW {
+                    s.recent_ms.pop_front();
+                }
+            }
+            let plan = agent.trace().and_then(|t| t.step_plans.last().copied().flatten());
+            let _ = self.live.send(LiveStep { id: job.id, step: task.steps(), action, pose: task.pose(), plan, ms, status: None, success: None });
+        }
+        let (metrics, actions, poses) = task.finish().await?;
+        let trace = agent.trace();
+        let mut rec = self.record(&job.benchmark, &job.split, &job.episode, &job.agent, &job.planner, Status::Done);
+        rec.metrics = Some(metrics);
+        rec.actions = actions;
+        rec.poses = poses;
+        rec.trace = trace;
+        rec.step_ms = step_ms;
+        Ok(rec)
+    }
+
+    fn finish(&self, job: &Job, status: Status, rec: Option<EpisodeRecord>, error: Option<String>) {
+        let mut rec = rec.unwrap_or_else(|| self.record(&job.benchmark, &job.split, &job.episode, &job.agent, &job.planner, status));
+        rec.status = status;
+        rec.error = error;
+        let success = rec.metrics.as_ref().map(|m| m.success);
+        {
+            let mut s = lock(&self.stats);
+            match status {
+                Status::Done => s.episodes_done += 1,
+                Status::Failed => s.episodes_failed += 1,
+                _ => s.episodes_cancelled += 1,
+            }
+            s.successes += u64::from(status == Status::Done && success == Some(true));
+            if let Some(t) = &rec.trace {
+                s.plans += t.plans.len() as u64;
+                s.plans_failed += t.plans.iter().filter(|p| p.error.is_some()).count() as u64;
+                s.llm_invocations += t.plans.iter().map(|p| p.llm_invocations as u64).sum::<u64>();
+            }
+        }
+        if let Err(e) = self.store.complete(job.id, &rec) {
+            tracing::error!(target: "sagenav::runner", "storing episode {}: {e}", job.id);
+        }
+        let last = rec.poses.last().copied().unwrap_or(job.episode.start);
+        let _ = self.live.send(LiveStep { id: job.id, step: rec.actions.len() as u32, action: rec.actions.last().copied().unwrap_or(Action::Done), pose: last, plan: None, ms: 0.0, status: Some(status), success });
+    }
+}

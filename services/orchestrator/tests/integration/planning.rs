@@ -1,0 +1,98 @@
+//! The planning loop off the control loop: in evaluation a plan asked for at step t is
+//! used from step t + k exactly; with a worker, a slow or dead planner changes plans,
+//! never whether or when the loop steps.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use domain::{Benchmark, Split};
+use orchestrator::planning::{Down, Slow};
+use orchestrator::{evaluate, load_episodes, stratified_subset, PlanSource, PlanWorker, SageNavAgent, Timing, Trace, Trigger, DEFAULT_SEED};
+use sim::SimulatorService;
+
+use crate::eval::options;
+
+struct Setup {
+    sim: SimulatorService,
+    enc: Arc<dyn scenegraph::Embedder>,
+    planner: Arc<planner::Planner>,
+    net: Arc<policy::Policy>,
+}
+
+fn setup() -> Setup {
+    let enc: Arc<dyn scenegraph::Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
+    let planner = Arc::new(planner::Planner::new(None, enc.clone(), Arc::new(planner::LlmCache::memory()), planner::PlannerConfig::default()));
+    let cfg = policy::PolicyConfig { embed_dim: enc.dim(), hidden: 32, e_w_dim: 16, fusion_width: 32, fused_dim: 16, lstm_dim: 32, dropout: 0.0, ..Default::default() };
+    let net = Arc::new(policy::fresh(cfg, &candle::Device::Cpu, 0).unwrap().0);
+    Setup { sim: SimulatorService::default(), enc, planner, net }
+}
+
+async fn run(s: &Setup, timing: Timing, n: usize) -> (Vec<u32>, Vec<Trace>) {
+    let eps = stratified_subset(&load_episodes(s.sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), n);
+    let mut agent = SageNavAgent::new(s.net.clone(), s.enc.clone(), s.planner.clone(), timing, Default::default(), scenegraph::NoiseConfig::default_level(), false, DEFAULT_SEED);
+    let r = evaluate(&s.sim, &mut agent, &eps, options(Benchmark::Ithor), |_, _| {}).await.unwrap();
+    assert_eq!(r.metrics.len(), n, "every episode finished");
+    (r.metrics.iter().map(|m| m.steps).collect(), r.traces.into_iter().map(Option::unwrap).collect())
+}
+
+#[tokio::test]
+async fn a_plan_asked_for_at_step_t_is_used_from_step_t_plus_k() {
+    let s = setup();
+    const K: u32 = 3;
+    let (steps, traces) = run(&s, Timing::Steps(K), 3).await;
+    assert!(steps.iter().any(|&n| n > K + 1), "some episode outlives the first plan's latency: {steps:?}");
+    for (n, t) in steps.iter().zip(&traces) {
+        assert_eq!(t.step_plans.len(), *n as usize, "one entry per step");
+        assert_eq!((t.plans[0].trigger, t.plans[0].requested_at), (Trigger::Start, 0));
+        for p in &t.plans {
+            assert!(p.error.is_none(), "the heuristic planner does not fail");
+            if let Some(at) = p.applied_at {
+                assert_eq!(at, p.requested_at + K, "plan {} used k steps after it was asked for", p.id);
+                assert_eq!(t.step_plans[at as usize], Some(p.id), "step {at} uses plan {}", p.id);
+            }
+        }
+        // Until the first plan lands the policy steps on the target alone.
+        assert!(t.step_plans.iter().take(K as usize).all(Option::is_none));
+        // One plan in flight at a time.
+        for w in t.plans.windows(2) {
+            assert!(w[1].requested_at >= w[0].applied_at.unwrap_or(u32::MAX), "plan {} asked for before plan {} landed", w[1].id, w[0].id);
+        }
+    }
+    let again = run(&s, Timing::Steps(K), 3).await;
+    let strip = |ts: &[Trace]| -> Vec<(Vec<Option<u32>>, Vec<(u32, Option<u32>, usize)>)> {
+        ts.iter().map(|t| (t.step_plans.clone(), t.plans.iter().map(|p| (p.requested_at, p.applied_at, p.waypoints)).collect())).collect()
+    };
+    assert_eq!(strip(&traces), strip(&again.1), "same inputs, same plans at the same steps");
+    assert_eq!(steps, again.0);
+}
+
+#[tokio::test]
+async fn a_dead_planner_changes_plans_not_the_loop() {
+    let s = setup();
+    let (steps, traces) = run(&s, Timing::Async(PlanWorker::spawn(Arc::new(Down))), 3).await;
+    let (normal, _) = run(&s, Timing::Steps(0), 3).await;
+    assert_eq!(steps.len(), normal.len());
+    for t in &traces {
+        assert!(t.step_plans.iter().all(Option::is_none), "no plan ever arrived, so no step used one");
+        assert!(t.plans.iter().all(|p| p.applied_at.is_none() && p.error.as_deref().is_some_and(|e| e.contains("down"))), "{:?}", t.plans);
+    }
+    // Without waypoints the loop keeps asking, once per deadlock window, not every step.
+    for (n, t) in steps.iter().zip(&traces) {
+        let most = 1 + (*n).saturating_sub(1) as usize / orchestrator::navigator::DEADLOCK_STEPS as usize;
+        assert!(t.plans.len() <= most + 1, "{} requests in {n} steps", t.plans.len());
+    }
+}
+
+#[tokio::test]
+async fn a_slow_planner_is_not_waited_for() {
+    let s = setup();
+    let slow: Arc<dyn PlanSource> = Arc::new(Slow(s.planner.clone(), Duration::from_millis(1500)));
+    let (_, traces) = run(&s, Timing::Async(PlanWorker::spawn(slow)), 2).await;
+    for t in &traces {
+        assert_eq!(t.step_plans.first(), Some(&None), "step 0 went on without its plan");
+        for p in t.plans.iter().filter(|p| p.applied_at.is_some()) {
+            assert!(p.applied_at > Some(p.requested_at), "a 1.5 s plan cannot land on the step that asked for it");
+            assert!(p.latency_ms >= 0.0 && p.error.is_none());
+        }
+    }
+}

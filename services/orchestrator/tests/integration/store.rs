@@ -1,0 +1,81 @@
+//! The SQLite store: a run interrupted after some episodes resumes without re-running
+//! or duplicating them, episodes come back whole, filters and paging work, and a
+//! database from a newer build is refused by name.
+
+use domain::{Benchmark, Split};
+use orchestrator::store::{Filter, Status};
+use orchestrator::{evaluate, evaluate_stored, load_episodes, stratified_subset, RandomAgent, Store, DEFAULT_SEED};
+use sim::SimulatorService;
+
+use crate::eval::options;
+
+fn db(name: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("sagenav-store-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir.join("runs.sqlite")
+}
+
+#[tokio::test]
+async fn an_interrupted_run_resumes_without_losing_or_duplicating_episodes() {
+    let sim = SimulatorService::default();
+    let eps = stratified_subset(&load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), 6);
+    let path = db("resume");
+    let straight = evaluate(&sim, &mut RandomAgent::new(5), &eps, options(Benchmark::Ithor), |_, _| {}).await.unwrap();
+    {
+        // The "interrupted" run: it got through the first half before stopping.
+        let store = Store::open(&path).unwrap();
+        let first = evaluate_stored(&sim, &mut RandomAgent::new(5), &eps[..3], options(Benchmark::Ithor), Some(&store), |_, _| {}).await.unwrap();
+        assert_eq!(first.resumed, 0);
+    }
+    let store = Store::open(&path).unwrap(); // reopened, as after a restart
+    let full = evaluate_stored(&sim, &mut RandomAgent::new(5), &eps, options(Benchmark::Ithor), Some(&store), |_, _| {}).await.unwrap();
+    assert_eq!(full.resumed, 3, "the first three came from the database");
+    assert_eq!(full.metrics, straight.metrics, "resumed results equal a straight run's");
+    let (total, rows) = store.list(&Filter { run: full.run.clone(), ..Default::default() }, 0, 100).unwrap();
+    assert_eq!((total, rows.len()), (6, 6), "each episode stored exactly once");
+    // Running it all again writes nothing new.
+    let again = evaluate_stored(&sim, &mut RandomAgent::new(5), &eps, options(Benchmark::Ithor), Some(&store), |_, _| {}).await.unwrap();
+    assert_eq!(again.resumed, 6);
+    assert_eq!(store.list(&Filter::default(), 0, 100).unwrap().0, 6);
+    // Another configuration is another run.
+    let other = evaluate_stored(&sim, &mut RandomAgent::new(5), &eps[..2], options(Benchmark::Robothor), Some(&store), |_, _| {}).await.unwrap();
+    assert_ne!(other.run, full.run);
+    assert_eq!(other.resumed, 0);
+}
+
+#[tokio::test]
+async fn an_episode_comes_back_whole_and_filters_page_through_them() {
+    let sim = SimulatorService::default();
+    let eps = stratified_subset(&load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), 5);
+    let path = db("whole");
+    let store = Store::open(&path).unwrap();
+    let r = evaluate_stored(&sim, &mut RandomAgent::new(9), &eps, options(Benchmark::Ithor), Some(&store), |_, _| {}).await.unwrap();
+    let (total, page) = store.list(&Filter::default(), 0, 2).unwrap();
+    assert_eq!((total, page.len()), (5, 2));
+    let (_, rest) = store.list(&Filter::default(), 2, 10).unwrap();
+    assert_eq!(rest.len(), 3, "paging covers the rest");
+    let id = page[0]["id"].as_i64().unwrap();
+    let rec = store.get(id).unwrap().expect("stored");
+    assert_eq!(rec.status, Status::Done);
+    let m = rec.metrics.clone().unwrap();
+    assert!(r.metrics.contains(&m));
+    assert_eq!(rec.actions.len() as u32, m.steps);
+    assert_eq!(rec.poses.len(), rec.actions.len() + 1, "the start pose, then one per action");
+    assert_eq!(rec.step_ms.len(), rec.actions.len());
+    assert_eq!(rec.agent, "random");
+    let successes = r.metrics.iter().filter(|m| m.success).count() as u64;
+    assert_eq!(store.list(&Filter { success: Some(true), ..Default::default() }, 0, 100).unwrap().0, successes);
+    assert_eq!(store.list(&Filter { agent: Some("oracle".into()), ..Default::default() }, 0, 100).unwrap().0, 0);
+    assert!(store.get(id + 1000).unwrap().is_none());
+}
+
+#[test]
+fn a_database_from_a_newer_build_is_refused() {
+    let path = db("newer");
+    drop(Store::open(&path).unwrap());
+    let conn = rusqlite::Connection::open(&path).unwrap();
+    conn.pragma_update(None, "user_version", 99).unwrap();
+    drop(conn);
+    let e = Store::open(&path).err().expect("refused").to_string();
+    assert!(e.contains("99") && e.contains(&path.display().to_string()), "{e}");
+}

@@ -1,0 +1,109 @@
+//! `sagenav up`: the whole system in one process with embedded defaults — simulator,
+//! scene graph, planner (the embedded LLM unless told otherwise), the policy from its
+//! checkpoint, the episode runner and the dashboard — running benchmark episodes
+//! continuously until stopped. Models are fetched on first use.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::Context;
+use clap::Args;
+use domain::{Benchmark, ServiceError, Split};
+use orchestrator::runner::{AgentFactory, Autopilot, Runner};
+use orchestrator::{Agent, OracleAgent, PlanWorker, RandomAgent, SageNavAgent, Store, Timing};
+use scenegraph::{Embedder, NoiseConfig, TextEncoder};
+use serde_json::json;
+
+use crate::commands::{shutdown_signal, COMMIT};
+
+#[derive(Args)]
+pub struct UpArgs {
+    /// Where the dashboard and the REST API listen.
+    #[arg(long, default_value = "127.0.0.1:8080", env = "SAGENAV__HTTP__ADDR")]
+    pub http: SocketAddr,
+    /// The SQLite database episodes are written to.
+    #[arg(long, default_value = "results/sagenav.sqlite", env = "SAGENAV__STORE__PATH")]
+    pub db: PathBuf,
+    /// Benchmark whose episodes run continuously.
+    #[arg(long, default_value = "ithor")]
+    pub benchmark: Benchmark,
+    #[arg(long, default_value = "val")]
+    pub split: Split,
+    /// Agent the continuous episodes use: sage-nav, random or oracle.
+    #[arg(long, default_value = "sage-nav")]
+    pub agent: String,
+    /// Run no episodes of its own; only those posted to the API.
+    #[arg(long)]
+    pub idle: bool,
+    /// Episode worker threads.
+    #[arg(long, default_value_t = 1)]
+    pub workers: usize,
+    /// Policy checkpoint (default: the benchmark's full model under models/policy/).
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    #[command(flatten)]
+    pub planner: crate::plan_cmd::BackendArgs,
+}
+
+pub fn up(a: UpArgs) -> anyhow::Result<()> {
+    // Models on first use: MiniLM always, the GGUF only for the embedded backend.
+    let cache = models::cache_dir();
+    for spec in models::ALL {
+        models::fetch(&cache, spec).with_context(|| format!("fetching {}", spec.name))?;
+    }
+    if a.planner.backend == "embedded" {
+        for spec in models::ALL_SPLIT {
+            models::fetch_split(&cache, spec).with_context(|| format!("fetching {}", spec.name))?;
+        }
+    }
+    let enc: Arc<dyn Embedder> = Arc::new(TextEncoder::load_default().context("loading MiniLM")?);
+    let dir = a.checkpoint.clone().unwrap_or_else(|| policy::checkpoint::default_dir(a.benchmark.name(), policy::Without::default(), false));
+    let ck = policy::checkpoint::load(&dir, &candle::Device::Cpu).with_context(|| "the sage-nav agent needs a policy checkpoint")?;
+    let net = Arc::new(ck.policy);
+    let configured = Arc::new(a.planner.planner(enc.clone())?);
+    let heuristic = Arc::new(planner::Planner::new(None, enc.clone(), Arc::new(planner::LlmCache::memory()), planner::PlannerConfig::default()));
+    // One planning thread per backend, shared by every episode: plans never hold up steps.
+    let backend = a.planner.backend.clone();
+    let workers = [(backend.clone(), PlanWorker::spawn(configured.clone()), configured), ("heuristic".to_string(), PlanWorker::spawn(heuristic.clone()), heuristic)];
+    let factory: AgentFactory = {
+        let (net, enc) = (net.clone(), enc.clone());
+        Arc::new(move |agent: &str, planner: &str| -> Result<Box<dyn Agent>, ServiceError> {
+            match agent {
+                "random" => Ok(Box::new(RandomAgent::new(orchestrator::DEFAULT_SEED))),
+                "oracle" => Ok(Box::new(OracleAgent)),
+                "sage-nav" => {
+                    let (_, worker, p) = workers
+                        .iter()
+                        .find(|w| w.0 == planner)
+                        .ok_or_else(|| ServiceError::invalid("planner", format!("{planner:?} is not served here (this process has {backend:?} and \"heuristic\")")))?;
+                    Ok(Box::new(SageNavAgent::new(net.clone(), enc.clone(), p.clone(), Timing::Async(worker.clone()), net.config.without, NoiseConfig::default_level(), false, orchestrator::DEFAULT_SEED)))
+                }
+                other => Err(ServiceError::invalid("agent", format!("{other:?} is not one of sage-nav, random, oracle"))),
+            }
+        })
+    };
+    let store = Arc::new(Store::open(&a.db)?);
+    let stale = store.recover_interrupted()?;
+    if stale > 0 {
+        tracing::warn!("{stale} episodes left unfinished by an earlier run were marked failed");
+    }
+    let sim = Arc::new(sim::SimulatorService::default());
+    let provenance = json!({ "commit": COMMIT, "checkpoint": dir.display().to_string(), "sha256": ck.sha256, "noise": "default", "timing": "async" });
+    let runner = Runner::new(store, sim.clone(), factory, provenance);
+    runner.check_agent(&a.agent, &a.planner.backend)?;
+    if !a.idle {
+        let episodes = orchestrator::load_episodes(sim.scenes_store(), a.benchmark, a.split, orchestrator::DEFAULT_SEED)?;
+        runner.set_autopilot(Some(Autopilot { benchmark: a.benchmark.to_string(), split: a.split.to_string(), episodes, agent: a.agent.clone(), planner: a.planner.backend.clone(), next: 0 }));
+    }
+    runner.spawn_workers(a.workers);
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    rt.block_on(async move {
+        let listener = tokio::net::TcpListener::bind(a.http).await.with_context(|| format!("binding --http {}", a.http))?;
+        let addr = listener.local_addr()?;
+        eprintln!("sagenav up: dashboard at http://{addr}/ (planner {}, policy {}, database {})", a.planner.backend, dir.display(), a.db.display());
+        axum::serve(listener, orchestrator::api::router(runner)).with_graceful_shutdown(shutdown_signal()).await?;
+        eprintln!("sagenav up: stopped");
+        anyhow::Ok(())
+    })
+}
