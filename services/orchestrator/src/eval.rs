@@ -37,6 +37,8 @@ pub struct EvalReport {
     pub step_latency_ms: Vec<f64>,
     /// Per episode, the planning agent's plans and which one each step used.
     pub traces: Vec<Option<Trace>>,
+    /// Per episode, its target.
+    pub targets: Vec<domain::Category>,
     /// Episodes taken from the database, finished by an earlier run of this configuration.
     pub resumed: usize,
     /// The run's key in the database, if one was used.
@@ -66,6 +68,14 @@ impl EvalReport {
         let llm = self.traces.iter().flatten().flat_map(|t| &t.plans).map(|p| p.llm_invocations as u64).sum::<u64>() as f64;
         let failed = self.traces.iter().flatten().flat_map(|t| &t.plans).filter(|p| p.error.is_some()).count();
         let round = |v: f64| (v * 1000.0).round() / 1000.0;
+        let mut per_category = serde_json::Map::new();
+        for &c in domain::Category::targets() {
+            let ms: Vec<EpisodeMetrics> = self.metrics.iter().zip(&self.targets).filter(|(_, t)| **t == c).map(|(m, _)| m.clone()).collect();
+            if !ms.is_empty() {
+                let s = Summary::of(&ms, Bucket::All);
+                per_category.insert(c.name().into(), json!({ "episodes": s.episodes, "sr": s.sr, "sr_ci95": s.sr_ci95, "spl": s.spl }));
+            }
+        }
         json!({
             "benchmark": self.options.benchmark,
             "split": self.options.split,
@@ -76,6 +86,7 @@ impl EvalReport {
             "all": self.summary(Bucket::All),
             "long": self.summary(Bucket::Long),
             "long_m": self.summary(Bucket::LongM),
+            "per_category": per_category,
             "planner_requests_per_episode": round(plans / n),
             "llm_invocations_per_episode": round(llm / n),
             "failed_plans": failed,
@@ -211,5 +222,5 @@ pub async fn evaluate_stored(
         traces.push(trace);
         progress(k + 1, episodes.len());
     }
-    Ok(EvalReport { options, agent: agent.name().to_string(), metrics, wall_s: started.elapsed().as_secs_f64(), step_latency_ms: lat, traces, resumed, run })
+    Ok(EvalReport { options, agent: agent.name().to_string(), metrics, wall_s: started.elapsed().as_secs_f64(), step_latency_ms: lat, traces, targets: episodes.iter().map(|e| e.target).collect(), resumed, run })
 }

@@ -80,6 +80,8 @@ pub struct Summary {
     pub dts: f64,
     pub optimal_steps_mean: f64,
     pub steps_mean: f64,
+    /// The Wilson 95 % interval of SR, in percent.
+    pub sr_ci95: [f64; 2],
 }
 
 impl Summary {
@@ -103,6 +105,7 @@ impl Summary {
             dts: r(mean(&|m| if m.dts.is_finite() { m.dts as f64 } else { 0.0 }), 3),
             optimal_steps_mean: r(mean(&|m| m.optimal_steps as f64), 2),
             steps_mean: r(mean(&|m| m.steps as f64), 2),
+            sr_ci95: crate::prior::wilson95(sel.iter().filter(|m| m.success).count(), n).map(|p| r(100.0 * p, 2)),
         }
     }
 }

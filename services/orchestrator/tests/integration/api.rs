@@ -187,3 +187,45 @@ async fn episodes_are_queued_run_stored_drawn_and_survive_a_restart() {
     assert_eq!(get(&c, &format!("{}/api/episodes", srv.base)).await.1["total"], 4, "every episode once: two done, one cancelled, one interrupted");
     srv.stop().await;
 }
+
+/// The dashboard in a real headless Chromium (Debian's `chromium`, which `.ci/run`
+/// installs): it loads, lists the stored episode, and opening the episode — by the link
+/// a click on its row makes — draws its map, frame, step, latency bars and plans.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_dashboard_draws_an_episode_in_a_real_browser() {
+    let chromium = std::env::var("SAGENAV_CHROMIUM").unwrap_or_else(|_| "chromium".into());
+    let dir = std::env::temp_dir().join(format!("sagenav-dash-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let srv = start(&dir.join("dash.sqlite"), 1).await;
+    let c = reqwest::Client::new();
+    let (_, created) = post(&c, &format!("{}/api/episodes", srv.base), &json!({ "scene": "FloorPlan21", "target": "Toaster", "agent": "oracle", "seed": 3 })).await;
+    let id = created["id"].as_i64().unwrap();
+    let ep = wait_until_over(&c, &srv.base, id).await;
+    let steps = ep["actions"].as_array().unwrap().len();
+    let step = steps / 2;
+    let url = format!("{}/#episode={id}&step={step}", srv.base);
+    let home = dir.clone();
+    let out = tokio::task::spawn_blocking(move || {
+        std::process::Command::new(&chromium)
+            .args(["--headless", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--virtual-time-budget=10000", "--dump-dom", &url])
+            .env("HOME", &home)
+            .output()
+            .unwrap_or_else(|e| panic!("running {chromium} (install Debian's chromium package, as .ci/run does, or set SAGENAV_CHROMIUM): {e}"))
+    })
+    .await
+    .unwrap();
+    let dom = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success() && dom.contains("<html"), "chromium failed: {}", String::from_utf8_lossy(&out.stderr));
+    assert!(dom.contains(&format!("Episode {id}: FloorPlan21 → Toaster (oracle")), "the detail title");
+    assert!(dom.contains(&format!("src=\"/api/episodes/{id}/trajectory.svg\"")), "the map with the trajectory");
+    assert!(dom.contains(&format!("src=\"/api/episodes/{id}/frames/{step}\"")), "the frame at step {step}");
+    assert!(dom.contains(&format!("step {step}: ")), "the scrubber's step");
+    // Drawn bars have numbers where the page's own script has `${i}`.
+    let bars = dom.match_indices("<rect class=\"bar\" x=\"").filter(|(i, m)| dom[i + m.len()..].starts_with(|c: char| c.is_ascii_digit())).count();
+    assert_eq!(bars, steps, "one latency bar per step");
+    assert!(dom.contains(&format!("data-id=\"{id}\"")), "the episode listed");
+    assert!(dom.contains("1 episodes stored"), "the health line");
+    assert!(dom.contains("<b class=\"ok\">success</b>"), "the outcome");
+    assert!(dom.contains("this agent does not plan"), "the plans table (the oracle makes none)");
+    srv.stop().await;
+}

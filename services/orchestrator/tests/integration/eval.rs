@@ -27,8 +27,18 @@ async fn random_rarely_succeeds() {
     let sim = SimulatorService::default();
     let eps = load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Test, DEFAULT_SEED).unwrap();
     let r = evaluate(&sim, &mut RandomAgent::new(DEFAULT_SEED), &eps, options(Benchmark::Ithor), |_, _| {}).await.unwrap();
-    let sr = r.to_json()["all"]["sr"].as_f64().unwrap();
+    let j = r.to_json();
+    let sr = j["all"]["sr"].as_f64().unwrap();
     assert!(sr < 10.0 && sr > 0.0, "random SR {sr}");
+    let [lo, hi] = [j["all"]["sr_ci95"][0].as_f64().unwrap(), j["all"]["sr_ci95"][1].as_f64().unwrap()];
+    assert!(lo < sr && sr < hi && hi - lo < 5.0, "SR {sr} in [{lo}, {hi}] over 1,000 episodes");
+    // Per category: every episode counted once, and the successes add up to the total's.
+    let cats = j["per_category"].as_object().unwrap();
+    assert!(cats.len() > 10);
+    let n: u64 = cats.values().map(|c| c["episodes"].as_u64().unwrap()).sum();
+    assert_eq!(n, 1000);
+    let wins: f64 = cats.values().map(|c| c["sr"].as_f64().unwrap() * c["episodes"].as_f64().unwrap() / 100.0).sum();
+    assert!((wins - sr * 10.0).abs() < 0.5, "{wins} vs {}", sr * 10.0);
 }
 
 #[tokio::test]
