@@ -6,12 +6,12 @@ use std::sync::Arc;
 
 use async_trait::async_trait;
 use domain::{Action, Episode, ObserveOptions, Result, ServiceError, SessionId, Simulator};
-use planner::Planner;
 use policy::{Policy, Recurrent, Without};
 use scenegraph::{Embedder, NoiseConfig};
 
 use crate::navigator::Navigator;
-use crate::planning::{PlanRecord, Timing};
+use crate::planning::{PlanRecord, PlanSource, Timing};
+use crate::remote::RemotePolicy;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -78,27 +78,42 @@ impl Agent for OracleAgent {
     }
 }
 
+/// Where the policy network runs: here, or behind a policy server.
+pub enum PolicyHandle {
+    Local(Arc<Policy>),
+    Remote(RemotePolicy),
+}
+
 /// SAGE-Nav: the learned policy driving every step, on inputs from the scene graph built
 /// online and the planner's waypoints (`crate::navigator`). Greedy unless `sample`.
 pub struct SageNavAgent {
-    net: Arc<Policy>,
+    net: PolicyHandle,
     encoder: Arc<dyn Embedder>,
-    planner: Arc<Planner>,
+    planner: Arc<dyn PlanSource>,
     timing: Timing,
     without: Without,
     noise: NoiseConfig,
     sample: bool,
     seed: u64,
     rng: ChaCha8Rng,
-    episode: Option<(Navigator, Recurrent)>,
+    /// The episode's navigator and, for a local network, its recurrent state.
+    episode: Option<(Navigator, Option<Recurrent>)>,
     step_plans: Vec<Option<u32>>,
+    /// A remote session of the last episode, closed at the next act.
+    ended: bool,
 }
 
 impl SageNavAgent {
-    /// `timing` says how plans reach the loop: in steps (deterministic) or from a worker.
+    /// `timing` says how plans reach the loop: in steps (deterministic) or from a worker;
+    /// `planner` answers them in steps mode.
     #[allow(clippy::too_many_arguments)]
-    pub fn new(net: Arc<Policy>, encoder: Arc<dyn Embedder>, planner: Arc<Planner>, timing: Timing, without: Without, noise: NoiseConfig, sample: bool, seed: u64) -> Self {
-        SageNavAgent { net, encoder, planner, timing, without, noise, sample, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new() }
+    pub fn new(net: Arc<Policy>, encoder: Arc<dyn Embedder>, planner: Arc<dyn PlanSource>, timing: Timing, without: Without, noise: NoiseConfig, sample: bool, seed: u64) -> Self {
+        Self::with_policy(PolicyHandle::Local(net), encoder, planner, timing, without, noise, sample, seed)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    pub fn with_policy(net: PolicyHandle, encoder: Arc<dyn Embedder>, planner: Arc<dyn PlanSource>, timing: Timing, without: Without, noise: NoiseConfig, sample: bool, seed: u64) -> Self {
+        SageNavAgent { net, encoder, planner, timing, without, noise, sample, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), ended: false }
     }
 }
 
@@ -113,27 +128,43 @@ impl Agent for SageNavAgent {
     }
     fn reset(&mut self, episode: &Episode) {
         self.rng = ChaCha8Rng::seed_from_u64(self.seed ^ sim::fnv1a(episode.id.as_bytes()));
+        self.ended = self.episode.is_some();
         self.episode = None;
         self.step_plans.clear();
     }
     async fn act(&mut self, sim: &dyn Simulator, session: SessionId, episode: &Episode) -> Result<Action> {
+        if std::mem::take(&mut self.ended) {
+            if let PolicyHandle::Remote(r) = &mut self.net {
+                r.close().await?;
+            }
+        }
         let obs = sim.observe(session, ObserveOptions { resolution: 64, frame: false }).await?;
         if self.episode.is_none() {
             let nav = Navigator::new(self.encoder.clone(), episode.target, self.noise.clone(), sim::fnv1a(episode.id.as_bytes()), self.without, self.timing.clone())?;
-            self.episode = Some((nav, self.net.initial_state().map_err(internal)?));
+            let state = match &self.net {
+                PolicyHandle::Local(net) => Some(net.initial_state().map_err(internal)?),
+                PolicyHandle::Remote(_) => None,
+            };
+            self.episode = Some((nav, state));
         }
         let (nav, state) = self.episode.as_mut().expect("episode state");
         let inputs = nav.perceive(self.planner.as_ref(), &obs.features, &obs.pose)?;
         self.step_plans.push(inputs.plan);
-        let out = self.net.step(&inputs.visual, &inputs.graph, &inputs.waypoint, state, false).map_err(internal)?;
-        *state = out.state;
-        let i = if self.sample {
-            let probs: Vec<f32> = candle_nn::ops::softmax(&out.logits, 1).and_then(|p| p.flatten_all()?.to_vec1()).map_err(internal)?;
-            policy::sample_index(&probs, self.rng.random())
-        } else {
-            policy::argmax(&out.logits).map_err(internal)?
+        let i = match (&mut self.net, state) {
+            (PolicyHandle::Local(net), Some(state)) => {
+                let out = net.step(&inputs.visual, &inputs.graph, &inputs.waypoint, state, false).map_err(internal)?;
+                *state = out.state;
+                if self.sample {
+                    let probs: Vec<f32> = candle_nn::ops::softmax(&out.logits, 1).and_then(|p| p.flatten_all()?.to_vec1()).map_err(internal)?;
+                    policy::sample_index(&probs, self.rng.random())
+                } else {
+                    policy::argmax(&out.logits).map_err(internal)?
+                }
+            }
+            (PolicyHandle::Remote(r), _) => r.act(policy::grpc::input_to_wire(&inputs.visual, &inputs.graph, &inputs.waypoint), self.sample).await?,
+            (PolicyHandle::Local(_), None) => return Err(internal("a local policy without its state")),
         };
-        Ok(Action::ALL[i])
+        Action::ALL.get(i).copied().ok_or_else(|| ServiceError::invalid("action", format!("the policy chose action {i} of {}", Action::ALL.len())))
     }
     fn trace(&self) -> Option<Trace> {
         let plans = self.episode.as_ref().map(|(nav, _)| nav.history().to_vec()).unwrap_or_default();

@@ -13,12 +13,13 @@ pub mod metrics;
 pub mod navigator;
 pub mod planning;
 pub mod prior;
+pub mod remote;
 pub mod runner;
 pub mod store;
 pub mod task;
 pub mod train;
 
-pub use agents::{Agent, OracleAgent, RandomAgent, SageNavAgent, Trace};
+pub use agents::{Agent, OracleAgent, PolicyHandle, RandomAgent, SageNavAgent, Trace};
 pub use episodes::{generate_episodes, load_episodes, stratified_subset, DEFAULT_SEED, EPISODES_VERSION};
 pub use eval::{evaluate, evaluate_stored, EvalOptions, EvalReport};
 pub use store::{Store, StoreError};

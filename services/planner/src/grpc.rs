@@ -123,3 +123,32 @@ pub async fn serve(listener: tokio::net::TcpListener, planner: Arc<Planner>, shu
         .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
         .await
 }
+
+/// A plan off the wire (a client's view of [`plan_to_wire`]).
+pub fn plan_from_wire(r: pb::PlanResponse) -> Result<(crate::Plan, Accounting), ServiceError> {
+    let mut waypoints = Vec::with_capacity(r.waypoints.len());
+    for (i, w) in r.waypoints.into_iter().enumerate() {
+        let position: [f32; 3] = w.position.as_slice().try_into().map_err(|_| ServiceError::invalid(format!("waypoints[{i}].position"), "must have 3 components"))?;
+        if position.iter().any(|v| !v.is_finite()) {
+            return Err(ServiceError::invalid(format!("waypoints[{i}].position"), "must be finite"));
+        }
+        waypoints.push(crate::Waypoint { node: (!w.is_virtual && w.node_id != 0).then_some(w.node_id), position, label: w.label, is_virtual: w.is_virtual });
+    }
+    let acct = Accounting {
+        llm_invocations: r.llm_invocations,
+        cache_hits: r.cache_hits,
+        invalid_replies: r.invalid_replies,
+        fallback: (!r.fallback.is_empty()).then_some(r.fallback),
+        llm_answers: 0,
+        latency_ms: r.latency_ms,
+    };
+    let plan = crate::Plan {
+        waypoints,
+        regions: r.regions.into_iter().map(|g| (g != 0).then_some(g)).collect(),
+        prior: r.prior.into_iter().collect(),
+        backend: r.backend,
+        llm_invocations: r.llm_invocations,
+        summaries: r.summaries.into_iter().collect(),
+    };
+    Ok((plan, acct))
+}

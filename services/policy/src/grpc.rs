@@ -265,3 +265,29 @@ pub async fn serve(listener: tokio::net::TcpListener, service: PolicyGrpc, shutd
         .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
         .await
 }
+
+fn level_to_wire(l: Level) -> i32 {
+    match l {
+        Level::Object => sgpb::Level::Object as i32,
+        Level::Group => sgpb::Level::Group as i32,
+        Level::Room => sgpb::Level::Room as i32,
+    }
+}
+
+fn relation_to_wire(r: Relation) -> i32 {
+    match r {
+        Relation::Near => sgpb::Relation::Near as i32,
+        Relation::ChildOf => sgpb::Relation::ChildOf as i32,
+        Relation::ParentOf => sgpb::Relation::ParentOf as i32,
+    }
+}
+
+/// The policy's inputs as the wire carries them.
+pub fn input_to_wire(visual: &[f32], graph: &GraphInput, waypoint: &WaypointInput) -> pb::PolicyInput {
+    pb::PolicyInput {
+        visual: visual.to_vec(),
+        nodes: graph.nodes.iter().map(|n| pb::GraphNode { level: level_to_wire(n.level), x: n.x.clone() }).collect(),
+        edges: graph.edges.iter().map(|&(f, t, r)| pb::GraphEdge { from: f as u32, to: t as u32, relation: relation_to_wire(r) }).collect(),
+        waypoint: waypoint.x.clone(),
+    }
+}

@@ -10,7 +10,8 @@ use anyhow::Context;
 use clap::Args;
 use domain::{Benchmark, Split};
 use orchestrator::planning::{Down, Slow};
-use orchestrator::{evaluate, EvalOptions, PlanSource, PlanWorker, SageNavAgent, Timing};
+use orchestrator::remote::{RemotePlanner, RemotePolicy};
+use orchestrator::{evaluate, EvalOptions, PlanSource, PlanWorker, PolicyHandle, SageNavAgent, Timing};
 use scenegraph::{Embedder, NoiseConfig, TextEncoder};
 use serde_json::json;
 
@@ -42,44 +43,48 @@ pub fn loop_bench(a: LoopBenchArgs) -> anyhow::Result<()> {
     let enc: Arc<dyn Embedder> = Arc::new(TextEncoder::load_default().context("loading MiniLM (run `sagenav models fetch`)")?);
     let planner = Arc::new(a.planner.planner(enc.clone())?);
     let eps = orchestrator::stratified_subset(&orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED)?, a.episodes);
-    let conditions: [(&str, Arc<dyn PlanSource>); 3] = [
-        ("normal", planner.clone()),
-        ("slow", Arc::new(Slow(planner.clone(), Duration::from_millis(a.slow_ms)))),
-        ("down", Arc::new(Down)),
-    ];
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     let mut rows = Vec::new();
-    for (name, source) in conditions {
-        eprintln!("bench loop: planner {name}, {} episodes", eps.len());
-        let mut agent = SageNavAgent::new(net.clone(), enc.clone(), planner.clone(), Timing::Async(PlanWorker::spawn(source)), net.config.without, NoiseConfig::default_level(), false, orchestrator::DEFAULT_SEED);
-        let options = EvalOptions {
-            benchmark: "ithor".into(),
-            split: "val".into(),
-            seed: orchestrator::DEFAULT_SEED,
-            zero_shot: false,
-            commit: String::new(),
-            episodes_version: orchestrator::EPISODES_VERSION.into(),
-            noise: "default".into(),
-            policy: None,
-        };
-        let report = rt.block_on(evaluate(&sim, &mut agent, &eps, options, |_, _| {}))?;
-        let mut lat = report.step_latency_ms.clone();
-        lat.sort_by(f64::total_cmp);
-        let plans: Vec<&orchestrator::PlanRecord> = report.traces.iter().flatten().flat_map(|t| &t.plans).collect();
-        let planned_steps = report.traces.iter().flatten().flat_map(|t| &t.step_plans).filter(|p| p.is_some()).count();
-        rows.push(json!({
-            "transport": "inproc",
-            "planner": name,
-            "p50_ms": (pct(&lat, 0.5) * 1000.0).round() / 1000.0,
-            "p99_ms": (pct(&lat, 0.99) * 1000.0).round() / 1000.0,
-            "steps": lat.len(),
-            "steps_with_a_plan": planned_steps,
-            "plans_requested": plans.len(),
-            "plans_applied": plans.iter().filter(|p| p.applied_at.is_some()).count(),
-            "plans_failed": plans.iter().filter(|p| p.error.is_some()).count(),
-            "llm_invocations": plans.iter().map(|p| p.llm_invocations).sum::<u32>(),
-        }));
+    // In process: every part a library call; plans from a worker thread.
+    for (name, source) in [
+        ("normal", planner.clone() as Arc<dyn PlanSource>),
+        ("slow", Arc::new(Slow(planner.clone(), Duration::from_millis(a.slow_ms))) as Arc<dyn PlanSource>),
+        ("down", Arc::new(Down) as Arc<dyn PlanSource>),
+    ] {
+        eprintln!("bench loop: inproc, planner {name}, {} episodes", eps.len());
+        let agent = SageNavAgent::new(net.clone(), enc.clone(), planner.clone(), Timing::Async(PlanWorker::spawn(source)), net.config.without, NoiseConfig::default_level(), false, orchestrator::DEFAULT_SEED);
+        rows.push(run(&rt, &sim, agent, &eps, "inproc", name)?);
     }
+    // Over loopback gRPC: the simulator, the planner and the policy each behind its own
+    // server (on a runtime of their own); perception and the graph stay in the loop.
+    let servers = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
+    let (stop, stopped) = tokio::sync::watch::channel(false);
+    let serve_on = |what: &'static str| -> anyhow::Result<(tokio::net::TcpListener, String)> {
+        let l = servers.block_on(tokio::net::TcpListener::bind("127.0.0.1:0")).with_context(|| format!("binding the {what} server"))?;
+        let addr = format!("http://{}", l.local_addr()?);
+        Ok((l, addr))
+    };
+    let until = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
+        let _ = rx.wait_for(|v| *v).await;
+    };
+    let (l, sim_addr) = serve_on("simulator")?;
+    servers.spawn(sim::grpc::serve(l, Arc::new(sim::SimulatorService::default()), until(stopped.clone())));
+    let (l, planner_addr) = serve_on("planner")?;
+    servers.spawn(planner::grpc::serve(l, planner.clone(), until(stopped.clone())));
+    let (l, policy_addr) = serve_on("policy")?;
+    servers.spawn(policy::grpc::serve(l, policy::grpc::PolicyGrpc::new(net.clone(), String::new(), Duration::from_secs(600)), until(stopped.clone())));
+    // Down: a port nothing listens on.
+    let dead = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?;
+    let remote_sim = rt.block_on(sim::grpc::SimulatorClient::connect(&sim_addr, Duration::from_secs(30)))?;
+    let deadline = Duration::from_secs(30);
+    for name in ["normal", "slow", "down"] {
+        eprintln!("bench loop: grpc, planner {name}, {} episodes", eps.len());
+        let remote = RemotePlanner::connect(if name == "down" { format!("http://{dead}") } else { planner_addr.clone() }.as_str(), deadline)?;
+        let source: Arc<dyn PlanSource> = if name == "slow" { Arc::new(Slow(remote, Duration::from_millis(a.slow_ms))) } else { Arc::new(remote) };
+        let agent = SageNavAgent::with_policy(PolicyHandle::Remote(RemotePolicy::new(&policy_addr, deadline)), enc.clone(), planner.clone(), Timing::Async(PlanWorker::spawn(source)), net.config.without, NoiseConfig::default_level(), false, orchestrator::DEFAULT_SEED);
+        rows.push(run(&rt, &remote_sim, agent, &eps, "grpc", name)?);
+    }
+    let _ = stop.send(true);
     let setup = json!({ "weights": weights, "backend": a.planner.backend, "episodes": eps.len(), "slow_ms": a.slow_ms, "llm_threads": std::env::var("CANDLE_NUM_THREADS").unwrap_or_default() });
     if a.json {
         println!("{}", serde_json::to_string(&json!({ "setup": setup, "results": rows }))?);
@@ -94,4 +99,35 @@ pub fn loop_bench(a: LoopBenchArgs) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// Runs the episodes with `agent` and summarizes its step latencies and plans.
+fn run(rt: &tokio::runtime::Runtime, sim: &dyn domain::Simulator, mut agent: SageNavAgent, eps: &[domain::Episode], transport: &str, planner: &str) -> anyhow::Result<serde_json::Value> {
+    let options = EvalOptions {
+        benchmark: "ithor".into(),
+        split: "val".into(),
+        seed: orchestrator::DEFAULT_SEED,
+        zero_shot: false,
+        commit: String::new(),
+        episodes_version: orchestrator::EPISODES_VERSION.into(),
+        noise: "default".into(),
+        policy: None,
+    };
+    let report = rt.block_on(evaluate(sim, &mut agent, eps, options, |_, _| {}))?;
+    let mut lat = report.step_latency_ms.clone();
+    lat.sort_by(f64::total_cmp);
+    let plans: Vec<&orchestrator::PlanRecord> = report.traces.iter().flatten().flat_map(|t| &t.plans).collect();
+    let planned_steps = report.traces.iter().flatten().flat_map(|t| &t.step_plans).filter(|p| p.is_some()).count();
+    Ok(json!({
+        "transport": transport,
+        "planner": planner,
+        "p50_ms": (pct(&lat, 0.5) * 1000.0).round() / 1000.0,
+        "p99_ms": (pct(&lat, 0.99) * 1000.0).round() / 1000.0,
+        "steps": lat.len(),
+        "steps_with_a_plan": planned_steps,
+        "plans_requested": plans.len(),
+        "plans_applied": plans.iter().filter(|p| p.applied_at.is_some()).count(),
+        "plans_failed": plans.iter().filter(|p| p.error.is_some()).count(),
+        "llm_invocations": plans.iter().map(|p| p.llm_invocations).sum::<u32>(),
+    }))
 }

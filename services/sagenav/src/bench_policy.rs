@@ -11,7 +11,7 @@ use orchestrator::train::{EpisodeEnv, Harness};
 use planner::{LlmCache, Planner, PlannerConfig};
 use policy::grpc::PolicyGrpc;
 use proto::policy as pb;
-use scenegraph::{Embedder, Level, Relation, TextEncoder};
+use scenegraph::{Embedder, TextEncoder};
 use serde_json::json;
 
 #[derive(Args)]
@@ -58,32 +58,6 @@ fn row(transport: &str, batch: usize, mut lat: Vec<f64>) -> serde_json::Value {
     })
 }
 
-fn level_to_wire(l: Level) -> i32 {
-    match l {
-        Level::Object => proto::scenegraph::Level::Object as i32,
-        Level::Group => proto::scenegraph::Level::Group as i32,
-        Level::Room => proto::scenegraph::Level::Room as i32,
-    }
-}
-
-fn relation_to_wire(r: Relation) -> i32 {
-    match r {
-        Relation::Near => proto::scenegraph::Relation::Near as i32,
-        Relation::ChildOf => proto::scenegraph::Relation::ChildOf as i32,
-        Relation::ParentOf => proto::scenegraph::Relation::ParentOf as i32,
-    }
-}
-
-/// The policy's inputs as the wire carries them.
-pub fn input_to_wire(visual: &[f32], graph: &policy::GraphInput, waypoint: &policy::WaypointInput) -> pb::PolicyInput {
-    pb::PolicyInput {
-        visual: visual.to_vec(),
-        nodes: graph.nodes.iter().map(|n| pb::GraphNode { level: level_to_wire(n.level), x: n.x.clone() }).collect(),
-        edges: graph.edges.iter().map(|&(f, t, r)| pb::GraphEdge { from: f as u32, to: t as u32, relation: relation_to_wire(r) }).collect(),
-        waypoint: waypoint.x.clone(),
-    }
-}
-
 /// The checkpoint asked for, or else the full iTHOR model, or else (speed does not
 /// depend on the weights' values) fresh weights of the default network; and what it was.
 pub fn load_or_fresh(checkpoint: Option<&std::path::Path>) -> anyhow::Result<(policy::Policy, String)> {
@@ -98,6 +72,7 @@ pub fn load_or_fresh(checkpoint: Option<&std::path::Path>) -> anyhow::Result<(po
         Err(e) => Err(e.into()),
     }
 }
+
 
 pub fn policy_bench(a: PolicyBenchArgs) -> anyhow::Result<()> {
     let (net, weights) = load_or_fresh(a.checkpoint.as_deref())?;
@@ -159,7 +134,7 @@ pub fn policy_bench(a: PolicyBenchArgs) -> anyhow::Result<()> {
             }
             let reqs: Vec<pb::ActRequest> = ids.iter().enumerate().map(|(i, &id)| {
                 let x = &inputs[i % inputs.len()];
-                pb::ActRequest { session_id: id, input: Some(input_to_wire(&x.0, &x.1, &x.2)), sample: false }
+                pb::ActRequest { session_id: id, input: Some(policy::grpc::input_to_wire(&x.0, &x.1, &x.2)), sample: false }
             }).collect();
             // Measure on the runtime's own clock: each call awaited in turn.
             reqs.first().context("empty batch")?;

@@ -138,6 +138,15 @@ pub struct EvalArgs {
     pub noise: String,
     #[command(flatten)]
     pub planner: crate::plan_cmd::BackendArgs,
+    /// Run against a simulator server (`grpc://host:port`) instead of in process.
+    #[arg(long, env = "SAGENAV__SIM__ADDR")]
+    pub sim: Option<String>,
+    /// sage-nav: plan with a planner server (`grpc://host:port`) instead of in process.
+    #[arg(long, env = "SAGENAV__PLANNER__ADDR")]
+    pub planner_addr: Option<String>,
+    /// sage-nav: act with a policy server (`grpc://host:port`) instead of a local checkpoint.
+    #[arg(long, env = "SAGENAV__POLICY__ADDR")]
+    pub policy_addr: Option<String>,
     /// sage-nav: the planner's modelled latency in control steps (a plan asked for at
     /// step t is used from step t + k), which keeps results independent of its speed.
     #[arg(long, default_value_t = orchestrator::planning::DEFAULT_LATENCY_STEPS)]
@@ -174,24 +183,42 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
         AgentKind::SageNav => {
             let without = policy::Without::parse(&a.without).map_err(anyhow::Error::msg)?;
             let zero_shot = a.zero_shot;
-            let dir = a.checkpoint.clone().unwrap_or_else(|| policy::checkpoint::default_dir(a.benchmark.name(), without, zero_shot));
-            let ck = policy::checkpoint::load(&dir, &candle::Device::Cpu)?;
-            if ck.policy.config.without.hsge != without.hsge || ck.policy.config.without.gafn != without.gafn {
-                bail!("--without {}: checkpoint {} was trained as {}", without.tag(), dir.display(), ck.policy.config.without.tag());
-            }
             let noise_cfg = scenegraph::NoiseConfig::named(&a.noise).with_context(|| format!("--noise takes off or default, got {:?}", a.noise))?;
             let enc: Arc<dyn scenegraph::Embedder> = Arc::new(scenegraph::TextEncoder::load_default().context("loading MiniLM (run `sagenav models fetch`)")?);
-            let planner = Arc::new(a.planner.planner(enc.clone())?);
+            let deadline = std::time::Duration::from_secs(60);
+            let planner: Arc<dyn orchestrator::PlanSource> = match &a.planner_addr {
+                Some(addr) => Arc::new(orchestrator::remote::RemotePlanner::connect(addr, deadline)?),
+                None => Arc::new(a.planner.planner(enc.clone())?),
+            };
+            let (net, checkpoint, sha256) = match &a.policy_addr {
+                Some(addr) => {
+                    let mut remote = orchestrator::remote::RemotePolicy::new(addr, deadline);
+                    let info = tokio::runtime::Builder::new_current_thread().enable_all().build()?.block_on(remote.info()).with_context(|| format!("--policy-addr {addr}"))?;
+                    let served = policy::Without::parse(&info.variant.replace("no-", "").replace('-', ",")).unwrap_or_default();
+                    if served.hsge != without.hsge || served.gafn != without.gafn {
+                        bail!("--without {}: the policy at {addr} serves {}", without.tag(), info.variant);
+                    }
+                    (orchestrator::PolicyHandle::Remote(orchestrator::remote::RemotePolicy::new(addr, deadline)), addr.clone(), info.checkpoint_sha256)
+                }
+                None => {
+                    let dir = a.checkpoint.clone().unwrap_or_else(|| policy::checkpoint::default_dir(a.benchmark.name(), without, zero_shot));
+                    let ck = policy::checkpoint::load(&dir, &candle::Device::Cpu)?;
+                    if ck.policy.config.without.hsge != without.hsge || ck.policy.config.without.gafn != without.gafn {
+                        bail!("--without {}: checkpoint {} was trained as {}", without.tag(), dir.display(), ck.policy.config.without.tag());
+                    }
+                    (orchestrator::PolicyHandle::Local(Arc::new(ck.policy)), dir.display().to_string(), ck.sha256)
+                }
+            };
             let provenance = serde_json::json!({
-                "checkpoint": dir.display().to_string(),
-                "sha256": ck.sha256,
+                "checkpoint": checkpoint,
+                "sha256": sha256,
                 "variant": without.tag(),
                 "planner": a.planner.backend,
                 "greedy": !a.sample,
                 "plan_latency_steps": a.plan_latency_steps,
             });
             let timing = orchestrator::Timing::Steps(a.plan_latency_steps);
-            (Box::new(SageNavAgent::new(Arc::new(ck.policy), enc, planner, timing, without, noise_cfg, a.sample, seed)) as Box<dyn Agent>, Some(provenance), a.noise.clone())
+            (Box::new(SageNavAgent::with_policy(net, enc, planner, timing, without, noise_cfg, a.sample, seed)) as Box<dyn Agent>, Some(provenance), a.noise.clone())
         }
     };
     let options = EvalOptions {
@@ -207,7 +234,15 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
     let pb = progress_bar(episodes.len() as u64, "eval");
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     let store = if a.no_db { None } else { Some(orchestrator::Store::open(&a.db)?) };
-    let report = rt.block_on(orchestrator::evaluate_stored(&service, agent.as_mut(), &episodes, options, store.as_ref(), |done, _| pb.set_position(done as u64)))?;
+    let remote_sim = match &a.sim {
+        Some(addr) => Some(rt.block_on(sim::grpc::SimulatorClient::connect(addr, std::time::Duration::from_secs(30))).with_context(|| format!("--sim {addr}"))?),
+        None => None,
+    };
+    let simulator: &dyn domain::Simulator = match &remote_sim {
+        Some(c) => c,
+        None => &service,
+    };
+    let report = rt.block_on(orchestrator::evaluate_stored(simulator, agent.as_mut(), &episodes, options, store.as_ref(), |done, _| pb.set_position(done as u64)))?;
     pb.finish_and_clear();
     if report.resumed > 0 {
         eprintln!("resumed run {}: {} of {} episodes were already in {}", report.run.as_deref().unwrap_or("?"), report.resumed, episodes.len(), a.db.display());

@@ -169,3 +169,32 @@ fn plan_rejects_unknown_backends_targets_and_scenes_by_name() {
         assert!(err.contains(needle), "{args:?}: {err}");
     }
 }
+
+/// `eval --sim grpc://…` runs the same evaluation against a simulator server: the same
+/// JSON outside timing and provenance as in process.
+#[test]
+fn eval_over_a_simulator_server_matches_in_process() {
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let addr = format!("127.0.0.1:{port}");
+    let mut server = Command::new(env!("CARGO_BIN_EXE_sagenav")).args(["serve", "simulator", "--addr", &addr]).stderr(std::process::Stdio::null()).spawn().unwrap();
+    let args = ["eval", "--benchmark", "ithor", "--split", "val", "--agent", "random", "--episodes", "10", "--no-db", "--json"];
+    let local = json(&args);
+    let mut remote_args = args.to_vec();
+    let url = format!("grpc://{addr}");
+    remote_args.extend(["--sim", &url]);
+    // The server may take a moment to bind.
+    let mut remote = None;
+    for _ in 0..50 {
+        let out = sagenav(&remote_args);
+        if out.status.success() {
+            remote = Some(serde_json::from_slice::<Value>(&out.stdout).unwrap());
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(200));
+    }
+    server.kill().ok();
+    let remote = remote.expect("eval over gRPC succeeded");
+    assert_eq!(without_timing(local), without_timing(remote));
+    let out = sagenav(&["eval", "--agent", "random", "--episodes", "2", "--no-db", "--sim", &format!("grpc://127.0.0.1:{}", std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port())]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--sim"), "{}", String::from_utf8_lossy(&out.stderr));
+}

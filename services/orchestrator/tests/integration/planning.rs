@@ -96,3 +96,40 @@ async fn a_slow_planner_is_not_waited_for() {
         }
     }
 }
+
+/// One code path, two transports: the agent with the simulator, the planner and the
+/// policy each behind a loopback gRPC server ends every episode exactly as in process.
+#[tokio::test(flavor = "multi_thread", worker_threads = 3)]
+async fn over_grpc_the_agent_acts_exactly_as_in_process() {
+    use orchestrator::remote::{RemotePlanner, RemotePolicy};
+    let s = setup();
+    let (local_steps, local) = run(&s, Timing::Steps(2), 2).await;
+    let bind = || async { tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap() };
+    let (ls, lp, lq) = (bind().await, bind().await, bind().await);
+    let (sim_addr, planner_addr, policy_addr) = [&ls, &lp, &lq].map(|l| format!("http://{}", l.local_addr().unwrap())).into();
+    tokio::spawn(sim::grpc::serve(ls, Arc::new(SimulatorService::default()), std::future::pending()));
+    tokio::spawn(planner::grpc::serve(lp, s.planner.clone(), std::future::pending()));
+    tokio::spawn(policy::grpc::serve(lq, policy::grpc::PolicyGrpc::new(s.net.clone(), String::new(), Duration::from_secs(600)), std::future::pending()));
+    let remote_sim = sim::grpc::SimulatorClient::connect(&sim_addr, Duration::from_secs(30)).await.unwrap();
+    let remote_planner: Arc<dyn PlanSource> = Arc::new(RemotePlanner::connect(&planner_addr, Duration::from_secs(30)).unwrap());
+    let eps = stratified_subset(&load_episodes(s.sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), 2);
+    let mut agent = SageNavAgent::with_policy(
+        orchestrator::PolicyHandle::Remote(RemotePolicy::new(&policy_addr, Duration::from_secs(30))),
+        s.enc.clone(),
+        remote_planner,
+        Timing::Steps(2),
+        Default::default(),
+        scenegraph::NoiseConfig::default_level(),
+        false,
+        DEFAULT_SEED,
+    );
+    let r = evaluate(&remote_sim, &mut agent, &eps, options(Benchmark::Ithor), |_, _| {}).await.unwrap();
+    let steps: Vec<u32> = r.metrics.iter().map(|m| m.steps).collect();
+    assert_eq!(steps, local_steps, "the same episodes, step for step");
+    let remote: Vec<Trace> = r.traces.into_iter().map(Option::unwrap).collect();
+    for (a, b) in local.iter().zip(&remote) {
+        assert_eq!(a.step_plans, b.step_plans);
+        let waypoints = |t: &Trace| t.plans.iter().map(|p| (p.requested_at, p.applied_at, p.planned.clone())).collect::<Vec<_>>();
+        assert_eq!(waypoints(a), waypoints(b), "the remote planner planned the same waypoints");
+    }
+}
