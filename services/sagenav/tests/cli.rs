@@ -198,3 +198,44 @@ fn eval_over_a_simulator_server_matches_in_process() {
     let out = sagenav(&["eval", "--agent", "random", "--episodes", "2", "--no-db", "--sim", &format!("grpc://127.0.0.1:{}", std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port())]);
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--sim"), "{}", String::from_utf8_lossy(&out.stderr));
 }
+
+/// Killing `eval` mid-run (SIGKILL: no chance to clean up) and running it again
+/// completes the evaluation: every episode stored exactly once, the finished ones
+/// read back, and the JSON equal to an uninterrupted run's.
+#[test]
+fn a_killed_evaluation_resumes_without_losing_or_duplicating_episodes() {
+    let dir = std::env::temp_dir().join(format!("sagenav-kill-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let db = dir.join("kill.sqlite");
+    let args = ["eval", "--benchmark", "robothor", "--split", "test", "--agent", "random", "--json"];
+    let run = || {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_sagenav"));
+        c.args(args).env("SAGENAV__STORE__PATH", &db);
+        c
+    };
+    let count = || -> i64 {
+        rusqlite::Connection::open(&db).ok().and_then(|c| c.query_row("SELECT COUNT(*) FROM episodes", [], |r| r.get(0)).ok()).unwrap_or(0)
+    };
+    let mut child = run().stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
+    let t0 = std::time::Instant::now();
+    while count() < 20 {
+        assert!(t0.elapsed().as_secs() < 120, "no episode was stored in 2 minutes");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let stored = count();
+    assert!((20..1000).contains(&stored), "killed mid-run: {stored} of 1000 stored");
+    let out = run().output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let resumed: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(resumed["timing"]["resumed_episodes"].as_i64(), Some(stored), "every stored episode was read back, none re-run");
+    assert_eq!(count(), 1000, "each episode stored exactly once");
+    let mut straight_args = args.to_vec();
+    straight_args.push("--no-db");
+    let (mut a, mut b) = (without_timing(resumed), without_timing(json(&straight_args)));
+    for v in [&mut a, &mut b] {
+        v.as_object_mut().unwrap().remove("run");
+    }
+    assert_eq!(a, b, "the same results as an uninterrupted run");
+}
