@@ -107,7 +107,7 @@ pub enum AgentKind {
     SageNav,
 }
 
-#[derive(Args)]
+#[derive(Args, Clone)]
 pub struct EvalArgs {
     #[arg(long, default_value = "ithor")]
     pub benchmark: Benchmark,
@@ -158,12 +158,33 @@ pub struct EvalArgs {
     /// Write nothing to the database and resume nothing.
     #[arg(long)]
     pub no_db: bool,
+    /// Run the paper's four tables (Tables I–IV) and write them as Markdown and JSON
+    /// under --out. Rows whose checkpoint is missing are reported, not run.
+    #[arg(long)]
+    pub paper: bool,
+    /// --paper: where tables.md and tables.json go.
+    #[arg(long, default_value = "results")]
+    pub out: PathBuf,
     /// Print one JSON object on stdout instead of the table.
     #[arg(long)]
     pub json: bool,
 }
 
 pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
+    if a.paper {
+        return crate::paper::paper(&a, &crate::paper::PaperArgs { out: a.out.clone() });
+    }
+    let report = run_eval(&a, true)?;
+    if a.json {
+        println!("{}", serde_json::to_string(&report.to_json())?);
+    } else {
+        print!("{}", report.to_table());
+    }
+    Ok(())
+}
+
+/// Runs the evaluation `a` describes (through the database unless `--no-db`).
+pub fn run_eval(a: &EvalArgs, progress: bool) -> anyhow::Result<orchestrator::EvalReport> {
     let seed = a.seed.unwrap_or(DEFAULT_SEED);
     let service = SimulatorService::default();
     let mut episodes = load_episodes_with_progress(service.scenes_store(), a.benchmark, a.split, seed)?;
@@ -232,6 +253,9 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
         policy,
     };
     let pb = progress_bar(episodes.len() as u64, "eval");
+    if !progress {
+        pb.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     let store = if a.no_db { None } else { Some(orchestrator::Store::open(&a.db)?) };
     let remote_sim = match &a.sim {
@@ -247,12 +271,7 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
     if report.resumed > 0 {
         eprintln!("resumed run {}: {} of {} episodes were already in {}", report.run.as_deref().unwrap_or("?"), report.resumed, episodes.len(), a.db.display());
     }
-    if a.json {
-        println!("{}", serde_json::to_string(&report.to_json())?);
-    } else {
-        print!("{}", report.to_table());
-    }
-    Ok(())
+    Ok(report)
 }
 
 fn load_episodes_with_progress(store: &SceneStore, b: Benchmark, s: Split, seed: u64) -> anyhow::Result<Vec<domain::Episode>> {

@@ -7,6 +7,7 @@ mod bench_loop;
 mod bench_policy;
 mod commands;
 mod graph_cmd;
+mod paper;
 mod plan_cmd;
 mod train_cmd;
 mod up;

@@ -239,3 +239,42 @@ fn a_killed_evaluation_resumes_without_losing_or_duplicating_episodes() {
     }
     assert_eq!(a, b, "the same results as an uninterrupted run");
 }
+
+/// `eval --paper` on a small subset: all four tables written, each row either measured
+/// or naming the command that trains its checkpoint, and a second run (resumed from the
+/// database) gives the same JSON outside timing.
+#[test]
+fn eval_paper_writes_four_tables_and_a_second_run_agrees() {
+    let dir = std::env::temp_dir().join(format!("sagenav-paper-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let out = dir.to_str().unwrap();
+    let args = ["eval", "--paper", "--episodes", "2", "--backend", "heuristic", "--out", out];
+    let tables = |args: &[&str]| -> Value {
+        let o = sagenav(args);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        serde_json::from_str(&std::fs::read_to_string(dir.join("tables.json")).unwrap()).unwrap()
+    };
+    let first = tables(&args);
+    let md = std::fs::read_to_string(dir.join("tables.md")).unwrap();
+    for t in ["Table I ", "Table II ", "Table III ", "Table IV "] {
+        assert!(md.contains(t), "{t} missing from tables.md");
+    }
+    let rows = first["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 18);
+    for r in rows {
+        assert!(r["paper"].is_array(), "the paper's figures beside ours");
+        match r["missing"].as_str() {
+            Some(m) => assert!(m.contains("sagenav train --benchmark") && r["ours"].is_null(), "{m}"),
+            None => assert_eq!(r["ours"]["episodes"], 2, "{r}"),
+        }
+    }
+    let random = rows.iter().find(|r| r["row"] == "Random" && r["benchmark"] == "ithor").unwrap();
+    assert!(random["ours"]["all"]["sr"].is_number(), "Random needs no checkpoint, so it is always measured");
+    let strip = |mut v: Value| {
+        for r in v["rows"].as_array_mut().unwrap() {
+            r.as_object_mut().unwrap().remove("timing");
+        }
+        v
+    };
+    assert_eq!(strip(first), strip(tables(&args)), "a second run gives identical JSON outside timing");
+}
