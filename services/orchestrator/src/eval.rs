@@ -87,6 +87,7 @@ impl EvalReport {
             "long": self.summary(Bucket::Long),
             "long_m": self.summary(Bucket::LongM),
             "per_category": per_category,
+            "failure_modes": crate::failure::FailureMode::ALL.iter().map(|f| (f.name().to_string(), json!(self.metrics.iter().filter(|m| m.failure == Some(*f)).count()))).collect::<serde_json::Map<_, _>>(),
             "planner_requests_per_episode": round(plans / n),
             "llm_invocations_per_episode": round(llm / n),
             "failed_plans": failed,
@@ -179,6 +180,8 @@ pub async fn evaluate_stored(
     let mut lat = Vec::new();
     let mut traces = Vec::with_capacity(episodes.len());
     let mut resumed = 0;
+    // The scenes, generated here as the simulator generates them, tell the failure modes.
+    let scenes = sim::SceneStore::new();
     for (k, ep) in episodes.iter().enumerate() {
         if let Some((m, t)) = finished.remove(&ep.id) {
             metrics.push(m);
@@ -196,7 +199,8 @@ pub async fn evaluate_stored(
             task.step(action).await?;
             step_ms.push(t.elapsed().as_secs_f64() * 1000.0);
         }
-        let (m, actions, poses) = task.finish().await?;
+        let (mut m, actions, poses) = task.finish().await?;
+        m.failure = crate::failure::classify(&*scenes.get(&ep.scene)?, ep, &actions, &poses, m.success);
         let trace = agent.trace();
         if let Some(s) = store {
             s.insert(&EpisodeRecord {

@@ -8,6 +8,7 @@ pub mod agents;
 pub mod api;
 pub mod episodes;
 pub mod explore;
+pub mod failure;
 pub mod eval;
 pub mod metrics;
 pub mod navigator;

@@ -28,6 +28,9 @@ pub struct EpisodeMetrics {
     pub spl: f32,
     /// `S · g / max(g, travelled)`.
     pub spl_metric: f32,
+    /// Why a failed episode failed (the paper's §V-D modes); set by the evaluation.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub failure: Option<crate::failure::FailureMode>,
 }
 
 impl EpisodeMetrics {
@@ -48,6 +51,7 @@ impl EpisodeMetrics {
             dts: if success { 0.0 } else { final_m },
             spl,
             spl_metric,
+            failure: None,
         }
     }
 

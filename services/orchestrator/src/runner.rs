@@ -264,7 +264,8 @@ impl Runner {
             let plan = agent.trace().and_then(|t| t.step_plans.last().copied().flatten());
             let _ = self.live.send(LiveStep { id: job.id, step: task.steps(), action, pose: task.pose(), plan, ms, status: None, success: None });
         }
-        let (metrics, actions, poses) = task.finish().await?;
+        let (mut metrics, actions, poses) = task.finish().await?;
+        metrics.failure = crate::failure::classify(&*self.sim.scenes_store().get(&job.episode.scene)?, &job.episode, &actions, &poses, metrics.success);
         let trace = agent.trace();
         let mut rec = self.record(&job.benchmark, &job.split, &job.episode, &job.agent, &job.planner, Status::Done);
         rec.metrics = Some(metrics);

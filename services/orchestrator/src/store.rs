@@ -304,7 +304,8 @@ impl Store {
         args.push((offset as i64).into());
         let mut st = conn
             .prepare(&format!(
-                "SELECT id, run_key, episode_id, benchmark, split, scene, target, agent, planner, status, success, steps, spl, dts, error, finished_at
+                "SELECT id, run_key, episode_id, benchmark, split, scene, target, agent, planner, status, success, steps, spl, dts, error, finished_at,
+                        json_extract(metrics, '$.failure')
                  FROM episodes {wher} ORDER BY id DESC LIMIT ? OFFSET ?"
             ))
             .map_err(|e| self.sql(e))?;
@@ -316,7 +317,7 @@ impl Store {
                     "target": r.get::<_, String>(6)?, "agent": r.get::<_, String>(7)?, "planner": r.get::<_, String>(8)?,
                     "status": r.get::<_, String>(9)?, "success": r.get::<_, Option<bool>>(10)?, "steps": r.get::<_, i64>(11)?,
                     "spl": r.get::<_, Option<f64>>(12)?, "dts": r.get::<_, Option<f64>>(13)?, "error": r.get::<_, Option<String>>(14)?,
-                    "finished_at": r.get::<_, i64>(15)?,
+                    "finished_at": r.get::<_, i64>(15)?, "failure": r.get::<_, Option<String>>(16)?,
                 }))
             })
             .map_err(|e| self.sql(e))?;

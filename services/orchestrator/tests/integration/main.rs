@@ -6,5 +6,6 @@ mod eval;
 mod planning;
 mod store;
 mod api;
+mod failure;
 mod task;
 mod train;

@@ -67,6 +67,11 @@ async fn an_episode_comes_back_whole_and_filters_page_through_them() {
     assert_eq!(store.list(&Filter { success: Some(true), ..Default::default() }, 0, 100).unwrap().0, successes);
     assert_eq!(store.list(&Filter { agent: Some("oracle".into()), ..Default::default() }, 0, 100).unwrap().0, 0);
     assert!(store.get(id + 1000).unwrap().is_none());
+    // The listing carries each failure's mode (from the stored metrics), successes none.
+    let (_, all) = store.list(&Filter::default(), 0, 10).unwrap();
+    for row in &all {
+        assert_eq!(row["failure"].is_string(), row["success"] == false, "{row}");
+    }
 }
 
 #[test]
