@@ -59,8 +59,16 @@ pub fn up(a: UpArgs) -> anyhow::Result<()> {
     }
     let enc: Arc<dyn Embedder> = Arc::new(TextEncoder::load_default().context("loading MiniLM")?);
     let dir = a.checkpoint.clone().unwrap_or_else(|| policy::checkpoint::default_dir(a.benchmark.name(), policy::Without::default(), false));
-    let ck = policy::checkpoint::load(&dir, &candle::Device::Cpu).with_context(|| "the sage-nav agent needs a policy checkpoint")?;
-    let net = Arc::new(ck.policy);
+    // The policy: required when the continuous episodes are sage-nav's; otherwise
+    // posted sage-nav episodes fail with the reason.
+    let (net, sha256) = match policy::checkpoint::load(&dir, &candle::Device::Cpu) {
+        Ok(ck) => (Some(Arc::new(ck.policy)), ck.sha256),
+        Err(e) if a.agent != "sage-nav" => {
+            tracing::warn!("{e}: sage-nav episodes are unavailable");
+            (None, String::new())
+        }
+        Err(e) => return Err(anyhow::Error::new(e).context("the sage-nav agent needs a policy checkpoint (train one with `sagenav train --benchmark ithor`, or run `up --agent oracle`)")),
+    };
     let configured = Arc::new(a.planner.planner(enc.clone())?);
     let heuristic = Arc::new(planner::Planner::new(None, enc.clone(), Arc::new(planner::LlmCache::memory()), planner::PlannerConfig::default()));
     // One planning thread per backend, shared by every episode: plans never hold up steps.
@@ -73,11 +81,13 @@ pub fn up(a: UpArgs) -> anyhow::Result<()> {
                 "random" => Ok(Box::new(RandomAgent::new(orchestrator::DEFAULT_SEED))),
                 "oracle" => Ok(Box::new(OracleAgent)),
                 "sage-nav" => {
+                    let net = net.clone().ok_or_else(|| ServiceError::invalid("agent", "sage-nav needs a policy checkpoint, and this process has none"))?;
                     let (_, worker, p) = workers
                         .iter()
                         .find(|w| w.0 == planner)
                         .ok_or_else(|| ServiceError::invalid("planner", format!("{planner:?} is not served here (this process has {backend:?} and \"heuristic\")")))?;
-                    Ok(Box::new(SageNavAgent::new(net.clone(), enc.clone(), p.clone(), Timing::Async(worker.clone()), net.config.without, NoiseConfig::default_level(), false, orchestrator::DEFAULT_SEED)))
+                    let without = net.config.without;
+                    Ok(Box::new(SageNavAgent::new(net, enc.clone(), p.clone(), Timing::Async(worker.clone()), without, NoiseConfig::default_level(), false, orchestrator::DEFAULT_SEED)))
                 }
                 other => Err(ServiceError::invalid("agent", format!("{other:?} is not one of sage-nav, random, oracle"))),
             }
@@ -89,7 +99,7 @@ pub fn up(a: UpArgs) -> anyhow::Result<()> {
         tracing::warn!("{stale} episodes left unfinished by an earlier run were marked failed");
     }
     let sim = Arc::new(sim::SimulatorService::default());
-    let provenance = json!({ "commit": COMMIT, "checkpoint": dir.display().to_string(), "sha256": ck.sha256, "noise": "default", "timing": "async" });
+    let provenance = json!({ "commit": COMMIT, "checkpoint": dir.display().to_string(), "sha256": sha256, "noise": "default", "timing": "async" });
     let runner = Runner::new(store, sim.clone(), factory, provenance);
     runner.check_agent(&a.agent, &a.planner.backend)?;
     if !a.idle {

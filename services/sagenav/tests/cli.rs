@@ -278,3 +278,51 @@ fn eval_paper_writes_four_tables_and_a_second_run_agrees() {
     };
     assert_eq!(strip(first), strip(tables(&args)), "a second run gives identical JSON outside timing");
 }
+
+/// `sagenav up` as a user starts it: it serves the dashboard and the API, and episodes
+/// run and are stored without anyone posting them; a restart keeps them.
+#[test]
+fn up_serves_the_dashboard_with_episodes_running() {
+    let dir = std::env::temp_dir().join(format!("sagenav-up-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let db = dir.join("up.sqlite");
+    let c = reqwest::blocking::Client::builder().timeout(std::time::Duration::from_secs(10)).build().unwrap();
+    let start = || {
+        let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+        let child = Command::new(env!("CARGO_BIN_EXE_sagenav"))
+            .args(["up", "--http", &format!("127.0.0.1:{port}"), "--agent", "oracle", "--backend", "heuristic", "--db", db.to_str().unwrap()])
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        (child, format!("http://127.0.0.1:{port}"))
+    };
+    let episodes_when = |base: &str, want: u64| -> u64 {
+        let t0 = std::time::Instant::now();
+        loop {
+            if let Ok(h) = c.get(format!("{base}/api/health")).send().and_then(|r| r.json::<Value>()) {
+                let n = h["episodes"].as_u64().unwrap_or(0);
+                if n >= want {
+                    return n;
+                }
+            }
+            assert!(t0.elapsed().as_secs() < 120, "fewer than {want} episodes after 2 minutes");
+            std::thread::sleep(std::time::Duration::from_millis(200));
+        }
+    };
+    let (mut up, base) = start();
+    episodes_when(&base, 3);
+    let page = c.get(format!("{base}/")).send().unwrap().text().unwrap();
+    assert!(page.contains("<title>SageNav dashboard</title>"));
+    let done = c.get(format!("{base}/api/episodes?status=done&agent=oracle")).send().unwrap().json::<Value>().unwrap();
+    assert!(done["total"].as_u64().unwrap() >= 1, "{done}");
+    assert_eq!(done["episodes"][0]["success"], true, "the oracle's episodes succeed");
+    up.kill().unwrap();
+    up.wait().unwrap();
+    let (mut again, base) = start();
+    let before = done["total"].as_u64().unwrap();
+    episodes_when(&base, before); // answers once it is up
+    let after = c.get(format!("{base}/api/episodes?status=done")).send().unwrap().json::<Value>().unwrap()["total"].as_u64().unwrap();
+    assert!(after >= before, "{after} done after the restart, {before} before: finished episodes survive it");
+    again.kill().unwrap();
+    again.wait().unwrap();
+}
