@@ -32,6 +32,8 @@ pub struct LlmCache {
     map: Mutex<HashMap<String, Cached>>,
     file: Option<Mutex<File>>,
     path: Option<PathBuf>,
+    /// Remembers nothing: every request goes to the model (for measuring what caching saves).
+    off: bool,
 }
 
 /// The cache key of a piece of content: SHA-256 of its parts, NUL-separated.
@@ -48,6 +50,11 @@ impl LlmCache {
     /// An in-memory cache.
     pub fn memory() -> Self {
         Self::default()
+    }
+
+    /// A cache that never hits: every question is asked again.
+    pub fn disabled() -> Self {
+        LlmCache { off: true, ..Self::default() }
     }
 
     /// A cache persisted at `path` (created if missing; existing entries loaded).
@@ -72,7 +79,7 @@ impl LlmCache {
         if bytes.last().is_some_and(|&b| b != b'\n') {
             file.write_all(b"\n")?;
         }
-        Ok(LlmCache { map: Mutex::new(map), file: Some(Mutex::new(file)), path: Some(path.to_path_buf()) })
+        Ok(LlmCache { map: Mutex::new(map), file: Some(Mutex::new(file)), path: Some(path.to_path_buf()), off: false })
     }
 
     pub fn path(&self) -> Option<&Path> {
@@ -88,11 +95,17 @@ impl LlmCache {
     }
 
     pub fn get(&self, key: &str) -> Option<Cached> {
+        if self.off {
+            return None;
+        }
         self.map.lock().expect("cache lock").get(key).cloned()
     }
 
     /// Stores a value; persisted caches append one line (written whole, then flushed).
     pub fn put(&self, key: String, value: Cached) {
+        if self.off {
+            return;
+        }
         if let Some(f) = &self.file {
             let line = serde_json::to_string(&Line { key: key.clone(), value: value.clone() }).expect("cache line serializes");
             let mut f = f.lock().expect("cache file lock");

@@ -36,6 +36,9 @@ pub struct BackendArgs {
     /// Persist the LLM cache here (JSON lines) so later runs start warm.
     #[arg(long, env = "SAGENAV__PLANNER__CACHE")]
     pub llm_cache: Option<PathBuf>,
+    /// Cache nothing: every summary and prior is asked of the model again.
+    #[arg(long, conflicts_with = "llm_cache")]
+    pub no_llm_cache: bool,
 }
 
 impl BackendArgs {
@@ -56,6 +59,7 @@ impl BackendArgs {
 
     pub fn cache(&self) -> anyhow::Result<Arc<LlmCache>> {
         Ok(Arc::new(match &self.llm_cache {
+            _ if self.no_llm_cache => LlmCache::disabled(),
             Some(p) => LlmCache::open(p).with_context(|| format!("opening the LLM cache {}", p.display()))?,
             None => LlmCache::memory(),
         }))

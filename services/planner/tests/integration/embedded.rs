@@ -68,7 +68,7 @@ fn completions_stop_at_the_end_of_the_label() {
 fn a_second_identical_plan_is_answered_from_the_cache() {
     let enc: Arc<dyn Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
     let backend = Arc::new(EmbeddedBackend::load_default().unwrap());
-    let planner = Planner::new(Some(backend), enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
+    let planner = Planner::new(Some(backend.clone()), enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
     let sub = crate::plan::labelled_subgraph(&enc);
     let q = enc.embed("AlarmClock").unwrap();
     let visited = BTreeSet::new();
@@ -81,6 +81,13 @@ fn a_second_identical_plan_is_answered_from_the_cache() {
     let (again, acct2) = planner.plan(&req);
     assert_eq!((acct2.llm_invocations, acct2.cache_hits), (0, 3));
     assert_eq!(again.waypoints, plan.waypoints);
+    // With the cache disabled the same plan asks the model again, and again.
+    let uncached = Planner::new(Some(backend), enc.clone(), Arc::new(LlmCache::disabled()), PlannerConfig::default());
+    for _ in 0..2 {
+        let (p, a) = uncached.plan(&req);
+        assert_eq!((a.llm_invocations, a.cache_hits), (3, 0));
+        assert_eq!(p.waypoints, plan.waypoints, "the same answers, uncached");
+    }
     // φ's argmax is the bedroom cluster, not the kitchen one.
     let best = plan.prior.iter().max_by(|a, b| a.1.total_cmp(b.1)).map(|(&id, _)| id);
     assert_eq!(best, Some(20), "{:?} {:?}", plan.summaries, plan.prior);
