@@ -9,7 +9,6 @@ use std::time::Duration;
 use domain::{Category, ServiceError};
 use proto::planner as pb;
 use proto::planner::planner_server::{Planner as PlannerRpc, PlannerServer};
-use tokio_stream::wrappers::TcpListenerStream;
 use tonic::{Request, Response, Status};
 
 use crate::planner::{Accounting, Planner};
@@ -120,7 +119,7 @@ pub async fn serve(listener: tokio::net::TcpListener, planner: Arc<Planner>, shu
         .add_service(health_service)
         .add_service(reflection)
         .add_service(svc)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
+        .serve_with_incoming_shutdown(sim::grpc::incoming(listener), shutdown)
         .await
 }
 

@@ -15,7 +15,6 @@ use proto::scenegraph as sgpb;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use scenegraph::{Level, Relation};
-use tokio_stream::wrappers::TcpListenerStream;
 use tonic::{Request, Response, Status};
 
 use crate::input::{GraphInput, GraphNode, WaypointInput, CELLS};
@@ -262,7 +261,7 @@ pub async fn serve(listener: tokio::net::TcpListener, service: PolicyGrpc, shutd
         .add_service(health_service)
         .add_service(sim::grpc::reflection_service())
         .add_service(svc)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
+        .serve_with_incoming_shutdown(sim::grpc::incoming(listener), shutdown)
         .await
 }
 

@@ -7,7 +7,6 @@ use std::time::Duration;
 use domain::{Category, FloorScan, ServiceError};
 use proto::scenegraph as pb;
 use proto::scenegraph::scene_graph_server::{SceneGraph as SceneGraphRpc, SceneGraphServer};
-use tokio_stream::wrappers::TcpListenerStream;
 use tonic::{Request, Response, Status};
 
 use crate::graph::{Edge, Level, Node, Relation};
@@ -268,6 +267,6 @@ pub async fn serve(
         .add_service(health_service)
         .add_service(reflection)
         .add_service(svc)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
+        .serve_with_incoming_shutdown(sim::grpc::incoming(listener), shutdown)
         .await
 }

@@ -308,8 +308,20 @@ pub async fn serve(
         .add_service(health_service)
         .add_service(reflection)
         .add_service(sim)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
+        .serve_with_incoming_shutdown(incoming(listener), shutdown)
         .await
+}
+
+/// A listener's connections with Nagle's algorithm off, for every server here. Without
+/// it a small response waits for the peer's delayed ACK: about 40 ms per call on
+/// loopback, measured by `bench loop`.
+pub fn incoming(listener: tokio::net::TcpListener) -> impl tokio_stream::Stream<Item = std::io::Result<tokio::net::TcpStream>> {
+    use tokio_stream::StreamExt;
+    TcpListenerStream::new(listener).map(|s| {
+        let s = s?;
+        s.set_nodelay(true)?;
+        Ok(s)
+    })
 }
 
 // ------------------------------------------------------------------ client
