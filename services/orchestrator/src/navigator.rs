@@ -12,7 +12,7 @@ use planner::{Accounting, Plan};
 use policy::{semantic_map, GraphInput, WaypointInput, Without};
 use scenegraph::{Embedder, GraphConfig, Level, NoiseConfig, Perceiver, SceneGraph, Subgraph, SubgraphConfig};
 
-use crate::planning::{PlanJob, PlanRecord, PlanSource, Timing, Trigger};
+use crate::planning::{PlanJob, PlanRecord, PlanSource, Ticket, Timing, Trigger};
 
 /// A waypoint this close (metres, on the floor) counts as reached (DESIGN §8: 1.5 m).
 pub const WAYPOINT_REACHED_M: f32 = 1.5;
@@ -43,7 +43,7 @@ enum Pending {
     /// Computed; usable from step `ready_at`.
     Ready { id: u32, ready_at: u32, reply: Result<(Plan, Accounting), ServiceError> },
     /// On the worker.
-    Waiting { id: u32, rx: mpsc::Receiver<Result<(Plan, Accounting), ServiceError>> },
+    Waiting { id: u32, ticket: Ticket },
 }
 
 /// Per-episode perception, graph and plan state.
@@ -179,7 +179,7 @@ impl Navigator {
         let job = PlanJob { target: self.target, target_embedding: self.q.clone(), subgraph, agent, visited: BTreeSet::new() };
         self.pending = Some(match &self.timing {
             Timing::Steps(k) => Pending::Ready { id, ready_at: self.step + k, reply: job.run(planner) },
-            Timing::Async(worker) => Pending::Waiting { id, rx: worker.submit(job) },
+            Timing::Async(worker) => Pending::Waiting { id, ticket: worker.submit(job) },
         });
     }
 
@@ -187,10 +187,10 @@ impl Navigator {
     fn poll(&mut self) {
         let (id, reply) = match self.pending.take() {
             Some(Pending::Ready { id, ready_at, reply }) if ready_at <= self.step => (id, reply),
-            Some(Pending::Waiting { id, rx }) => match rx.try_recv() {
+            Some(Pending::Waiting { id, ticket }) => match ticket.rx.try_recv() {
                 Ok(reply) => (id, reply),
                 Err(mpsc::TryRecvError::Empty) => {
-                    self.pending = Some(Pending::Waiting { id, rx });
+                    self.pending = Some(Pending::Waiting { id, ticket });
                     return;
                 }
                 Err(mpsc::TryRecvError::Disconnected) => (id, Err(ServiceError::Unavailable("the planner dropped the request".into()))),

@@ -105,35 +105,45 @@ impl PlanJob {
 type Reply = Result<(Plan, Accounting), ServiceError>;
 
 /// A background planning thread shared by every episode that uses it. Requests queue in
-/// order; each answer goes back on the channel its request came with.
+/// order; each answer goes back on the channel its request came with. A request whose
+/// asker has gone (its episode ended, or it no longer waits) is skipped, not computed:
+/// a slow LLM must not spend the cores on plans nobody will read.
 #[derive(Clone)]
 pub struct PlanWorker {
-    tx: mpsc::Sender<(PlanJob, mpsc::Sender<Reply>)>,
+    tx: mpsc::Sender<(PlanJob, std::sync::Weak<()>, mpsc::Sender<Reply>)>,
+}
+
+/// A submitted request: the answer arrives on `rx`; dropping the ticket withdraws it.
+pub struct Ticket {
+    pub rx: mpsc::Receiver<Reply>,
+    _wanted: Arc<()>,
 }
 
 impl PlanWorker {
     /// Starts the thread; it ends when the last clone of the worker is dropped.
     pub fn spawn(source: Arc<dyn PlanSource>) -> Self {
-        let (tx, rx) = mpsc::channel::<(PlanJob, mpsc::Sender<Reply>)>();
+        let (tx, rx) = mpsc::channel::<(PlanJob, std::sync::Weak<()>, mpsc::Sender<Reply>)>();
         std::thread::Builder::new()
             .name("sagenav-planner".into())
             .spawn(move || {
-                for (job, reply) in rx {
-                    // The episode may have ended meanwhile; its answer is then dropped.
-                    let _ = reply.send(job.run(source.as_ref()));
+                for (job, wanted, reply) in rx {
+                    if wanted.upgrade().is_some() {
+                        let _ = reply.send(job.run(source.as_ref()));
+                    }
                 }
             })
             .expect("spawning the planner thread");
         PlanWorker { tx }
     }
 
-    /// Queues a job; the answer arrives on the returned receiver.
-    pub fn submit(&self, job: PlanJob) -> mpsc::Receiver<Reply> {
+    /// Queues a job; the answer arrives on the ticket's receiver.
+    pub fn submit(&self, job: PlanJob) -> Ticket {
         let (tx, rx) = mpsc::channel();
-        if let Err(mpsc::SendError((_, reply))) = self.tx.send((job, tx)) {
+        let wanted = Arc::new(());
+        if let Err(mpsc::SendError((_, _, reply))) = self.tx.send((job, Arc::downgrade(&wanted), tx)) {
             let _ = reply.send(Err(ServiceError::Unavailable("the planner thread has stopped".into())));
         }
-        rx
+        Ticket { rx, _wanted: wanted }
     }
 }
 

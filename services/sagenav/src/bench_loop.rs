@@ -18,7 +18,7 @@ use serde_json::json;
 #[derive(Args)]
 pub struct LoopBenchArgs {
     /// Validation episodes run per planner condition (a stratified subset).
-    #[arg(long, default_value_t = 6)]
+    #[arg(long, default_value_t = 40)]
     pub episodes: usize,
     /// How long the slow planner takes per plan, milliseconds.
     #[arg(long, default_value_t = 2000)]

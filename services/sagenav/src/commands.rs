@@ -235,6 +235,8 @@ pub fn run_eval(a: &EvalArgs, progress: bool) -> anyhow::Result<orchestrator::Ev
                 "sha256": sha256,
                 "variant": without.tag(),
                 "planner": a.planner.backend,
+                // The LLM call counts depend on it (not the plans), so it is part of the run's identity.
+                "llm_cache": if a.planner.no_llm_cache { "off" } else if a.planner.llm_cache.is_some() { "file" } else { "memory" },
                 "greedy": !a.sample,
                 "plan_latency_steps": a.plan_latency_steps,
             });

@@ -133,3 +133,35 @@ async fn over_grpc_the_agent_acts_exactly_as_in_process() {
         assert_eq!(waypoints(a), waypoints(b), "the remote planner planned the same waypoints");
     }
 }
+
+/// A request nobody waits for any more is not computed: a slow planner's queue drains
+/// without spending the cores on finished episodes.
+#[test]
+fn a_withdrawn_request_is_skipped() {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    struct Counting(Arc<AtomicUsize>);
+    impl PlanSource for Counting {
+        fn plan(&self, _req: &planner::PlanRequest<'_>) -> Result<(planner::Plan, planner::Accounting), domain::ServiceError> {
+            self.0.fetch_add(1, Ordering::SeqCst);
+            std::thread::sleep(Duration::from_millis(200));
+            Err(domain::ServiceError::Unavailable("counted".into()))
+        }
+    }
+    let calls = Arc::new(AtomicUsize::new(0));
+    let worker = PlanWorker::spawn(Arc::new(Counting(calls.clone())));
+    let job = || orchestrator::planning::PlanJob {
+        target: domain::Category::Toaster,
+        target_embedding: Arc::from(vec![0.0f32; 4]),
+        subgraph: scenegraph::Subgraph { instruction: "Toaster".into(), revision: 0, nodes: vec![], edges: vec![] },
+        agent: [0.0; 3],
+        visited: Default::default(),
+    };
+    let kept = worker.submit(job());
+    for _ in 0..5 {
+        drop(worker.submit(job())); // withdrawn at once
+    }
+    let last = worker.submit(job());
+    assert!(kept.rx.recv_timeout(Duration::from_secs(5)).unwrap().is_err());
+    assert!(last.rx.recv_timeout(Duration::from_secs(5)).unwrap().is_err(), "the last request, still wanted, is answered");
+    assert_eq!(calls.load(Ordering::SeqCst), 2, "only the two wanted requests ran");
+}
