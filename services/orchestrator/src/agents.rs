@@ -28,6 +28,10 @@ pub trait Agent: Send {
     fn trace(&self) -> Option<Trace> {
         None
     }
+    /// The plan the last step used (cheap: the live stream asks every step).
+    fn current_plan(&self) -> Option<u32> {
+        None
+    }
 }
 
 /// What a planning agent did in its current episode.
@@ -165,6 +169,9 @@ impl Agent for SageNavAgent {
             (PolicyHandle::Local(_), None) => return Err(internal("a local policy without its state")),
         };
         Action::ALL.get(i).copied().ok_or_else(|| ServiceError::invalid("action", format!("the policy chose action {i} of {}", Action::ALL.len())))
+    }
+    fn current_plan(&self) -> Option<u32> {
+        self.step_plans.last().copied().flatten()
     }
     fn trace(&self) -> Option<Trace> {
         let plans = self.episode.as_ref().map(|(nav, _)| nav.history().to_vec()).unwrap_or_default();

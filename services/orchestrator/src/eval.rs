@@ -45,7 +45,8 @@ pub struct EvalReport {
     pub run: Option<String>,
 }
 
-fn percentile(sorted: &[f64], q: f64) -> f64 {
+/// The `q` quantile (nearest rank) of an ascending slice; 0 when empty.
+pub fn percentile(sorted: &[f64], q: f64) -> f64 {
     if sorted.is_empty() {
         return 0.0;
     }

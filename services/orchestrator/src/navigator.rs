@@ -98,11 +98,6 @@ impl Navigator {
         &self.history
     }
 
-    /// The remaining waypoints of the active plan (floor positions).
-    pub fn waypoints(&self) -> impl Iterator<Item = [f32; 3]> + '_ {
-        self.waypoints.iter().map(|w| w.1)
-    }
-
     /// Integrates one observation and returns the policy's inputs for this step.
     /// `planner` is used only with [`Timing::Steps`]; an async worker has its own.
     pub fn perceive(&mut self, planner: &dyn PlanSource, features: &Features, pose: &Pose) -> Result<Inputs, ServiceError> {

@@ -79,8 +79,7 @@ impl Stats {
     pub fn latency(&self) -> (f64, f64) {
         let mut v: Vec<f64> = self.recent_ms.iter().copied().collect();
         v.sort_by(f64::total_cmp);
-        let q = |q: f64| if v.is_empty() { 0.0 } else { v[((v.len() - 1) as f64 * q).round() as usize] };
-        (q(0.5), q(0.99))
+        (crate::eval::percentile(&v, 0.5), crate::eval::percentile(&v, 0.99))
     }
 }
 
@@ -261,7 +260,7 @@ impl Runner {
                     s.recent_ms.pop_front();
                 }
             }
-            let plan = agent.trace().and_then(|t| t.step_plans.last().copied().flatten());
+            let plan = agent.current_plan();
             let _ = self.live.send(LiveStep { id: job.id, step: task.steps(), action, pose: task.pose(), plan, ms, status: None, success: None });
         }
         let (mut metrics, actions, poses) = task.finish().await?;

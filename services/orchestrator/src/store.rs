@@ -233,8 +233,7 @@ impl Store {
     /// Writes a queued episode (from the API) and returns its id; [`Store::complete`]
     /// later replaces the row's contents with the finished episode.
     pub fn create(&self, rec: &EpisodeRecord) -> Result<i64> {
-        let id = self.insert(&EpisodeRecord { status: Status::Queued, ..rec.clone() })?;
-        Ok(id)
+        self.insert(&EpisodeRecord { status: Status::Queued, ..rec.clone() })
     }
 
     /// Moves an episode between states (`queued` → `running`).

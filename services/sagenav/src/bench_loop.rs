@@ -32,10 +32,6 @@ pub struct LoopBenchArgs {
     pub json: bool,
 }
 
-fn pct(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() { 0.0 } else { sorted[((sorted.len() - 1) as f64 * q).round() as usize] }
-}
-
 pub fn loop_bench(a: LoopBenchArgs) -> anyhow::Result<()> {
     let (net, weights) = crate::bench_policy::load_or_fresh(a.checkpoint.as_deref())?;
     let net = Arc::new(net);
@@ -121,8 +117,8 @@ fn run(rt: &tokio::runtime::Runtime, sim: &dyn domain::Simulator, mut agent: Sag
     Ok(json!({
         "transport": transport,
         "planner": planner,
-        "p50_ms": (pct(&lat, 0.5) * 1000.0).round() / 1000.0,
-        "p99_ms": (pct(&lat, 0.99) * 1000.0).round() / 1000.0,
+        "p50_ms": (orchestrator::eval::percentile(&lat, 0.5) * 1000.0).round() / 1000.0,
+        "p99_ms": (orchestrator::eval::percentile(&lat, 0.99) * 1000.0).round() / 1000.0,
         "steps": lat.len(),
         "steps_with_a_plan": planned_steps,
         "plans_requested": plans.len(),
