@@ -11,6 +11,7 @@ mod error;
 mod observation;
 mod pose;
 mod simulator;
+pub mod trace;
 
 pub use category::{Category, RoomType, ZERO_SHOT_UNSEEN};
 pub use episode::{Benchmark, Episode, Split};

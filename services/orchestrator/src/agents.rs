@@ -32,6 +32,10 @@ pub trait Agent: Send {
     fn current_plan(&self) -> Option<u32> {
         None
     }
+    /// The policy server this agent's episode runs on, when it is remote.
+    fn policy_addr(&self) -> Option<&str> {
+        None
+    }
 }
 
 /// What a planning agent did in its current episode.
@@ -172,6 +176,12 @@ impl Agent for SageNavAgent {
     }
     fn current_plan(&self) -> Option<u32> {
         self.step_plans.last().copied().flatten()
+    }
+    fn policy_addr(&self) -> Option<&str> {
+        match &self.net {
+            PolicyHandle::Remote(r) => Some(r.addr()),
+            PolicyHandle::Local(_) => None,
+        }
     }
     fn trace(&self) -> Option<Trace> {
         let plans = self.episode.as_ref().map(|(nav, _)| nav.history().to_vec()).unwrap_or_default();

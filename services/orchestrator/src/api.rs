@@ -44,6 +44,9 @@ impl ApiError {
     fn internal(e: impl std::fmt::Display) -> Self {
         ApiError { status: StatusCode::INTERNAL_SERVER_ERROR, field: None, message: e.to_string() }
     }
+    fn unavailable(e: impl std::fmt::Display) -> Self {
+        ApiError { status: StatusCode::SERVICE_UNAVAILABLE, field: None, message: e.to_string() }
+    }
 }
 
 impl IntoResponse for ApiError {
@@ -61,6 +64,7 @@ impl From<domain::ServiceError> for ApiError {
         match e {
             domain::ServiceError::InvalidArgument { field, message } => ApiError::bad(&field, message),
             domain::ServiceError::NotFound { kind, name } => ApiError::not_found(format!("{kind} not found: {name}")),
+            domain::ServiceError::Unavailable(m) => ApiError::unavailable(m),
             other => ApiError::internal(other),
         }
     }
@@ -166,6 +170,8 @@ async fn create(State(r): State<Arc<Runner>>, body: Bytes) -> ApiResult<(StatusC
     let ep = crate::episodes::single_episode(&scene, target, start, seed)?;
     r.check_agent(&agent, &planner).map_err(|e| match e {
         domain::ServiceError::InvalidArgument { field, message } => ApiError::bad(&field, message),
+        // A service it needs is down: try again later, the request itself is fine.
+        domain::ServiceError::Unavailable(m) => ApiError::unavailable(m),
         other => ApiError::bad("agent", other.to_string()),
     })?;
     let benchmark = if scene_name.starts_with("FloorPlan_") { "robothor" } else { "ithor" };

@@ -6,6 +6,7 @@
 
 pub mod agents;
 pub mod api;
+pub mod balance;
 pub mod episodes;
 pub mod explore;
 pub mod failure;

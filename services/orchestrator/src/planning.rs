@@ -57,6 +57,59 @@ impl PlanSource for Down {
     }
 }
 
+/// A planner service with a local planner behind it. When the service fails (down,
+/// unreachable, past its deadline) the plan comes from the fallback, its backend marked
+/// `…-fallback`; after a failure the service is skipped for [`FALLBACK_HOLD`], so that a
+/// dead service costs one deadline per hold, not one per plan.
+pub struct Fallback<P, F> {
+    primary: P,
+    fallback: F,
+    /// While `Some(t)` and before `t`, go straight to the fallback.
+    hold_until: std::sync::Mutex<Option<std::time::Instant>>,
+    hold: Duration,
+}
+
+/// How long a failed primary is left alone before it is tried again.
+pub const FALLBACK_HOLD: Duration = Duration::from_secs(3);
+
+impl<P, F> Fallback<P, F> {
+    pub fn new(primary: P, fallback: F) -> Self {
+        Fallback { primary, fallback, hold_until: std::sync::Mutex::new(None), hold: FALLBACK_HOLD }
+    }
+
+    /// Leaves a failed primary alone for `hold` instead of [`FALLBACK_HOLD`].
+    pub fn hold(mut self, hold: Duration) -> Self {
+        self.hold = hold;
+        self
+    }
+}
+
+impl<P: PlanSource, F: PlanSource> PlanSource for Fallback<P, F> {
+    fn plan(&self, req: &PlanRequest<'_>) -> Result<(Plan, Accounting), ServiceError> {
+        let held = self.hold_until.lock().unwrap_or_else(|p| p.into_inner()).is_some_and(|t| std::time::Instant::now() < t);
+        if !held {
+            match self.primary.plan(req) {
+                Ok(p) => {
+                    if self.hold_until.lock().unwrap_or_else(|p| p.into_inner()).take().is_some() {
+                        tracing::info!(target: "sagenav::planning", "the planner is back");
+                    }
+                    return Ok(p);
+                }
+                Err(e) => {
+                    let mut hold = self.hold_until.lock().unwrap_or_else(|p| p.into_inner());
+                    if hold.is_none() {
+                        tracing::warn!(target: "sagenav::planning", "planning with the fallback: {e}");
+                    }
+                    *hold = Some(std::time::Instant::now() + self.hold);
+                }
+            }
+        }
+        let (mut plan, acc) = self.fallback.plan(req)?;
+        plan.backend = format!("{}-fallback", plan.backend);
+        Ok((plan, acc))
+    }
+}
+
 /// Why a plan was asked for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -110,8 +163,11 @@ type Reply = Result<(Plan, Accounting), ServiceError>;
 /// a slow LLM must not spend the cores on plans nobody will read.
 #[derive(Clone)]
 pub struct PlanWorker {
-    tx: mpsc::Sender<(PlanJob, std::sync::Weak<()>, mpsc::Sender<Reply>)>,
+    tx: mpsc::Sender<Queued>,
 }
+
+/// A job on the worker's queue: the asker's liveness, its reply channel and trace id.
+type Queued = (PlanJob, std::sync::Weak<()>, mpsc::Sender<Reply>, Option<Arc<str>>);
 
 /// A submitted request: the answer arrives on `rx`; dropping the ticket withdraws it.
 pub struct Ticket {
@@ -122,11 +178,12 @@ pub struct Ticket {
 impl PlanWorker {
     /// Starts the thread; it ends when the last clone of the worker is dropped.
     pub fn spawn(source: Arc<dyn PlanSource>) -> Self {
-        let (tx, rx) = mpsc::channel::<(PlanJob, std::sync::Weak<()>, mpsc::Sender<Reply>)>();
+        let (tx, rx) = mpsc::channel::<Queued>();
         std::thread::Builder::new()
             .name("sagenav-planner".into())
             .spawn(move || {
-                for (job, wanted, reply) in rx {
+                for (job, wanted, reply, trace) in rx {
+                    let _trace = domain::trace::enter(trace);
                     if wanted.upgrade().is_some() {
                         let _ = reply.send(job.run(source.as_ref()));
                     }
@@ -140,7 +197,7 @@ impl PlanWorker {
     pub fn submit(&self, job: PlanJob) -> Ticket {
         let (tx, rx) = mpsc::channel();
         let wanted = Arc::new(());
-        if let Err(mpsc::SendError((_, _, reply))) = self.tx.send((job, Arc::downgrade(&wanted), tx)) {
+        if let Err(mpsc::SendError((_, _, reply, _))) = self.tx.send((job, Arc::downgrade(&wanted), tx, domain::trace::current())) {
             let _ = reply.send(Err(ServiceError::Unavailable("the planner thread has stopped".into())));
         }
         Ticket { rx, _wanted: wanted }

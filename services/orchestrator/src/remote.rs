@@ -51,20 +51,20 @@ impl RemotePlanner {
 impl PlanSource for RemotePlanner {
     fn plan(&self, req: &PlanRequest<'_>) -> Result<(Plan, Accounting), ServiceError> {
         let wire = proto::planner::PlanRequest {
-            episode_id: String::new(),
+            episode_id: domain::trace::current().map(|t| t.to_string()).unwrap_or_default(),
             target: req.target.name().into(),
             subgraph: Some(scenegraph::grpc::subgraph_to_wire(req.subgraph, self.min_observations)),
             visited: req.visited.iter().copied().collect(),
             agent_position: req.agent.to_vec(),
         };
         let mut client = self.client.lock().unwrap_or_else(|p| p.into_inner()).clone();
-        let mut request = tonic::Request::new(wire);
-        request.set_timeout(self.deadline);
+        let request = sim::grpc::traced(wire, self.deadline);
         // A thread of its own, so that blocking on the call is legal even inside a runtime.
         let rt = self.rt.as_ref().expect("runtime until dropped");
         let reply = std::thread::scope(|s| s.spawn(|| rt.block_on(client.plan(request))).join()).map_err(|_| ServiceError::Internal("the planner call panicked".into()))?;
         let reply = reply.map_err(|s| match sim::grpc::from_status(s) {
             ServiceError::Unavailable(m) => ServiceError::Unavailable(format!("planner at {}: {m}", self.addr)),
+            ServiceError::DeadlineExceeded(m) => ServiceError::DeadlineExceeded(format!("planner at {}: {m}", self.addr)),
             other => other,
         })?;
         planner::grpc::plan_from_wire(reply.into_inner())
@@ -95,14 +95,17 @@ impl RemotePolicy {
     }
 
     fn req<T>(&self, msg: T) -> tonic::Request<T> {
-        let mut r = tonic::Request::new(msg);
-        r.set_timeout(self.deadline);
-        r
+        sim::grpc::traced(msg, self.deadline)
+    }
+
+    pub fn addr(&self) -> &str {
+        &self.addr
     }
 
     fn err(&self, s: tonic::Status) -> ServiceError {
         match sim::grpc::from_status(s) {
             ServiceError::Unavailable(m) => ServiceError::Unavailable(format!("policy at {}: {m}", self.addr)),
+            ServiceError::DeadlineExceeded(m) => ServiceError::DeadlineExceeded(format!("policy at {}: {m}", self.addr)),
             other => other,
         }
     }

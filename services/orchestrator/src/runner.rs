@@ -15,6 +15,7 @@ use sim::SimulatorService;
 use tokio::sync::broadcast;
 
 use crate::agents::Agent;
+use crate::balance::Replicas;
 use crate::store::{EpisodeRecord, Status, Store};
 use crate::task::Task;
 
@@ -74,6 +75,10 @@ pub struct Stats {
 
 pub const LATENCY_WINDOW: usize = 4096;
 
+/// Every call to a remote simulator has this deadline, so that a replica cut off from
+/// the network fails its episodes clearly instead of hanging them.
+pub const REMOTE_DEADLINE: std::time::Duration = std::time::Duration::from_secs(10);
+
 impl Stats {
     /// p50 and p99 over the recent window.
     pub fn latency(&self) -> (f64, f64) {
@@ -85,7 +90,11 @@ impl Stats {
 
 pub struct Runner {
     pub store: Arc<Store>,
+    /// The in-process simulator: scenes for maps, frames and failure tags, and the
+    /// episodes' stepping unless `remote_sim` is set.
     pub sim: Arc<SimulatorService>,
+    /// Simulator servers episodes step on instead, one replica per episode.
+    remote_sim: Option<Replicas>,
     factory: AgentFactory,
     pub live: broadcast::Sender<LiveStep>,
     queue: Mutex<VecDeque<Job>>,
@@ -104,9 +113,16 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
 
 impl Runner {
     pub fn new(store: Arc<Store>, sim: Arc<SimulatorService>, factory: AgentFactory, provenance: Value) -> Arc<Runner> {
+        Self::with_remote_sim(store, sim, None, factory, provenance)
+    }
+
+    /// As [`Runner::new`], with episodes stepping on the simulator servers `remote_sim`
+    /// names (the local one still draws maps and frames: the worlds are the same).
+    pub fn with_remote_sim(store: Arc<Store>, sim: Arc<SimulatorService>, remote_sim: Option<Replicas>, factory: AgentFactory, provenance: Value) -> Arc<Runner> {
         Arc::new(Runner {
             store,
             sim,
+            remote_sim,
             factory,
             live: broadcast::channel(1024).0,
             queue: Mutex::new(VecDeque::new()),
@@ -208,6 +224,8 @@ impl Runner {
                     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().expect("a worker runtime");
                     loop {
                         let job = me.next_job();
+                        // Every call the episode makes carries its trace id.
+                        let _trace = domain::trace::enter(Some(format!("ep-{}", job.id).into()));
                         rt.block_on(me.run_job(job));
                     }
                 })
@@ -225,24 +243,42 @@ impl Runner {
         lock(&self.running).insert(id);
         let _ = self.store.set_status(id, Status::Running);
         let span = tracing::info_span!("episode", trace_id = %format!("ep-{id}"), scene = %job.episode.scene, target = %job.episode.target);
-        let outcome = tracing::Instrument::instrument(self.drive(&job), span).await;
+        // Where the episode ran (the replicas it was given), kept whatever the outcome.
+        let mut placement = serde_json::Map::new();
+        let outcome = tracing::Instrument::instrument(self.drive(&job, &mut placement), span).await;
         lock(&self.running).remove(&id);
         let cancelled = lock(&self.cancelled).remove(&id);
-        match outcome {
-            Ok(rec) => {
-                let status = if cancelled { Status::Cancelled } else { Status::Done };
-                self.finish(&job, status, Some(rec), None);
-            }
+        let (status, rec, error) = match outcome {
+            Ok(rec) => (if cancelled { Status::Cancelled } else { Status::Done }, Some(rec), None),
             Err(e) => {
                 tracing::warn!(target: "sagenav::runner", "episode {id} failed: {e}");
-                self.finish(&job, Status::Failed, None, Some(e.to_string()));
+                (Status::Failed, None, Some(e.to_string()))
             }
+        };
+        let mut rec = rec.unwrap_or_else(|| self.record(&job.benchmark, &job.split, &job.episode, &job.agent, &job.planner, status));
+        if let Value::Object(p) = &mut rec.provenance {
+            p.extend(placement);
         }
+        self.finish(&job, status, Some(rec), error);
     }
 
-    async fn drive(&self, job: &Job) -> Result<EpisodeRecord, ServiceError> {
-        let sim: &dyn domain::Simulator = self.sim.as_ref();
+    async fn drive(&self, job: &Job, placement: &mut serde_json::Map<String, Value>) -> Result<EpisodeRecord, ServiceError> {
+        let remote = match &self.remote_sim {
+            Some(r) => {
+                let addr = r.pick()?;
+                placement.insert("simulator".into(), Value::String(addr.to_string()));
+                Some(sim::grpc::SimulatorClient::connect(&format!("http://{addr}"), REMOTE_DEADLINE).await?)
+            }
+            None => None,
+        };
+        let sim: &dyn domain::Simulator = match &remote {
+            Some(c) => c,
+            None => self.sim.as_ref(),
+        };
         let mut agent = (self.factory)(&job.agent, &job.planner)?;
+        if let Some(a) = agent.policy_addr() {
+            placement.insert("policy".into(), Value::String(a.trim_start_matches("http://").to_string()));
+        }
         agent.reset(&job.episode);
         let mut task = Task::start(sim, job.episode.clone()).await?;
         let mut step_ms = Vec::new();

@@ -60,6 +60,7 @@ impl PlannerRpc for PlannerGrpc {
         })
         .await
         .map_err(blocking_err)??;
+        tracing::info!(target = %target, backend = %plan.backend, waypoints = plan.waypoints.len(), llm_invocations = plan.llm_invocations, "planned");
         Ok(Response::new(plan_to_wire(&plan, &acct)))
     }
 
@@ -116,6 +117,7 @@ pub async fn serve(listener: tokio::net::TcpListener, planner: Arc<Planner>, shu
     tonic::transport::Server::builder()
         .timeout(PLAN_DEADLINE)
         .tcp_nodelay(true)
+        .trace_fn(sim::grpc::call_span)
         .add_service(health_service)
         .add_service(reflection)
         .add_service(svc)

@@ -212,6 +212,7 @@ impl PolicyRpc for PolicyGrpc {
         }
         let id = self.next_id.fetch_add(1, Ordering::Relaxed);
         s.insert(id, Session { state, rng: ChaCha8Rng::seed_from_u64(id), last_used: Instant::now() });
+        tracing::info!(session = id, open = s.len(), "session opened");
         Ok(Response::new(pb::OpenSessionResponse { session_id: id }))
     }
 
@@ -244,7 +245,10 @@ impl PolicyRpc for PolicyGrpc {
     async fn close_session(&self, r: Request<pb::CloseSessionRequest>) -> Result<Response<pb::CloseSessionResponse>, Status> {
         let id = r.into_inner().session_id;
         match self.sessions.lock().expect("sessions lock").remove(&id) {
-            Some(_) => Ok(Response::new(pb::CloseSessionResponse {})),
+            Some(_) => {
+                tracing::info!(session = id, "session closed");
+                Ok(Response::new(pb::CloseSessionResponse {}))
+            }
             None => Err(Status::not_found(format!("session_id: no session {id}"))),
         }
     }
@@ -258,6 +262,7 @@ pub async fn serve(listener: tokio::net::TcpListener, service: PolicyGrpc, shutd
     tonic::transport::Server::builder()
         .timeout(Duration::from_secs(30))
         .tcp_nodelay(true)
+        .trace_fn(sim::grpc::call_span)
         .add_service(health_service)
         .add_service(sim::grpc::reflection_service())
         .add_service(svc)

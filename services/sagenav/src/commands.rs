@@ -138,15 +138,8 @@ pub struct EvalArgs {
     pub noise: String,
     #[command(flatten)]
     pub planner: crate::plan_cmd::BackendArgs,
-    /// Run against a simulator server (`grpc://host:port`) instead of in process.
-    #[arg(long, env = "SAGENAV__SIM__ADDR")]
-    pub sim: Option<String>,
-    /// sage-nav: plan with a planner server (`grpc://host:port`) instead of in process.
-    #[arg(long, env = "SAGENAV__PLANNER__ADDR")]
-    pub planner_addr: Option<String>,
-    /// sage-nav: act with a policy server (`grpc://host:port`) instead of a local checkpoint.
-    #[arg(long, env = "SAGENAV__POLICY__ADDR")]
-    pub policy_addr: Option<String>,
+    #[command(flatten)]
+    pub remote: RemoteArgs,
     /// sage-nav: the planner's modelled latency in control steps (a plan asked for at
     /// step t is used from step t + k), which keeps results independent of its speed.
     #[arg(long, default_value_t = orchestrator::planning::DEFAULT_LATENCY_STEPS)]
@@ -168,6 +161,21 @@ pub struct EvalArgs {
     /// Print one JSON object on stdout instead of the table.
     #[arg(long)]
     pub json: bool,
+}
+
+/// The services to use over gRPC instead of in process (`grpc://host:port` each).
+#[derive(Args, Clone, Default)]
+pub struct RemoteArgs {
+    /// Step episodes on simulator servers. Every address the name resolves to is a
+    /// replica; `up` gives each episode the next one in turn.
+    #[arg(long, env = "SAGENAV__SIM__ADDR")]
+    pub sim: Option<String>,
+    /// sage-nav: plan with a planner server.
+    #[arg(long, env = "SAGENAV__PLANNER__ADDR")]
+    pub planner_addr: Option<String>,
+    /// sage-nav: act with policy servers (replicas as for --sim) instead of a local checkpoint.
+    #[arg(long, env = "SAGENAV__POLICY__ADDR")]
+    pub policy_addr: Option<String>,
 }
 
 pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
@@ -207,11 +215,11 @@ pub fn run_eval(a: &EvalArgs, progress: bool) -> anyhow::Result<orchestrator::Ev
             let noise_cfg = scenegraph::NoiseConfig::named(&a.noise).with_context(|| format!("--noise takes off or default, got {:?}", a.noise))?;
             let enc: Arc<dyn scenegraph::Embedder> = Arc::new(scenegraph::TextEncoder::load_default().context("loading MiniLM (run `sagenav models fetch`)")?);
             let deadline = std::time::Duration::from_secs(60);
-            let planner: Arc<dyn orchestrator::PlanSource> = match &a.planner_addr {
+            let planner: Arc<dyn orchestrator::PlanSource> = match &a.remote.planner_addr {
                 Some(addr) => Arc::new(orchestrator::remote::RemotePlanner::connect(addr, deadline)?),
                 None => Arc::new(a.planner.planner(enc.clone())?),
             };
-            let (net, checkpoint, sha256) = match &a.policy_addr {
+            let (net, checkpoint, sha256) = match &a.remote.policy_addr {
                 Some(addr) => {
                     let mut remote = orchestrator::remote::RemotePolicy::new(addr, deadline);
                     let info = tokio::runtime::Builder::new_current_thread().enable_all().build()?.block_on(remote.info()).with_context(|| format!("--policy-addr {addr}"))?;
@@ -260,7 +268,7 @@ pub fn run_eval(a: &EvalArgs, progress: bool) -> anyhow::Result<orchestrator::Ev
     }
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     let store = if a.no_db { None } else { Some(orchestrator::Store::open(&a.db)?) };
-    let remote_sim = match &a.sim {
+    let remote_sim = match &a.remote.sim {
         Some(addr) => Some(rt.block_on(sim::grpc::SimulatorClient::connect(addr, std::time::Duration::from_secs(30))).with_context(|| format!("--sim {addr}"))?),
         None => None,
     };

@@ -31,19 +31,33 @@ pub struct UpArgs {
     #[arg(long, default_value = "val")]
     pub split: Split,
     /// Agent the continuous episodes use: sage-nav, random or oracle.
-    #[arg(long, default_value = "sage-nav")]
+    #[arg(long, default_value = "sage-nav", env = "SAGENAV__UP__AGENT")]
     pub agent: String,
     /// Run no episodes of its own; only those posted to the API.
-    #[arg(long)]
+    #[arg(long, env = "SAGENAV__UP__IDLE")]
     pub idle: bool,
     /// Episode worker threads.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, env = "SAGENAV__UP__WORKERS")]
     pub workers: usize,
     /// Policy checkpoint (default: the benchmark's full model under models/policy/).
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
     #[command(flatten)]
     pub planner: crate::plan_cmd::BackendArgs,
+    /// Services over gRPC. While the planner server is down or late, plans come from
+    /// the in-process heuristic, marked `heuristic-fallback`.
+    #[command(flatten)]
+    pub remote: crate::commands::RemoteArgs,
+    /// Deadline of each call to a planner or policy server, in milliseconds.
+    #[arg(long, default_value_t = 10_000, env = "SAGENAV__REMOTE__DEADLINE_MS")]
+    pub remote_deadline_ms: u64,
+}
+
+/// Where the sage-nav agent's policy runs.
+enum PolicySite {
+    Local(Arc<policy::Policy>),
+    Remote(orchestrator::balance::Replicas),
+    Missing,
 }
 
 pub fn up(a: UpArgs) -> anyhow::Result<()> {
@@ -52,42 +66,66 @@ pub fn up(a: UpArgs) -> anyhow::Result<()> {
     for spec in models::ALL {
         models::fetch(&cache, spec).with_context(|| format!("fetching {}", spec.name))?;
     }
-    if a.planner.backend == "embedded" {
+    if a.planner.backend == "embedded" && a.remote.planner_addr.is_none() {
         for spec in models::ALL_SPLIT {
             models::fetch_split(&cache, spec).with_context(|| format!("fetching {}", spec.name))?;
         }
     }
     let enc: Arc<dyn Embedder> = Arc::new(TextEncoder::load_default().context("loading MiniLM")?);
+    let deadline = std::time::Duration::from_millis(a.remote_deadline_ms);
     let dir = a.checkpoint.clone().unwrap_or_else(|| policy::checkpoint::default_dir(a.benchmark.name(), policy::Without::default(), false));
     // The policy: required when the continuous episodes are sage-nav's; otherwise
     // posted sage-nav episodes fail with the reason.
-    let (net, sha256) = match policy::checkpoint::load(&dir, &candle::Device::Cpu) {
-        Ok(ck) => (Some(Arc::new(ck.policy)), ck.sha256),
-        Err(e) if a.agent != "sage-nav" => {
-            tracing::warn!("{e}: sage-nav episodes are unavailable");
-            (None, String::new())
-        }
-        Err(e) => return Err(anyhow::Error::new(e).context("the sage-nav agent needs a policy checkpoint (train one with `sagenav train --benchmark ithor`, or run `up --agent oracle`)")),
+    let (site, checkpoint, sha256) = match &a.remote.policy_addr {
+        Some(addr) => (PolicySite::Remote(orchestrator::balance::Replicas::new(addr, "policy_addr")?), addr.clone(), String::new()),
+        None => match policy::checkpoint::load(&dir, &candle::Device::Cpu) {
+            Ok(ck) => (PolicySite::Local(Arc::new(ck.policy)), dir.display().to_string(), ck.sha256),
+            Err(e) if a.agent != "sage-nav" => {
+                tracing::warn!("{e}: sage-nav episodes are unavailable");
+                (PolicySite::Missing, String::new(), String::new())
+            }
+            Err(e) => return Err(anyhow::Error::new(e).context("the sage-nav agent needs a policy checkpoint (train one with `sagenav train --benchmark ithor`, or run `up --agent oracle`)")),
+        },
     };
-    let configured = Arc::new(a.planner.planner(enc.clone())?);
     let heuristic = Arc::new(planner::Planner::new(None, enc.clone(), Arc::new(planner::LlmCache::memory()), planner::PlannerConfig::default()));
+    // The configured planner: a server (with the heuristic standing in while it is
+    // down), or in process.
+    let (backend, configured): (String, Arc<dyn orchestrator::PlanSource>) = match &a.remote.planner_addr {
+        Some(addr) => {
+            let remote = orchestrator::remote::RemotePlanner::connect(addr, deadline)?;
+            ("remote".into(), Arc::new(orchestrator::planning::Fallback::new(remote, heuristic.clone())))
+        }
+        None => (a.planner.backend.clone(), Arc::new(a.planner.planner(enc.clone())?)),
+    };
     // One planning thread per backend, shared by every episode: plans never hold up steps.
-    let backend = a.planner.backend.clone();
+    let heuristic: Arc<dyn orchestrator::PlanSource> = heuristic;
     let workers = [(backend.clone(), PlanWorker::spawn(configured.clone()), configured), ("heuristic".to_string(), PlanWorker::spawn(heuristic.clone()), heuristic)];
     let factory: AgentFactory = {
-        let (net, enc) = (net.clone(), enc.clone());
+        let enc = enc.clone();
+        let served = backend.clone();
         Arc::new(move |agent: &str, planner: &str| -> Result<Box<dyn Agent>, ServiceError> {
             match agent {
                 "random" => Ok(Box::new(RandomAgent::new(orchestrator::DEFAULT_SEED))),
                 "oracle" => Ok(Box::new(OracleAgent)),
                 "sage-nav" => {
-                    let net = net.clone().ok_or_else(|| ServiceError::invalid("agent", "sage-nav needs a policy checkpoint, and this process has none"))?;
                     let (_, worker, p) = workers
                         .iter()
                         .find(|w| w.0 == planner)
-                        .ok_or_else(|| ServiceError::invalid("planner", format!("{planner:?} is not served here (this process has {backend:?} and \"heuristic\")")))?;
-                    let without = net.config.without;
-                    Ok(Box::new(SageNavAgent::new(net, enc.clone(), p.clone(), Timing::Async(worker.clone()), without, NoiseConfig::default_level(), false, orchestrator::DEFAULT_SEED)))
+                        .ok_or_else(|| ServiceError::invalid("planner", format!("{planner:?} is not served here (this process has {served:?} and \"heuristic\")")))?;
+                    let timing = Timing::Async(worker.clone());
+                    let noise = NoiseConfig::default_level();
+                    let seed = orchestrator::DEFAULT_SEED;
+                    let without = policy::Without::default();
+                    let agent = match &site {
+                        PolicySite::Local(net) => SageNavAgent::new(net.clone(), enc.clone(), p.clone(), timing, net.config.without, noise, false, seed),
+                        // One replica per episode: its recurrent state lives there.
+                        PolicySite::Remote(r) => {
+                            let handle = orchestrator::PolicyHandle::Remote(orchestrator::remote::RemotePolicy::new(&format!("http://{}", r.pick()?), deadline));
+                            SageNavAgent::with_policy(handle, enc.clone(), p.clone(), timing, without, noise, false, seed)
+                        }
+                        PolicySite::Missing => return Err(ServiceError::invalid("agent", "sage-nav needs a policy checkpoint, and this process has none")),
+                    };
+                    Ok(Box::new(agent))
                 }
                 other => Err(ServiceError::invalid("agent", format!("{other:?} is not one of sage-nav, random, oracle"))),
             }
@@ -99,19 +137,21 @@ pub fn up(a: UpArgs) -> anyhow::Result<()> {
         tracing::warn!("{stale} episodes left unfinished by an earlier run were marked failed");
     }
     let sim = Arc::new(sim::SimulatorService::default());
-    let provenance = json!({ "commit": COMMIT, "checkpoint": dir.display().to_string(), "sha256": sha256, "noise": "default", "timing": "async" });
-    let runner = Runner::new(store, sim.clone(), factory, provenance);
-    runner.check_agent(&a.agent, &a.planner.backend)?;
+    let provenance = json!({ "commit": COMMIT, "checkpoint": checkpoint, "sha256": sha256, "noise": "default", "timing": "async" });
+    let remote_sim = a.remote.sim.as_deref().map(|s| orchestrator::balance::Replicas::new(s, "sim")).transpose()?;
+    let runner = Runner::with_remote_sim(store, sim.clone(), remote_sim, factory, provenance);
+    runner.check_agent(&a.agent, &backend)?;
     if !a.idle {
         let episodes = orchestrator::load_episodes(sim.scenes_store(), a.benchmark, a.split, orchestrator::DEFAULT_SEED)?;
-        runner.set_autopilot(Some(Autopilot { benchmark: a.benchmark.to_string(), split: a.split.to_string(), episodes, agent: a.agent.clone(), planner: a.planner.backend.clone(), next: 0 }));
+        runner.set_autopilot(Some(Autopilot { benchmark: a.benchmark.to_string(), split: a.split.to_string(), episodes, agent: a.agent.clone(), planner: backend.clone(), next: 0 }));
     }
     runner.spawn_workers(a.workers);
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     rt.block_on(async move {
         let listener = tokio::net::TcpListener::bind(a.http).await.with_context(|| format!("binding --http {}", a.http))?;
         let addr = listener.local_addr()?;
-        eprintln!("sagenav up: dashboard at http://{addr}/ (planner {}, policy {}, database {})", a.planner.backend, dir.display(), a.db.display());
+        let sim_at = a.remote.sim.as_deref().unwrap_or("in process");
+        eprintln!("sagenav up: dashboard at http://{addr}/ (simulator {sim_at}, planner {}, policy {checkpoint}, database {})", a.remote.planner_addr.as_deref().unwrap_or(&a.planner.backend), a.db.display());
         axum::serve(listener, orchestrator::api::router(runner)).with_graceful_shutdown(shutdown_signal()).await?;
         eprintln!("sagenav up: stopped");
         anyhow::Ok(())

@@ -264,6 +264,7 @@ pub async fn serve(
     tonic::transport::Server::builder()
         .timeout(Duration::from_secs(30))
         .tcp_nodelay(true)
+        .trace_fn(sim::grpc::call_span)
         .add_service(health_service)
         .add_service(reflection)
         .add_service(svc)

@@ -229,6 +229,7 @@ impl SimulatorRpc for SimulatorGrpc {
         let r = r.into_inner();
         let pose = pose_from_wire(r.pose, "pose").map_err(to_status)?;
         let id = self.inner.open(&r.scene, pose).await.map_err(to_status)?;
+        tracing::info!(session = id, scene = %r.scene, "session opened");
         Ok(Response::new(pb::OpenSessionResponse { session_id: id }))
     }
 
@@ -276,9 +277,31 @@ impl SimulatorRpc for SimulatorGrpc {
     }
 
     async fn close_session(&self, r: Request<pb::CloseSessionRequest>) -> Result<Response<pb::CloseSessionResponse>, Status> {
-        self.inner.close(r.into_inner().session_id).await.map_err(to_status)?;
+        let id = r.into_inner().session_id;
+        self.inner.close(id).await.map_err(to_status)?;
+        tracing::info!(session = id, "session closed");
         Ok(Response::new(pb::CloseSessionResponse {}))
     }
+}
+
+/// The span each SageNav server runs a call in: its method and the caller's trace id
+/// (`-` when the caller sent none). Servers' log lines inside a call carry both.
+pub fn call_span(req: &tonic::codegen::http::Request<()>) -> tracing::Span {
+    let trace = req.headers().get(domain::trace::HEADER).and_then(|v| v.to_str().ok()).unwrap_or("-");
+    let method = req.uri().path().rsplit('/').next().unwrap_or("");
+    tracing::info_span!("rpc", method = %method, trace_id = %trace)
+}
+
+/// A request carrying the calling thread's trace id (see [`domain::trace`]).
+pub fn traced<T>(msg: T, deadline: Duration) -> Request<T> {
+    let mut r = Request::new(msg);
+    r.set_timeout(deadline);
+    if let Some(id) = domain::trace::current() {
+        if let Ok(v) = id.parse() {
+            r.metadata_mut().insert(domain::trace::HEADER, v);
+        }
+    }
+    r
 }
 
 /// The reflection service every SageNav server registers: the whole v1 contract.
@@ -305,6 +328,7 @@ pub async fn serve(
     tonic::transport::Server::builder()
         .timeout(CALL_TIMEOUT)
         .tcp_nodelay(true)
+        .trace_fn(call_span)
         .add_service(health_service)
         .add_service(reflection)
         .add_service(sim)
@@ -331,6 +355,8 @@ pub fn incoming(listener: tokio::net::TcpListener) -> impl tokio_stream::Stream<
 pub struct SimulatorClient {
     inner: RawClient<Channel>,
     deadline: Duration,
+    /// Where it is, for the errors that are about reaching it.
+    addr: Arc<str>,
 }
 
 impl SimulatorClient {
@@ -343,7 +369,7 @@ impl SimulatorClient {
             .tcp_nodelay(true);
         let channel = endpoint.connect().await.map_err(|e| ServiceError::Unavailable(format!("simulator at {addr}: {e}")))?;
         let inner = RawClient::new(channel).max_decoding_message_size(MAX_RESPONSE_BYTES);
-        Ok(SimulatorClient { inner, deadline })
+        Ok(SimulatorClient { inner, deadline, addr: addr.into() })
     }
 
     /// Connects to a server listening on `addr`.
@@ -351,17 +377,24 @@ impl SimulatorClient {
         Self::connect(&format!("http://{addr}"), Duration::from_secs(30)).await
     }
 
+    /// A status as a service error; failures to reach the server name it.
+    fn err(&self, s: Status) -> ServiceError {
+        match from_status(s) {
+            ServiceError::Unavailable(m) => ServiceError::Unavailable(format!("simulator at {}: {m}", self.addr)),
+            ServiceError::DeadlineExceeded(m) => ServiceError::DeadlineExceeded(format!("simulator at {}: {m}", self.addr)),
+            other => other,
+        }
+    }
+
     fn req<T>(&self, msg: T) -> Request<T> {
-        let mut r = Request::new(msg);
-        r.set_timeout(self.deadline);
-        r
+        traced(msg, self.deadline)
     }
 }
 
 #[async_trait]
 impl Simulator for SimulatorClient {
     async fn scenes(&self) -> Result<Vec<SceneInfo>> {
-        let r = self.inner.clone().list_scenes(self.req(pb::ListScenesRequest {})).await.map_err(from_status)?;
+        let r = self.inner.clone().list_scenes(self.req(pb::ListScenesRequest {})).await.map_err(|s| self.err(s))?;
         r.into_inner()
             .scenes
             .into_iter()
@@ -384,7 +417,7 @@ impl Simulator for SimulatorClient {
             .clone()
             .open_session(self.req(pb::OpenSessionRequest { scene: scene.to_string(), pose: Some(pose_to_wire(pose)) }))
             .await
-            .map_err(from_status)?;
+            .map_err(|s| self.err(s))?;
         Ok(r.into_inner().session_id)
     }
 
@@ -393,7 +426,7 @@ impl Simulator for SimulatorClient {
             .clone()
             .reset(self.req(pb::ResetRequest { session_id: session, scene: scene.to_string(), pose: Some(pose_to_wire(pose)) }))
             .await
-            .map_err(from_status)?;
+            .map_err(|s| self.err(s))?;
         Ok(())
     }
 
@@ -403,7 +436,7 @@ impl Simulator for SimulatorClient {
             .clone()
             .step(self.req(pb::StepRequest { session_id: session, action: action_to_wire(action) as i32 }))
             .await
-            .map_err(from_status)?
+            .map_err(|s| self.err(s))?
             .into_inner();
         Ok(StepResult { pose: pose_from_wire(r.pose, "pose")?, action_succeeded: r.action_succeeded })
     }
@@ -414,7 +447,7 @@ impl Simulator for SimulatorClient {
             .clone()
             .observe(self.req(pb::ObserveRequest { session_id: session, resolution: options.resolution, include_frame: options.frame }))
             .await
-            .map_err(from_status)?
+            .map_err(|s| self.err(s))?
             .into_inner();
         Ok(Observation {
             pose: pose_from_wire(r.pose, "pose")?,
@@ -429,7 +462,7 @@ impl Simulator for SimulatorClient {
             .clone()
             .shortest_path(self.req(pb::ShortestPathRequest { session_id: session, target: target.name().to_string() }))
             .await
-            .map_err(from_status)?
+            .map_err(|s| self.err(s))?
             .into_inner();
         if !r.reachable {
             return Ok(PathInfo { optimal_actions: None, geodesic_m: None, next_action: None });
@@ -442,7 +475,7 @@ impl Simulator for SimulatorClient {
     }
 
     async fn close(&self, session: SessionId) -> Result<()> {
-        self.inner.clone().close_session(self.req(pb::CloseSessionRequest { session_id: session })).await.map_err(from_status)?;
+        self.inner.clone().close_session(self.req(pb::CloseSessionRequest { session_id: session })).await.map_err(|s| self.err(s))?;
         Ok(())
     }
 }

@@ -165,3 +165,52 @@ fn a_withdrawn_request_is_skipped() {
     assert!(last.rx.recv_timeout(Duration::from_secs(5)).unwrap().is_err(), "the last request, still wanted, is answered");
     assert_eq!(calls.load(Ordering::SeqCst), 2, "only the two wanted requests ran");
 }
+
+/// A planner that fails its first `n` plans, then works; it counts its calls.
+struct Flaky {
+    inner: Arc<planner::Planner>,
+    fail_first: usize,
+    calls: std::sync::atomic::AtomicUsize,
+}
+
+impl PlanSource for Flaky {
+    fn plan(&self, req: &planner::PlanRequest<'_>) -> Result<(planner::Plan, planner::Accounting), domain::ServiceError> {
+        let k = self.calls.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        if k < self.fail_first {
+            return Err(domain::ServiceError::Unavailable("planner at grpc://planner:50053: connection refused".into()));
+        }
+        let (mut p, a) = PlanSource::plan(self.inner.as_ref(), req)?;
+        p.backend = "remote".into();
+        Ok((p, a))
+    }
+}
+
+#[tokio::test]
+async fn a_failed_planner_service_is_stood_in_for_by_the_fallback_and_held_off() {
+    let s = setup();
+    let eps = stratified_subset(&load_episodes(s.sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), 2);
+    let plans_with = |hold: Duration| {
+        let flaky = Arc::new(Flaky { inner: s.planner.clone(), fail_first: 1, calls: Default::default() });
+        let source: Arc<dyn PlanSource> = Arc::new(orchestrator::planning::Fallback::new(flaky.clone(), s.planner.clone()).hold(hold));
+        let mut agent = SageNavAgent::new(s.net.clone(), s.enc.clone(), source, Timing::Steps(0), Default::default(), scenegraph::NoiseConfig::default_level(), false, DEFAULT_SEED);
+        let eps = eps.clone();
+        let sim = &s.sim;
+        async move {
+            let r = evaluate(sim, &mut agent, &eps, options(Benchmark::Ithor), |_, _| {}).await.unwrap();
+            let plans: Vec<orchestrator::PlanRecord> = r.traces.into_iter().flatten().flat_map(|t| t.plans).collect();
+            (plans, flaky.calls.load(std::sync::atomic::Ordering::SeqCst))
+        }
+    };
+    // Held off for longer than the run: the first plan failed over, the service is not
+    // asked again, and every plan is the fallback's.
+    let (plans, calls) = plans_with(Duration::from_secs(3600)).await;
+    assert!(plans.len() > 1, "{} plans", plans.len());
+    assert!(plans.iter().all(|p| p.error.is_none()), "a fallback plan is a plan, not a failure");
+    assert!(plans.iter().all(|p| p.backend == "heuristic-fallback"), "{:?}", plans.iter().map(|p| &p.backend).collect::<Vec<_>>());
+    assert_eq!(calls, 1, "held off after its failure");
+    // Without a hold the service is asked again at the next plan, and its plans are used.
+    let (plans, calls) = plans_with(Duration::ZERO).await;
+    assert_eq!(plans[0].backend, "heuristic-fallback");
+    assert!(plans[1..].iter().all(|p| p.backend == "remote"), "the service's plans resume: {:?}", plans.iter().map(|p| &p.backend).collect::<Vec<_>>());
+    assert_eq!(calls, plans.len(), "asked once per plan");
+}

@@ -146,3 +146,47 @@ async fn health_and_reflection_are_served() {
     assert!(list.service.iter().any(|s| s.name == "sagenav.sim.v1.Simulator"), "{:?}", list.service);
     server.shutdown().await;
 }
+
+/// A log sink the test can read back.
+#[derive(Clone, Default)]
+struct Captured(Arc<std::sync::Mutex<Vec<u8>>>);
+
+impl std::io::Write for Captured {
+    fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+        self.0.lock().unwrap().extend_from_slice(b);
+        Ok(b.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+/// The caller's trace id reaches the server: its log lines for the call carry it.
+/// (A current-thread runtime, so that the server's tasks log through this thread's
+/// subscriber.)
+#[tokio::test(flavor = "current_thread")]
+async fn the_callers_trace_id_is_in_the_servers_log_lines() {
+    let sink = Captured::default();
+    let writer = sink.clone();
+    let subscriber = tracing_subscriber::fmt().with_writer(move || writer.clone()).with_ansi(false).finish();
+    let _default = tracing::subscriber::set_default(subscriber);
+    let server = start().await;
+    let client = SimulatorClient::connect_addr(server.addr).await.unwrap();
+    let pose = start_pose(&server.service, "FloorPlan1");
+    let traced = {
+        let _t = domain::trace::enter(Some("ep-4242".into()));
+        let s = client.open("FloorPlan1", pose).await.unwrap();
+        client.close(s).await.unwrap();
+        s
+    };
+    let untraced = client.open("FloorPlan1", pose).await.unwrap();
+    server.shutdown().await;
+    let logs = String::from_utf8(sink.0.lock().unwrap().clone()).unwrap();
+    let line = |all: &[&str]| logs.lines().find(|l| all.iter().all(|n| l.contains(n))).unwrap_or_else(|| panic!("no line with {all:?} in:\n{logs}")).to_string();
+    let opened = line(&["session opened", &format!("session={traced} ")]);
+    assert!(opened.contains("trace_id=ep-4242") && opened.contains("OpenSession"), "{opened}");
+    let closed = line(&["session closed", &format!("session={traced}")]);
+    assert!(closed.contains("trace_id=ep-4242") && closed.contains("CloseSession"), "{closed}");
+    let other = line(&["session opened", &format!("session={untraced} ")]);
+    assert!(other.contains("trace_id=-"), "a call without a trace id says so: {other}");
+}

@@ -1,0 +1,59 @@
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: scene-graph
+  namespace: sagenav
+  labels: { app.kubernetes.io/name: scene-graph, app.kubernetes.io/part-of: sagenav }
+spec:
+  replicas: 1
+  selector:
+    matchLabels: { app.kubernetes.io/name: scene-graph }
+  template:
+    metadata:
+      labels: { app.kubernetes.io/name: scene-graph, app.kubernetes.io/part-of: sagenav }
+    spec:
+      securityContext: { runAsNonRoot: true, runAsUser: 10001, runAsGroup: 10001, fsGroup: 10001 }
+      containers:
+        - name: scene-graph
+          image: sagenav:latest
+          imagePullPolicy: IfNotPresent
+          args: [serve, scene-graph]
+          envFrom:
+            - configMapRef: { name: sagenav }
+          env:
+            - { name: SAGENAV__SERVE__ADDR, value: "0.0.0.0:50052" }
+            - { name: SAGENAV__HEALTH__ADDR, value: "127.0.0.1:50052" }
+          ports:
+            - { name: grpc, containerPort: 50052 }
+          readinessProbe:
+            grpc: { port: 50052 }
+            periodSeconds: 5
+          livenessProbe:
+            grpc: { port: 50052 }
+            initialDelaySeconds: 30
+            periodSeconds: 10
+          startupProbe:
+            grpc: { port: 50052 }
+            periodSeconds: 5
+            failureThreshold: 60
+          resources:
+            requests: { cpu: 250m, memory: 512Mi }
+            limits: { memory: 1Gi }
+          securityContext: { allowPrivilegeEscalation: false, readOnlyRootFilesystem: true }
+          volumeMounts:
+            - { name: models, mountPath: /var/lib/sagenav/models, readOnly: true }
+      volumes:
+        - name: models
+          persistentVolumeClaim: { claimName: sagenav-models, readOnly: true }
+---
+# Headless: DNS answers with every ready pod, so clients balance per episode.
+apiVersion: v1
+kind: Service
+metadata:
+  name: scene-graph
+  namespace: sagenav
+spec:
+  clusterIP: None
+  selector: { app.kubernetes.io/name: scene-graph }
+  ports:
+    - { name: grpc, port: 50052, targetPort: grpc, appProtocol: grpc }
