@@ -24,7 +24,7 @@ x-sagenav: &sagenav
     RUST_LOG: ${RUST_LOG:-info}
   healthcheck: &health
     test: ["CMD", "sagenav", "health"]
-    interval: 2s
+    interval: 5s
     timeout: 3s
     retries: 5
     start_period: 120s

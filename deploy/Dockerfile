@@ -7,7 +7,8 @@
 ARG BASE=sagenav-base:bookworm
 FROM ${BASE}
 
-RUN useradd --system --uid 10001 --user-group --home-dir /var/lib/sagenav --create-home --shell /usr/sbin/nologin sagenav \
+RUN groupadd --system --gid 10001 sagenav \
+ && useradd --system --uid 10001 --gid 10001 --home-dir /var/lib/sagenav --create-home --shell /usr/sbin/nologin sagenav \
  && mkdir -p /var/lib/sagenav/db /var/lib/sagenav/models \
  && chown -R sagenav:sagenav /var/lib/sagenav
 

@@ -4,9 +4,11 @@
 #      `docker import`ed, once (the host's release, so the host-built binary's glibc matches);
 #   2. sagenav:latest — that base plus the host-built release `sagenav` binary and the
 #      shipped policy checkpoints (deploy/Dockerfile); the episode lists are in the binary.
-# Models (MiniLM, the Gemma GGUF) are not baked in: compose mounts the host's cache.
+# Models (MiniLM, the Gemma GGUF) are not baked in: they are fetched into the host's
+# cache (`sagenav models fetch`, idempotent), which compose mounts read-only.
 #
-# Usage: deploy/build-images.sh [--no-build]   (--no-build: reuse target/release/sagenav)
+# Usage: deploy/build-images.sh [--no-build]   (--no-build: reuse the built binary)
+# SAGENAV_BINARY=path picks another host-built binary (with --no-build), e.g. a debug one.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -39,12 +41,17 @@ if [[ $build == 1 ]]; then
   log "cargo build --release --bin sagenav"
   CARGO_BUILD_JOBS=${CARGO_BUILD_JOBS:-2} cargo build --release --quiet --bin sagenav
 fi
-[[ -x target/release/sagenav ]] || { log "target/release/sagenav is missing (run without --no-build)"; exit 1; }
+BIN=${SAGENAV_BINARY:-target/release/sagenav}
+[[ -x $BIN ]] || { log "$BIN is missing (run without --no-build)"; exit 1; }
+
+log "models fetch"
+"$BIN" models fetch >/dev/null
 
 # A small build context: the binary and the shipped checkpoints.
 ctx=$(mktemp -d /tmp/sagenav-ctx.XXXXXX)
 trap 'rm -rf "$ctx" ${root:-}' EXIT
-cp target/release/sagenav deploy/Dockerfile "$ctx"/
+cp "$BIN" "$ctx"/sagenav
+cp deploy/Dockerfile "$ctx"/
 mkdir -p "$ctx"/models && cp -r models/policy "$ctx"/models/policy
 docker build --quiet -t "$IMAGE" --build-arg BASE="$BASE" --label "org.opencontainers.image.revision=$(git rev-parse --short HEAD 2>/dev/null || echo unknown)" "$ctx" >/dev/null
 log "built $IMAGE ($(docker image inspect -f '{{.Size}}' "$IMAGE" | awk '{printf "%.0f MB", $1/1e6}'))"

@@ -41,6 +41,9 @@ ENV = dict(
     SAGENAV_HTTP_PORT=str(PORT),
     SAGENAV_IDLE="true",  # only the episodes this test posts run
     SAGENAV_WORKERS="2",
+    # The planner service's backend. The heuristic by default: on 2 shared cores an
+    # embedded-LLM plan takes longer than these short episodes last (README, Deployment).
+    SAGENAV_PLANNER_BACKEND=os.environ.get("SAGENAV_E2E_PLANNER", "heuristic"),
     SAGENAV_MODELS_DIR=os.environ.get("SAGENAV_MODELS_DIR", str(ROOT / ".cache/models")),
 )
 figures = {}
@@ -168,9 +171,9 @@ def whole(rec):
         raise AssertionError(f"episode {i}: unexpected status {s}")
 
 
-def run_all_done(n, what, all_ids):
+def run_all_done(n, what, all_ids, planner="remote"):
     """Posts n episodes and asserts that every one completes."""
-    ids = post(n)
+    ids = post(n, planner=planner)
     all_ids += ids
     recs = wait_terminal(ids)
     for r in recs.values():
@@ -204,6 +207,7 @@ def chromium_dom(url):
 
 def main():
     all_ids = []
+    compose("down", "-v", "--remove-orphans", "-t", "1", check=False)  # leftovers of an aborted run
     t_up = time.time()
     compose("up", "-d", "--no-build", *[f"--scale={s}={n}" for s, n in SCALE.items()])
     services = ["simulator", "scene-graph", "planner", "policy", "orchestrator"]
@@ -252,24 +256,28 @@ def main():
     docker("start", *planner)
     wait_healthy(["planner"])
     time.sleep(4)  # the fallback's hold (3 s) runs out: the service is asked again
-    resumed = {}
+    resumed, llm_calls = {}, 0
     for _ in range(10):  # the service's plans land once an episode outlives one plan
         for r in run_all_done(6, "after the planner restart", all_ids).values():
             for b, n in plan_steps(r).items():
                 resumed[b] = resumed.get(b, 0) + n
+            llm_calls += sum(p["llm_invocations"] for p in (r.get("trace") or {}).get("plans", []) if not p["backend"].endswith("-fallback"))
         if any(not b.endswith("-fallback") for b in resumed):
             break
     service_steps = sum(n for b, n in resumed.items() if not b.endswith("-fallback"))
     assert service_steps > 0, f"the planner service's plans did not resume: {resumed}"
-    figures["planner_stopped"] = {"episodes": len(recs), "completed": sum(r["status"] == "done" for r in recs.values()), "fallback_steps": fallback_steps, "steps_after_restart_by_backend": resumed}
+    figures["planner_stopped"] = {"episodes": len(recs), "completed": sum(r["status"] == "done" for r in recs.values()), "fallback_steps": fallback_steps, "steps_after_restart_by_backend": resumed, "llm_invocations_after_restart": llm_calls}
     log(f"planner stopped: {figures['planner_stopped']}")
 
-    # 3. Every policy replica killed mid-run, then started again.
-    ids = post(40)
+    # 3. Every policy replica killed mid-run, then started again. Episodes are posted
+    #    faster than two workers run them, so the kill lands with a queue behind it.
+    ids = post(60)
     all_ids += ids
-    wait_running(ids)
     policy = containers("policy")
     docker("kill", *policy)
+    # While no policy runs, a new sage-nav episode is refused, naming the service.
+    status, body = api("POST", "/api/episodes", {"scene": PAIRS[0][0], "target": PAIRS[0][1], "agent": "sage-nav", "planner": "remote"})
+    assert status == 503 and "policy" in body["error"], f"POST while the policy is down: {status} {body}"
     recs = wait_terminal(ids)
     for r in recs.values():
         whole(r)
