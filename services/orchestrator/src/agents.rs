@@ -179,7 +179,7 @@ impl Agent for SageNavAgent {
     }
     fn policy_addr(&self) -> Option<&str> {
         match &self.net {
-            PolicyHandle::Remote(r) => Some(r.addr()),
+            PolicyHandle::Remote(r) => Some(r.addr()).filter(|a| !a.is_empty()),
             PolicyHandle::Local(_) => None,
         }
     }

@@ -73,6 +73,20 @@ mod tests {
     }
 
     #[test]
+    fn a_balanced_policy_client_takes_its_turn_when_it_first_acts_not_when_made() {
+        let r = std::sync::Arc::new(Replicas::new("grpc://127.0.0.1:1", "policy").unwrap());
+        let mut p = crate::remote::RemotePolicy::balanced(r.clone(), std::time::Duration::from_millis(200));
+        let _checked = crate::remote::RemotePolicy::balanced(r.clone(), std::time::Duration::from_millis(200));
+        assert_eq!(p.addr(), "", "no replica picked by making it");
+        assert_eq!(r.next.load(Ordering::Relaxed), 0, "making clients takes no turn");
+        let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+        let e = rt.block_on(p.info()).unwrap_err().to_string();
+        assert_eq!(p.addr(), "http://127.0.0.1:1");
+        assert_eq!(r.next.load(Ordering::Relaxed), 1);
+        assert!(e.contains("policy at http://127.0.0.1:1"), "{e}");
+    }
+
+    #[test]
     fn malformed_addresses_name_the_field() {
         for bad in ["grpc://nohost", "grpc://:80", "grpc://h:port", ""] {
             let e = Replicas::new(bad, "simulator").unwrap_err().to_string();

@@ -2,7 +2,7 @@
 //! code over gRPC as in process: [`RemotePlanner`] is a [`PlanSource`], and
 //! [`RemotePolicy`] drives a policy server's sessions. Every call has a deadline.
 
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use domain::ServiceError;
@@ -12,6 +12,7 @@ use proto::policy as ppb;
 use proto::policy::policy_client::PolicyClient;
 use tonic::transport::{Channel, Endpoint};
 
+use crate::balance::Replicas;
 use crate::planning::PlanSource;
 
 fn endpoint(addr: &str, what: &str) -> Result<Endpoint, ServiceError> {
@@ -82,7 +83,9 @@ impl Drop for RemotePlanner {
 
 /// A policy server's client: one session per episode, its recurrent state on the server.
 pub struct RemotePolicy {
+    /// Empty until a replica is picked (see [`RemotePolicy::balanced`]).
     addr: String,
+    replicas: Option<Arc<Replicas>>,
     deadline: Duration,
     client: Option<PolicyClient<Channel>>,
     session: Option<u64>,
@@ -91,13 +94,20 @@ pub struct RemotePolicy {
 impl RemotePolicy {
     /// Connects on first use (in the runtime of the caller that first acts).
     pub fn new(addr: &str, deadline: Duration) -> RemotePolicy {
-        RemotePolicy { addr: addr.to_string(), deadline, client: None, session: None }
+        RemotePolicy { addr: addr.to_string(), replicas: None, deadline, client: None, session: None }
+    }
+
+    /// Picks its replica when it first acts, so that making an agent (to check a
+    /// request, say) does not take a turn of the rotation.
+    pub fn balanced(replicas: Arc<Replicas>, deadline: Duration) -> RemotePolicy {
+        RemotePolicy { addr: String::new(), replicas: Some(replicas), deadline, client: None, session: None }
     }
 
     fn req<T>(&self, msg: T) -> tonic::Request<T> {
         sim::grpc::traced(msg, self.deadline)
     }
 
+    /// The server's address; empty while a balanced client has not acted yet.
     pub fn addr(&self) -> &str {
         &self.addr
     }
@@ -111,6 +121,9 @@ impl RemotePolicy {
     }
 
     async fn client(&mut self) -> Result<PolicyClient<Channel>, ServiceError> {
+        if let (true, Some(r)) = (self.addr.is_empty(), &self.replicas) {
+            self.addr = format!("http://{}", r.pick()?);
+        }
         if self.client.is_none() {
             let channel = endpoint(&self.addr, "policy")?.connect().await.map_err(|e| ServiceError::Unavailable(format!("policy at {}: {e}", self.addr)))?;
             self.client = Some(PolicyClient::new(channel).max_decoding_message_size(16 << 20).max_encoding_message_size(16 << 20));

@@ -276,9 +276,15 @@ impl Runner {
             None => self.sim.as_ref(),
         };
         let mut agent = (self.factory)(&job.agent, &job.planner)?;
+        let out = self.episode(sim, agent.as_mut(), job).await;
+        // A remote policy picks its replica when it first acts: record it either way.
         if let Some(a) = agent.policy_addr() {
             placement.insert("policy".into(), Value::String(a.trim_start_matches("http://").to_string()));
         }
+        out
+    }
+
+    async fn episode(&self, sim: &dyn domain::Simulator, agent: &mut dyn Agent, job: &Job) -> Result<EpisodeRecord, ServiceError> {
         agent.reset(&job.episode);
         let mut task = Task::start(sim, job.episode.clone()).await?;
         let mut step_ms = Vec::new();

@@ -56,7 +56,7 @@ pub struct UpArgs {
 /// Where the sage-nav agent's policy runs.
 enum PolicySite {
     Local(Arc<policy::Policy>),
-    Remote(orchestrator::balance::Replicas),
+    Remote(Arc<orchestrator::balance::Replicas>),
     Missing,
 }
 
@@ -77,7 +77,7 @@ pub fn up(a: UpArgs) -> anyhow::Result<()> {
     // The policy: required when the continuous episodes are sage-nav's; otherwise
     // posted sage-nav episodes fail with the reason.
     let (site, checkpoint, sha256) = match &a.remote.policy_addr {
-        Some(addr) => (PolicySite::Remote(orchestrator::balance::Replicas::new(addr, "policy_addr")?), addr.clone(), String::new()),
+        Some(addr) => (PolicySite::Remote(Arc::new(orchestrator::balance::Replicas::new(addr, "policy_addr")?)), addr.clone(), String::new()),
         None => match policy::checkpoint::load(&dir, &candle::Device::Cpu) {
             Ok(ck) => (PolicySite::Local(Arc::new(ck.policy)), dir.display().to_string(), ck.sha256),
             Err(e) if a.agent != "sage-nav" => {
@@ -118,9 +118,11 @@ pub fn up(a: UpArgs) -> anyhow::Result<()> {
                     let without = policy::Without::default();
                     let agent = match &site {
                         PolicySite::Local(net) => SageNavAgent::new(net.clone(), enc.clone(), p.clone(), timing, net.config.without, noise, false, seed),
-                        // One replica per episode: its recurrent state lives there.
+                        // One replica per episode (its recurrent state lives there), picked
+                        // when the episode first acts. Refused now if none is up.
                         PolicySite::Remote(r) => {
-                            let handle = orchestrator::PolicyHandle::Remote(orchestrator::remote::RemotePolicy::new(&format!("http://{}", r.pick()?), deadline));
+                            r.resolve()?;
+                            let handle = orchestrator::PolicyHandle::Remote(orchestrator::remote::RemotePolicy::balanced(r.clone(), deadline));
                             SageNavAgent::with_policy(handle, enc.clone(), p.clone(), timing, without, noise, false, seed)
                         }
                         PolicySite::Missing => return Err(ServiceError::invalid("agent", "sage-nav needs a policy checkpoint, and this process has none")),
