@@ -169,9 +169,8 @@ async fn create(State(r): State<Arc<Runner>>, body: Bytes) -> ApiResult<(StatusC
     let scene = r.sim.scenes_store().get(&scene_name).map_err(|e| ApiError::bad("scene", e.to_string()))?;
     let ep = crate::episodes::single_episode(&scene, target, start, seed)?;
     r.check_agent(&agent, &planner).map_err(|e| match e {
-        domain::ServiceError::InvalidArgument { field, message } => ApiError::bad(&field, message),
-        // A service it needs is down: try again later, the request itself is fine.
-        domain::ServiceError::Unavailable(m) => ApiError::unavailable(m),
+        // A bad field is the caller's; a service it needs being down is a 503.
+        e @ (domain::ServiceError::InvalidArgument { .. } | domain::ServiceError::Unavailable(_)) => ApiError::from(e),
         other => ApiError::bad("agent", other.to_string()),
     })?;
     let benchmark = if scene_name.starts_with("FloorPlan_") { "robothor" } else { "ithor" };

@@ -49,10 +49,6 @@ impl Replicas {
         let all = self.resolve()?;
         Ok(all[self.next.fetch_add(1, Ordering::Relaxed) % all.len()])
     }
-
-    pub fn addr(&self) -> &str {
-        &self.addr
-    }
 }
 
 #[cfg(test)]

@@ -63,11 +63,7 @@ impl PlanSource for RemotePlanner {
         // A thread of its own, so that blocking on the call is legal even inside a runtime.
         let rt = self.rt.as_ref().expect("runtime until dropped");
         let reply = std::thread::scope(|s| s.spawn(|| rt.block_on(client.plan(request))).join()).map_err(|_| ServiceError::Internal("the planner call panicked".into()))?;
-        let reply = reply.map_err(|s| match sim::grpc::from_status(s) {
-            ServiceError::Unavailable(m) => ServiceError::Unavailable(format!("planner at {}: {m}", self.addr)),
-            ServiceError::DeadlineExceeded(m) => ServiceError::DeadlineExceeded(format!("planner at {}: {m}", self.addr)),
-            other => other,
-        })?;
+        let reply = reply.map_err(|s| sim::grpc::from_status_at(s, "planner", &self.addr))?;
         planner::grpc::plan_from_wire(reply.into_inner())
     }
 }
@@ -113,11 +109,7 @@ impl RemotePolicy {
     }
 
     fn err(&self, s: tonic::Status) -> ServiceError {
-        match sim::grpc::from_status(s) {
-            ServiceError::Unavailable(m) => ServiceError::Unavailable(format!("policy at {}: {m}", self.addr)),
-            ServiceError::DeadlineExceeded(m) => ServiceError::DeadlineExceeded(format!("policy at {}: {m}", self.addr)),
-            other => other,
-        }
+        sim::grpc::from_status_at(s, "policy", &self.addr)
     }
 
     async fn client(&mut self) -> Result<PolicyClient<Channel>, ServiceError> {

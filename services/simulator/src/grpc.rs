@@ -59,6 +59,17 @@ pub fn from_status(s: Status) -> ServiceError {
     }
 }
 
+/// A client's view of a status, naming the server (`what at addr: …`) when the call
+/// failed to reach it or to finish in time: the errors an operator must trace to a
+/// replica. Other errors are the server's own answer and stay as they are.
+pub fn from_status_at(s: Status, what: &str, addr: &str) -> ServiceError {
+    match from_status(s) {
+        ServiceError::Unavailable(m) => ServiceError::Unavailable(format!("{what} at {addr}: {m}")),
+        ServiceError::DeadlineExceeded(m) => ServiceError::DeadlineExceeded(format!("{what} at {addr}: {m}")),
+        other => other,
+    }
+}
+
 // ------------------------------------------------------------- conversions
 
 pub fn pose_from_wire(p: Option<pb::Pose>, field: &str) -> Result<Pose> {
@@ -377,13 +388,8 @@ impl SimulatorClient {
         Self::connect(&format!("http://{addr}"), Duration::from_secs(30)).await
     }
 
-    /// A status as a service error; failures to reach the server name it.
     fn err(&self, s: Status) -> ServiceError {
-        match from_status(s) {
-            ServiceError::Unavailable(m) => ServiceError::Unavailable(format!("simulator at {}: {m}", self.addr)),
-            ServiceError::DeadlineExceeded(m) => ServiceError::DeadlineExceeded(format!("simulator at {}: {m}", self.addr)),
-            other => other,
-        }
+        from_status_at(s, "simulator", &self.addr)
     }
 
     fn req<T>(&self, msg: T) -> Request<T> {
