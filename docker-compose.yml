@@ -4,8 +4,8 @@
 #   docker compose up -d          # dashboard on http://127.0.0.1:8080
 #   docker compose up -d --scale simulator=3 --scale policy=2
 #
-# The orchestrator balances simulator and policy sessions per episode over every
-# address the service name resolves to (one per replica). Models come from the host's
+# The orchestrator balances simulator and policy sessions and scene graphs per episode
+# over every address the service name resolves to (one per replica). Models come from the host's
 # cache (`sagenav models fetch` fills it; build-images.sh runs it); episodes go to
 # the `db` volume. Every setting is a SAGENAV__… variable.
 #
@@ -92,6 +92,7 @@ services:
       SAGENAV__SIM__ADDR: grpc://simulator:50051
       SAGENAV__PLANNER__ADDR: ${SAGENAV_PLANNER_ADDR:-grpc://planner:50053}
       SAGENAV__POLICY__ADDR: grpc://policy:50054
+      SAGENAV__SCENE_GRAPH__ADDR: grpc://scene-graph:50052
       SAGENAV__STORE__PATH: /var/lib/sagenav/db/sagenav.sqlite
       SAGENAV__HEALTH__ADDR: http://127.0.0.1:8080/api/health
       SAGENAV__UP__AGENT: ${SAGENAV_AGENT:-sage-nav}

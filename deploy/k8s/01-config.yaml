@@ -14,6 +14,7 @@ data:
   SAGENAV__SIM__ADDR: grpc://simulator.sagenav.svc.cluster.local:50051
   SAGENAV__PLANNER__ADDR: grpc://planner.sagenav.svc.cluster.local:50053
   SAGENAV__POLICY__ADDR: grpc://policy.sagenav.svc.cluster.local:50054
+  SAGENAV__SCENE_GRAPH__ADDR: grpc://scene-graph.sagenav.svc.cluster.local:50052
   SAGENAV__STORE__PATH: /var/lib/sagenav/db/sagenav.sqlite
   SAGENAV__UP__WORKERS: "2"
 ---

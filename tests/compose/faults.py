@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[2]
 PROJECT = os.environ.get("SAGENAV_E2E_PROJECT", "sagenave2e")
 PORT = int(os.environ.get("SAGENAV_E2E_PORT", "18080"))
 BASE = f"http://127.0.0.1:{PORT}"
-SCALE = {"simulator": 3, "policy": 2}
+SCALE = {"simulator": 3, "policy": 2, "scene-graph": 2}
 TERMINAL = {"done", "failed", "cancelled"}
 
 ENV = dict(
@@ -226,14 +226,17 @@ def main():
     want_pols = {ip_of(c) for c in containers("policy")}
     assert sims == want_sims, f"episodes ran on simulators {sims}, replicas are {want_sims}"
     assert pols == want_pols, f"episodes ran on policies {pols}, replicas are {want_pols}"
+    graphs = {r["provenance"].get("scene_graph", "").rsplit(":", 1)[0] for r in recs.values()}
+    want_graphs = {ip_of(c) for c in containers("scene-graph")}
+    assert graphs == want_graphs, f"episodes built their graphs on {graphs}, the scene-graph replicas are {want_graphs}"
     step_ms = [ms for r in recs.values() for ms in r["step_ms"]]
-    figures["baseline"] = {"episodes": len(recs), "steps": len(step_ms), "step_ms_p50": round(percentile(step_ms, 0.5), 2), "step_ms_p99": round(percentile(step_ms, 0.99), 2), "simulator_replicas": len(sims), "policy_replicas": len(pols)}
+    figures["baseline"] = {"episodes": len(recs), "steps": len(step_ms), "step_ms_p50": round(percentile(step_ms, 0.5), 2), "step_ms_p99": round(percentile(step_ms, 0.99), 2), "simulator_replicas": len(sims), "policy_replicas": len(pols), "scene_graph_replicas": len(graphs)}
     log(f"baseline: {figures['baseline']}")
 
     # The episode's trace id is in the logs of the replicas it ran on.
-    by_ip = {ip_of(c): c for c in containers("simulator") + containers("policy")}
+    by_ip = {ip_of(c): c for c in containers("simulator") + containers("policy") + containers("scene-graph")}
     r = recs[ids[0]]
-    for service in ("simulator", "policy"):
+    for service in ("simulator", "policy", "scene_graph"):
         cid = by_ip[r["provenance"][service].rsplit(":", 1)[0]]
         logs = subprocess.run(["docker", "logs", cid], text=True, capture_output=True).stderr
         assert f"trace_id=ep-{r['id']}" in logs, f"{service} {cid[:12]}: no log line carries trace_id=ep-{r['id']}"

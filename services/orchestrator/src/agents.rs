@@ -11,7 +11,7 @@ use scenegraph::{Embedder, NoiseConfig};
 
 use crate::navigator::Navigator;
 use crate::planning::{PlanRecord, PlanSource, Timing};
-use crate::remote::RemotePolicy;
+use crate::remote::{GraphServer, RemoteGraph, RemotePolicy};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -35,6 +35,15 @@ pub trait Agent: Send {
     /// The policy server this agent's episode runs on, when it is remote.
     fn policy_addr(&self) -> Option<&str> {
         None
+    }
+    /// The scene-graph server this agent's episode builds its graph on, when it is remote.
+    fn graph_addr(&self) -> Option<&str> {
+        None
+    }
+    /// Ends the current episode: releases what it holds on servers (a policy session, a
+    /// graph). Call after reading [`Agent::trace`]; the next episode starts with `reset`.
+    async fn finish(&mut self) -> Result<()> {
+        Ok(())
     }
 }
 
@@ -109,6 +118,10 @@ pub struct SageNavAgent {
     step_plans: Vec<Option<u32>>,
     /// A remote session of the last episode, closed at the next act.
     ended: bool,
+    /// Build each episode's graph on this scene-graph server instead of in process.
+    graph_server: Option<GraphServer>,
+    /// The last episode's remote graph, dropped on the server at the next act.
+    retired: Option<RemoteGraph>,
 }
 
 impl SageNavAgent {
@@ -121,12 +134,36 @@ impl SageNavAgent {
 
     #[allow(clippy::too_many_arguments)]
     pub fn with_policy(net: PolicyHandle, encoder: Arc<dyn Embedder>, planner: Arc<dyn PlanSource>, timing: Timing, without: Without, noise: NoiseConfig, sample: bool, seed: u64) -> Self {
-        SageNavAgent { net, encoder, planner, timing, without, noise, sample, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), ended: false }
+        SageNavAgent { net, encoder, planner, timing, without, noise, sample, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), ended: false, graph_server: None, retired: None }
+    }
+
+    /// Builds every episode's scene graph on `server` (perception runs there too).
+    pub fn with_graph_server(mut self, server: GraphServer) -> Self {
+        self.graph_server = Some(server);
+        self
     }
 }
 
 fn internal(e: impl std::fmt::Display) -> ServiceError {
     ServiceError::Internal(e.to_string())
+}
+
+impl SageNavAgent {
+    /// Closes what a previous episode left open on servers when it was not finished.
+    async fn release_last(&mut self) -> Result<()> {
+        if std::mem::take(&mut self.ended) {
+            if let PolicyHandle::Remote(r) = &mut self.net {
+                r.close().await?;
+            }
+        }
+        if let Some(mut g) = self.retired.take() {
+            // Best effort: the new episode does not need the old graph.
+            if let Err(e) = g.close().await {
+                tracing::warn!(error = %e, "could not drop the last episode's scene graph");
+            }
+        }
+        Ok(())
+    }
 }
 
 #[async_trait]
@@ -137,18 +174,20 @@ impl Agent for SageNavAgent {
     fn reset(&mut self, episode: &Episode) {
         self.rng = ChaCha8Rng::seed_from_u64(self.seed ^ sim::fnv1a(episode.id.as_bytes()));
         self.ended = self.episode.is_some();
-        self.episode = None;
+        if let Some((nav, _)) = self.episode.take() {
+            self.retired = nav.into_remote_graph();
+        }
         self.step_plans.clear();
     }
     async fn act(&mut self, sim: &dyn Simulator, session: SessionId, episode: &Episode) -> Result<Action> {
-        if std::mem::take(&mut self.ended) {
-            if let PolicyHandle::Remote(r) = &mut self.net {
-                r.close().await?;
-            }
-        }
+        self.release_last().await?;
         let obs = sim.observe(session, ObserveOptions { resolution: 64, frame: false }).await?;
         if self.episode.is_none() {
-            let nav = Navigator::new(self.encoder.clone(), episode.target, self.noise.clone(), sim::fnv1a(episode.id.as_bytes()), self.without, self.timing.clone())?;
+            let seed = sim::fnv1a(episode.id.as_bytes());
+            let mut nav = Navigator::new(self.encoder.clone(), episode.target, self.noise.clone(), seed, self.without, self.timing.clone())?;
+            if let Some(server) = &mut self.graph_server {
+                nav = nav.with_remote_graph(server.create(&self.noise, seed).await?);
+            }
             let state = match &self.net {
                 PolicyHandle::Local(net) => Some(net.initial_state().map_err(internal)?),
                 PolicyHandle::Remote(_) => None,
@@ -156,7 +195,14 @@ impl Agent for SageNavAgent {
             self.episode = Some((nav, state));
         }
         let (nav, state) = self.episode.as_mut().expect("episode state");
-        let inputs = nav.perceive(self.planner.as_ref(), &obs.features, &obs.pose)?;
+        let target = nav.target().name();
+        let inputs = match nav.remote_graph() {
+            Some(g) => {
+                let sub = g.step(&obs.features, &obs.pose, target).await?;
+                nav.inputs(self.planner.as_ref(), &obs.features, &obs.pose, sub)?
+            }
+            None => nav.perceive(self.planner.as_ref(), &obs.features, &obs.pose)?,
+        };
         self.step_plans.push(inputs.plan);
         let i = match (&mut self.net, state) {
             (PolicyHandle::Local(net), Some(state)) => {
@@ -182,6 +228,19 @@ impl Agent for SageNavAgent {
             PolicyHandle::Remote(r) => Some(r.addr()).filter(|a| !a.is_empty()),
             PolicyHandle::Local(_) => None,
         }
+    }
+    fn graph_addr(&self) -> Option<&str> {
+        self.graph_server.as_ref().map(|g| g.addr()).filter(|a| !a.is_empty())
+    }
+    async fn finish(&mut self) -> Result<()> {
+        self.release_last().await?;
+        if let PolicyHandle::Remote(r) = &mut self.net {
+            r.close().await?;
+        }
+        if let Some(g) = self.episode.as_mut().and_then(|(nav, _)| nav.remote_graph()) {
+            g.close().await?;
+        }
+        Ok(())
     }
     fn trace(&self) -> Option<Trace> {
         let plans = self.episode.as_ref().map(|(nav, _)| nav.history().to_vec()).unwrap_or_default();

@@ -137,11 +137,16 @@ impl EvalReport {
 
 impl EvalOptions {
     /// What identifies a run in the database: everything that decides its results.
-    /// The commit is provenance, not identity, so a rebuilt binary resumes a run.
+    /// The commit is provenance, not identity, so a rebuilt binary resumes a run; so is
+    /// where the checkpoint lies (its SHA-256 is the identity), so a run resumes from
+    /// another clone or through a policy server serving the same weights.
     pub fn run_config(&self, agent: &str) -> Value {
         let mut v = serde_json::to_value(self).expect("serializable");
         if let Some(o) = v.as_object_mut() {
             o.remove("commit");
+            if let Some(p) = o.get_mut("policy").and_then(Value::as_object_mut) {
+                p.remove("checkpoint");
+            }
             o.insert("agent".into(), agent.into());
         }
         v
@@ -203,6 +208,9 @@ pub async fn evaluate_stored(
         let (mut m, actions, poses) = task.finish().await?;
         m.failure = crate::failure::classify(&*scenes.get(&ep.scene)?, ep, &actions, &poses, m.success);
         let trace = agent.trace();
+        if let Err(e) = agent.finish().await {
+            tracing::warn!("episode {}: releasing its server state: {e}", ep.id);
+        }
         if let Some(s) = store {
             s.insert(&EpisodeRecord {
                 id: None,

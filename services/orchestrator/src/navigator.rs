@@ -3,8 +3,12 @@
 //! → the policy's inputs. Plans are asked for on the triggers of DESIGN §8 (episode
 //! start, waypoint reached, no progress for [`DEADLOCK_STEPS`], a drifted summary) and
 //! arrive by the episode's [`Timing`]; the step never waits for one.
+//!
+//! The graph lives in this process ([`GraphHandle::Local`]) or on a scene-graph server
+//! ([`GraphHandle::Remote`], where perception runs too); everything after the subgraph
+//! is one code path.
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeSet, HashMap};
 use std::sync::{mpsc, Arc};
 
 use domain::{CellStats, Category, Features, Pose, ServiceError};
@@ -13,6 +17,7 @@ use policy::{semantic_map, GraphInput, WaypointInput, Without};
 use scenegraph::{Embedder, GraphConfig, Level, NoiseConfig, Perceiver, SceneGraph, Subgraph, SubgraphConfig};
 
 use crate::planning::{PlanJob, PlanRecord, PlanSource, Ticket, Timing, Trigger};
+use crate::remote::RemoteGraph;
 
 /// A waypoint this close (metres, on the floor) counts as reached (DESIGN §8: 1.5 m).
 pub const WAYPOINT_REACHED_M: f32 = 1.5;
@@ -36,21 +41,32 @@ pub struct Inputs {
     pub waypoint: WaypointInput,
     /// The plan this step's waypoint came from (`None` before the first arrives).
     pub plan: Option<u32>,
+    /// Whether the subgraph holds an object of the target's category (a teacher's cue;
+    /// the policy sees the graph itself).
+    pub target_seen: bool,
 }
 
-/// A plan asked for and not yet in use.
+/// A plan asked for and not yet in use, with the embeddings of the nodes of the
+/// subgraph it was asked on (its waypoints' embeddings are looked up there).
 enum Pending {
     /// Computed; usable from step `ready_at`.
-    Ready { id: u32, ready_at: u32, reply: Result<(Plan, Accounting), ServiceError> },
+    Ready { id: u32, ready_at: u32, reply: Result<(Plan, Accounting), ServiceError>, nodes: HashMap<u64, Vec<f32>> },
     /// On the worker.
-    Waiting { id: u32, ticket: Ticket },
+    Waiting { id: u32, ticket: Ticket, nodes: HashMap<u64, Vec<f32>> },
+}
+
+/// Where the episode's scene graph is built.
+pub enum GraphHandle {
+    /// In this process: the detector and the graph.
+    Local { graph: Box<SceneGraph>, perceiver: Perceiver },
+    /// On a scene-graph server, which runs the detector with the episode's noise and seed.
+    Remote(RemoteGraph),
 }
 
 /// Per-episode perception, graph and plan state.
 pub struct Navigator {
     encoder: Arc<dyn Embedder>,
-    graph: SceneGraph,
-    perceiver: Perceiver,
+    graph: GraphHandle,
     target: Category,
     q: Arc<[f32]>,
     without: Without,
@@ -71,9 +87,8 @@ impl Navigator {
     pub fn new(encoder: Arc<dyn Embedder>, target: Category, noise: NoiseConfig, seed: u64, without: Without, timing: Timing) -> Result<Self, ServiceError> {
         let q = encoder.embed(target.name()).map_err(internal)?;
         Ok(Navigator {
-            graph: SceneGraph::new(GraphConfig::default(), encoder.clone()),
+            graph: GraphHandle::Local { graph: Box::new(SceneGraph::new(GraphConfig::default(), encoder.clone())), perceiver: Perceiver::new(noise, seed) },
             encoder,
-            perceiver: Perceiver::new(noise, seed),
             target,
             q,
             without,
@@ -88,9 +103,35 @@ impl Navigator {
         })
     }
 
+    /// Builds the episode's graph on a scene-graph server instead of in this process.
+    pub fn with_remote_graph(mut self, remote: RemoteGraph) -> Self {
+        self.graph = GraphHandle::Remote(remote);
+        self
+    }
+
+    /// The remote graph, to drop on the server once the episode is over.
+    pub fn into_remote_graph(self) -> Option<RemoteGraph> {
+        match self.graph {
+            GraphHandle::Remote(r) => Some(r),
+            GraphHandle::Local { .. } => None,
+        }
+    }
+
     /// The target's embedding.
     pub fn goal(&self) -> Arc<[f32]> {
         self.q.clone()
+    }
+
+    pub fn target(&self) -> Category {
+        self.target
+    }
+
+    /// The scene-graph server's graph, when the graph is remote.
+    pub fn remote_graph(&mut self) -> Option<&mut RemoteGraph> {
+        match &mut self.graph {
+            GraphHandle::Remote(r) => Some(r),
+            GraphHandle::Local { .. } => None,
+        }
     }
 
     /// Every plan asked for so far.
@@ -98,12 +139,22 @@ impl Navigator {
         &self.history
     }
 
-    /// Integrates one observation and returns the policy's inputs for this step.
-    /// `planner` is used only with [`Timing::Steps`]; an async worker has its own.
+    /// Integrates one observation into the local graph and returns the policy's inputs
+    /// for this step. `planner` is used only with [`Timing::Steps`]; an async worker has
+    /// its own. A remote graph is stepped by [`RemoteGraph::step`], then [`Self::inputs`].
     pub fn perceive(&mut self, planner: &dyn PlanSource, features: &Features, pose: &Pose) -> Result<Inputs, ServiceError> {
-        let dets = self.perceiver.detect(features, pose);
-        self.graph.integrate(pose, &dets, &features.scan).map_err(internal)?;
-        let sub = self.graph.subgraph(self.target.name(), &SubgraphConfig::default()).map_err(internal)?;
+        let GraphHandle::Local { graph, perceiver } = &mut self.graph else {
+            return Err(internal("a remote scene graph is stepped with RemoteGraph::step, then Navigator::inputs"));
+        };
+        let dets = perceiver.detect(features, pose);
+        graph.integrate(pose, &dets, &features.scan).map_err(internal)?;
+        let sub = graph.subgraph(self.target.name(), &SubgraphConfig::default()).map_err(internal)?;
+        self.inputs(planner, features, pose, sub)
+    }
+
+    /// The policy's inputs for this step, from the observation and the graph's current
+    /// subgraph for the target; asks for and takes in plans on the way.
+    pub fn inputs(&mut self, planner: &dyn PlanSource, features: &Features, pose: &Pose, sub: Subgraph) -> Result<Inputs, ServiceError> {
         if !self.without.hgp {
             let here = [pose.x, 0.0, pose.z];
             if let Some(trigger) = self.trigger(here, &sub) {
@@ -118,7 +169,9 @@ impl Navigator {
             _ => WaypointInput::target_only(&self.q),
         };
         self.step += 1;
+        let target_seen = sub.nodes.iter().any(|n| n.node.category == Some(self.target));
         Ok(Inputs {
+            target_seen,
             visual: semantic_map(&features.cells, self.encoder.as_ref(), &self.q).map_err(internal)?,
             cells: features.cells.clone(),
             graph: GraphInput::from_subgraph(&sub, pose, self.encoder.dim()),
@@ -171,24 +224,25 @@ impl Navigator {
             latency_ms: 0.0,
             error: None,
         });
+        let nodes = subgraph.nodes.iter().map(|n| (n.node.id, n.node.embedding.clone())).collect();
         let job = PlanJob { target: self.target, target_embedding: self.q.clone(), subgraph, agent, visited: BTreeSet::new() };
         self.pending = Some(match &self.timing {
-            Timing::Steps(k) => Pending::Ready { id, ready_at: self.step + k, reply: job.run(planner) },
-            Timing::Async(worker) => Pending::Waiting { id, ticket: worker.submit(job) },
+            Timing::Steps(k) => Pending::Ready { id, ready_at: self.step + k, reply: job.run(planner), nodes },
+            Timing::Async(worker) => Pending::Waiting { id, ticket: worker.submit(job), nodes },
         });
     }
 
     /// Puts an arrived plan in use; a failed one leaves the current plan in place.
     fn poll(&mut self) {
-        let (id, reply) = match self.pending.take() {
-            Some(Pending::Ready { id, ready_at, reply }) if ready_at <= self.step => (id, reply),
-            Some(Pending::Waiting { id, ticket }) => match ticket.rx.try_recv() {
-                Ok(reply) => (id, reply),
+        let (id, reply, nodes) = match self.pending.take() {
+            Some(Pending::Ready { id, ready_at, reply, nodes }) if ready_at <= self.step => (id, reply, nodes),
+            Some(Pending::Waiting { id, ticket, nodes }) => match ticket.rx.try_recv() {
+                Ok(reply) => (id, reply, nodes),
                 Err(mpsc::TryRecvError::Empty) => {
-                    self.pending = Some(Pending::Waiting { id, ticket });
+                    self.pending = Some(Pending::Waiting { id, ticket, nodes });
                     return;
                 }
-                Err(mpsc::TryRecvError::Disconnected) => (id, Err(ServiceError::Unavailable("the planner dropped the request".into()))),
+                Err(mpsc::TryRecvError::Disconnected) => (id, Err(ServiceError::Unavailable("the planner dropped the request".into())), nodes),
             },
             other => {
                 self.pending = other;
@@ -206,9 +260,14 @@ impl Navigator {
                 rec.latency_ms = acct.latency_ms;
                 // The LLM's summaries go back into the graph, which then says when they go stale.
                 for (&group, text) in &plan.summaries {
-                    let _ = self.graph.set_summary(group, text);
+                    match &mut self.graph {
+                        GraphHandle::Local { graph, .. } => {
+                            let _ = graph.set_summary(group, text);
+                        }
+                        GraphHandle::Remote(r) => r.queue_summary(group, text),
+                    }
                 }
-                let emb = |node: Option<u64>| node.and_then(|id| self.graph.node(id)).map(|n| n.embedding.clone());
+                let emb = |node: Option<u64>| node.and_then(|id| nodes.get(&id)).cloned();
                 self.waypoints = plan
                     .waypoints
                     .iter()

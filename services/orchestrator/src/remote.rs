@@ -1,6 +1,7 @@
-//! Clients of the planner and policy services, so that the control loop runs the same
-//! code over gRPC as in process: [`RemotePlanner`] is a [`PlanSource`], and
-//! [`RemotePolicy`] drives a policy server's sessions. Every call has a deadline.
+//! Clients of the planner, policy and scene-graph services, so that the control loop
+//! runs the same code over gRPC as in process: [`RemotePlanner`] is a [`PlanSource`],
+//! [`RemotePolicy`] drives a policy server's sessions, and [`RemoteGraph`] builds an
+//! episode's graph on a scene-graph server. Every call has a deadline.
 
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -10,6 +11,8 @@ use planner::{Accounting, Plan, PlanRequest};
 use proto::planner::planner_client::PlannerClient;
 use proto::policy as ppb;
 use proto::policy::policy_client::PolicyClient;
+use proto::scenegraph as gpb;
+use proto::scenegraph::scene_graph_client::SceneGraphClient;
 use tonic::transport::{Channel, Endpoint};
 
 use crate::balance::Replicas;
@@ -151,5 +154,114 @@ impl RemotePolicy {
         };
         let r = c.act(self.req(ppb::ActRequest { session_id: id, input: Some(input), sample })).await.map_err(|s| self.err(s))?.into_inner();
         Ok(r.action as usize)
+    }
+}
+
+/// A scene-graph server's connection, shared by the episodes of one agent.
+#[derive(Clone)]
+pub struct GraphServer {
+    /// The server in use; empty while a balanced client has made no graph yet.
+    addr: String,
+    replicas: Option<Arc<Replicas>>,
+    deadline: Duration,
+    client: Option<SceneGraphClient<Channel>>,
+}
+
+impl GraphServer {
+    /// Connects on first use; `deadline` bounds each call.
+    pub fn new(addr: &str, deadline: Duration) -> GraphServer {
+        GraphServer { addr: addr.to_string(), replicas: None, deadline, client: None }
+    }
+
+    /// Each new graph goes to the next replica (a graph lives where it was made).
+    pub fn balanced(replicas: Arc<Replicas>, deadline: Duration) -> GraphServer {
+        GraphServer { addr: String::new(), replicas: Some(replicas), deadline, client: None }
+    }
+
+    pub fn addr(&self) -> &str {
+        &self.addr
+    }
+
+    fn err(&self, s: tonic::Status) -> ServiceError {
+        sim::grpc::from_status_at(s, "scene graph", &self.addr)
+    }
+
+    /// A new graph for one episode, its detector seeded with `seed` at `noise`.
+    pub async fn create(&mut self, noise: &scenegraph::NoiseConfig, seed: u64) -> Result<RemoteGraph, ServiceError> {
+        let name = noise.name().ok_or_else(|| ServiceError::invalid("noise", "a scene-graph server takes the off or default level only"))?;
+        if let Some(r) = &self.replicas {
+            let addr = format!("http://{}", r.pick()?);
+            if addr != self.addr {
+                self.addr = addr;
+                self.client = None;
+            }
+        }
+        if self.client.is_none() {
+            let channel = endpoint(&self.addr, "scene graph")?.connect().await.map_err(|e| ServiceError::Unavailable(format!("scene graph at {}: {e}", self.addr)))?;
+            self.client = Some(SceneGraphClient::new(channel).max_decoding_message_size(16 << 20).max_encoding_message_size(16 << 20));
+        }
+        let mut client = self.client.clone().expect("connected");
+        let request = sim::grpc::traced(gpb::CreateGraphRequest { episode_id: domain::trace::current().map(|t| t.to_string()).unwrap_or_default(), noise: name.into(), seed }, self.deadline);
+        let id = client.create_graph(request).await.map_err(|s| self.err(s))?.into_inner().graph_id;
+        Ok(RemoteGraph { server: GraphServer { client: Some(client), ..self.clone() }, id, summaries: Vec::new(), closed: false })
+    }
+}
+
+/// One episode's graph on a scene-graph server. The planner's summaries are sent with
+/// the next step's call, in order, so the step after a plan sees them as in process.
+pub struct RemoteGraph {
+    server: GraphServer,
+    id: u64,
+    summaries: Vec<(u64, String)>,
+    closed: bool,
+}
+
+impl RemoteGraph {
+    /// The server's id of this graph.
+    pub fn id(&self) -> u64 {
+        self.id
+    }
+
+    fn req<T>(&self, msg: T) -> tonic::Request<T> {
+        sim::grpc::traced(msg, self.server.deadline)
+    }
+
+    /// Records a summary the planner wrote; it reaches the server at the next step.
+    pub fn queue_summary(&mut self, node: u64, text: &str) {
+        self.summaries.push((node, text.to_string()));
+    }
+
+    /// Sends the queued summaries, integrates one observation (perception runs on the
+    /// server) and returns the compact subgraph for `instruction`, in one round trip.
+    pub async fn step(&mut self, features: &domain::Features, pose: &domain::Pose, instruction: &str) -> Result<scenegraph::Subgraph, ServiceError> {
+        if self.closed {
+            return Err(ServiceError::invalid("graph", format!("graph {} was dropped", self.id)));
+        }
+        let mut c = self.server.client.clone().expect("a created graph has a client");
+        for (node, summary) in std::mem::take(&mut self.summaries) {
+            // A summary of a node the graph has since merged away is dropped, as in process.
+            match c.set_summary(self.req(gpb::SetSummaryRequest { graph_id: self.id, node_id: node, summary })).await {
+                Ok(_) => {}
+                Err(s) if s.code() == tonic::Code::NotFound || s.code() == tonic::Code::InvalidArgument => {}
+                Err(s) => return Err(self.server.err(s)),
+            }
+        }
+        let observation = gpb::integrate_request::Input::Observation(sim::grpc::features_to_wire(features));
+        let request = gpb::IntegrateRequest { graph_id: self.id, pose: Some(sim::grpc::pose_to_wire(*pose)), input: Some(observation), instruction: instruction.into(), top_k: 0 };
+        let reply = c.integrate(self.req(request)).await.map_err(|s| self.server.err(s))?.into_inner();
+        let wire = reply.subgraph.ok_or_else(|| ServiceError::invalid("subgraph", format!("the scene graph at {} sent no subgraph with the integration", self.server.addr)))?;
+        let mut sub = scenegraph::grpc::subgraph_from_wire(wire, "subgraph")?;
+        sub.instruction = instruction.to_string();
+        Ok(sub)
+    }
+
+    /// Drops the graph on the server (once: later calls do nothing).
+    pub async fn close(&mut self) -> Result<(), ServiceError> {
+        if std::mem::replace(&mut self.closed, true) {
+            return Ok(());
+        }
+        let mut c = self.server.client.clone().expect("a created graph has a client");
+        c.drop_graph(self.req(gpb::DropGraphRequest { graph_id: self.id })).await.map_err(|s| self.server.err(s))?;
+        Ok(())
     }
 }

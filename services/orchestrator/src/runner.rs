@@ -281,6 +281,13 @@ impl Runner {
         if let Some(a) = agent.policy_addr() {
             placement.insert("policy".into(), Value::String(a.trim_start_matches("http://").to_string()));
         }
+        if let Some(a) = agent.graph_addr() {
+            placement.insert("scene_graph".into(), Value::String(a.trim_start_matches("http://").to_string()));
+        }
+        // Sessions and graphs on servers end with the episode, whatever its outcome.
+        if let Err(e) = agent.finish().await {
+            tracing::warn!(target: "sagenav::runner", "episode {}: releasing its server state: {e}", job.id);
+        }
         out
     }
 

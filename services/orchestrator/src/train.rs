@@ -70,6 +70,34 @@ pub struct Harness<'a> {
     pub without: Without,
 }
 
+/// Who labels the states DAgger visits.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Teacher {
+    /// The shortest-path expert everywhere. It knows where the target is before the
+    /// agent has seen it, so its first turns cannot be predicted from what the agent sees.
+    Oracle,
+    /// A teacher the agent can follow from its own inputs: until the target is in the
+    /// agent's scene graph, turn in place (one full turn at most); once it is, or once
+    /// the turn is done, the shortest path; Done where the task counts success.
+    #[default]
+    Scan,
+}
+
+impl std::str::FromStr for Teacher {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "oracle" => Ok(Teacher::Oracle),
+            "scan" => Ok(Teacher::Scan),
+            other => Err(format!("--teacher takes scan or oracle, got {other:?}")),
+        }
+    }
+}
+
+/// Turns in place (45° each) that make one full look around.
+pub const SCAN_TURNS: u32 = 8;
+
 /// What the policy sees at one step.
 pub struct Seen {
     pub visual: Vec<f32>,
@@ -77,8 +105,12 @@ pub struct Seen {
     pub cells: Vec<CellStats>,
     pub graph: GraphInput,
     pub waypoint: WaypointInput,
-    /// The expert's action here (Done in a success state).
+    /// The teacher's action here (Done in a success state).
     pub expert: Action,
+    /// The shortest-path expert's action here.
+    pub oracle: Action,
+    /// Whether the target is in the agent's graph yet (at this step or before).
+    pub target_seen: bool,
 }
 
 /// One episode's world as the control loop drives it: the simulator's state, the
@@ -92,6 +124,10 @@ pub struct EpisodeEnv<'a> {
     field: Arc<sim::oracle::DistanceField>,
     s: sim::State,
     nav: Navigator,
+    teacher: Teacher,
+    /// The target has been in the graph; turns taken while it had not.
+    seen: bool,
+    turns_unseen: u32,
     pub t: u32,
     pub done: bool,
     pub success: bool,
@@ -113,7 +149,13 @@ impl<'a> EpisodeEnv<'a> {
         let field = scene.field(ep.target);
         let s = scene.state(&ep.start)?;
         let nav = Navigator::new(h.encoder.clone(), ep.target, NoiseConfig::default_level(), sim::fnv1a(ep.id.as_bytes()), h.without, Timing::default())?;
-        Ok(EpisodeEnv { sim: h.sim, planner: h.planner, ep, scene, field, s, nav, t: 0, done: false, success: false })
+        Ok(EpisodeEnv { sim: h.sim, planner: h.planner, ep, scene, field, s, nav, teacher: Teacher::Oracle, seen: false, turns_unseen: 0, t: 0, done: false, success: false })
+    }
+
+    /// Labels with `teacher` (the oracle by default).
+    pub fn with_teacher(mut self, teacher: Teacher) -> Self {
+        self.teacher = teacher;
+        self
     }
 
     /// Observes, updates the graph and the plan, and returns the policy's inputs.
@@ -121,14 +163,24 @@ impl<'a> EpisodeEnv<'a> {
         let world = &self.scene.world;
         let (features, _) = self.sim.observe_state(&self.scene, self.s, ObserveOptions { resolution: 64, frame: false })?;
         let pose = world.grid.pose(self.s);
-        let Inputs { visual, cells, graph, waypoint, .. } = self.nav.perceive(self.planner, &features, &pose)?;
-        Ok(Seen { visual, cells, graph, waypoint, expert: self.field.expert(world, self.s).unwrap_or(Action::Done) })
+        let Inputs { visual, cells, graph, waypoint, target_seen, .. } = self.nav.perceive(self.planner, &features, &pose)?;
+        self.seen |= target_seen;
+        let oracle = self.field.expert(world, self.s).unwrap_or(Action::Done);
+        let expert = match self.teacher {
+            Teacher::Oracle => oracle,
+            Teacher::Scan if oracle == Action::Done || self.seen || self.turns_unseen >= SCAN_TURNS => oracle,
+            Teacher::Scan => Action::RotateLeft,
+        };
+        Ok(Seen { visual, cells, graph, waypoint, expert, oracle, target_seen: self.seen })
     }
 
     /// Takes an action; returns the reward
     /// `5·[Done in success] + 0.01·[MoveAhead moved] + max(λ·Δd, 0) − 0.01·[not a success end]`.
     pub fn step(&mut self, action: Action) -> f32 {
         self.t += 1;
+        if !self.seen && matches!(action, Action::RotateLeft | Action::RotateRight) {
+            self.turns_unseen += 1;
+        }
         if action == Action::Done {
             self.done = true;
             self.success = self.field.distance(self.s) == Some(0);
@@ -153,11 +205,12 @@ pub fn run_episode(
     h: Harness<'_>,
     net: &Policy,
     ep: &Episode,
+    teacher: Teacher,
     beta: f32,
     rng: &mut ChaCha8Rng,
     mut record: Option<&mut EpisodeRecord>,
 ) -> Result<Outcome, ServiceError> {
-    let mut env = EpisodeEnv::new(h, ep)?;
+    let mut env = EpisodeEnv::new(h, ep)?.with_teacher(teacher);
     if let Some(r) = record.as_deref_mut() {
         r.goal = env.goal();
     }
@@ -219,12 +272,13 @@ pub struct DaggerConfig {
     /// Learner threads, each computing gradients on its own minibatch and applying
     /// them to the shared weights under the optimizer's lock.
     pub learners: usize,
+    pub teacher: Teacher,
     pub seed: u64,
 }
 
 impl Default for DaggerConfig {
     fn default() -> Self {
-        DaggerConfig { max_episodes: 2000, seconds: 3600.0, beta_half_life: 150.0, lr: 1e-3, batch_episodes: 4, buffer_steps: 60_000, validate_every: 200, replay: 2.0, learners: 2, seed: 1 }
+        DaggerConfig { max_episodes: 2000, seconds: 3600.0, beta_half_life: 150.0, lr: 1e-3, batch_episodes: 4, buffer_steps: 60_000, validate_every: 200, replay: 2.0, learners: 2, teacher: Teacher::Scan, seed: 1 }
     }
 }
 
@@ -360,7 +414,7 @@ pub fn dagger(
             let ep = &episodes[n % episodes.len()];
             let mut rec = EpisodeRecord { goal: Arc::from(Vec::new()), steps: Vec::new() };
             let t = Instant::now();
-            let o = run_episode(h, net, ep, beta(n), &mut rng, Some(&mut rec))?;
+            let o = run_episode(h, net, ep, cfg.teacher, beta(n), &mut rng, Some(&mut rec))?;
             {
                 let mut w = window.lock().expect("window lock");
                 w.rollout_s += t.elapsed().as_secs_f64();
@@ -455,7 +509,7 @@ pub fn dagger(
 /// Success rate of the policy alone (β = 0) over `episodes`.
 pub fn evaluate_policy(h: Harness<'_>, net: &Policy, episodes: &[Episode], seed: u64) -> Result<Vec<Outcome>, ServiceError> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    episodes.iter().map(|ep| run_episode(h, net, ep, 0.0, &mut rng, None)).collect()
+    episodes.iter().map(|ep| run_episode(h, net, ep, Teacher::Oracle, 0.0, &mut rng, None)).collect()
 }
 
 /// Settings of the A3C stage (DESIGN.md §7).

@@ -10,7 +10,7 @@ use anyhow::Context;
 use clap::Args;
 use domain::{Benchmark, Split};
 use orchestrator::planning::{Down, Slow};
-use orchestrator::remote::{RemotePlanner, RemotePolicy};
+use orchestrator::remote::{GraphServer, RemotePlanner, RemotePolicy};
 use orchestrator::{evaluate, EvalOptions, PlanSource, PlanWorker, PolicyHandle, SageNavAgent, Timing};
 use scenegraph::{Embedder, NoiseConfig, TextEncoder};
 use serde_json::json;
@@ -51,8 +51,8 @@ pub fn loop_bench(a: LoopBenchArgs) -> anyhow::Result<()> {
         let agent = SageNavAgent::new(net.clone(), enc.clone(), planner.clone(), Timing::Async(PlanWorker::spawn(source)), net.config.without, NoiseConfig::default_level(), false, orchestrator::DEFAULT_SEED);
         rows.push(run(&rt, &sim, agent, &eps, "inproc", name)?);
     }
-    // Over loopback gRPC: the simulator, the planner and the policy each behind its own
-    // server (on a runtime of their own); perception and the graph stay in the loop.
+    // Over loopback gRPC: the simulator, the scene graph (with perception), the planner
+    // and the policy each behind its own server, on a runtime of their own.
     let servers = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
     let (stop, stopped) = tokio::sync::watch::channel(false);
     let serve_on = |what: &'static str| -> anyhow::Result<(tokio::net::TcpListener, String)> {
@@ -65,6 +65,9 @@ pub fn loop_bench(a: LoopBenchArgs) -> anyhow::Result<()> {
     };
     let (l, sim_addr) = serve_on("simulator")?;
     servers.spawn(sim::grpc::serve(l, Arc::new(sim::SimulatorService::default()), until(stopped.clone())));
+    let (l, graph_addr) = serve_on("scene graph")?;
+    let graphs = Arc::new(scenegraph::GraphService::new(enc.clone(), scenegraph::GraphConfig::default()));
+    servers.spawn(scenegraph::grpc::serve(l, graphs, scenegraph::GraphConfig::default().min_observations, until(stopped.clone())));
     let (l, planner_addr) = serve_on("planner")?;
     servers.spawn(planner::grpc::serve(l, planner.clone(), until(stopped.clone())));
     let (l, policy_addr) = serve_on("policy")?;
@@ -77,7 +80,8 @@ pub fn loop_bench(a: LoopBenchArgs) -> anyhow::Result<()> {
         eprintln!("bench loop: grpc, planner {name}, {} episodes", eps.len());
         let remote = RemotePlanner::connect(if name == "down" { format!("http://{dead}") } else { planner_addr.clone() }.as_str(), deadline)?;
         let source: Arc<dyn PlanSource> = if name == "slow" { Arc::new(Slow(remote, Duration::from_millis(a.slow_ms))) } else { Arc::new(remote) };
-        let agent = SageNavAgent::with_policy(PolicyHandle::Remote(RemotePolicy::new(&policy_addr, deadline)), enc.clone(), planner.clone(), Timing::Async(PlanWorker::spawn(source)), net.config.without, NoiseConfig::default_level(), false, orchestrator::DEFAULT_SEED);
+        let agent = SageNavAgent::with_policy(PolicyHandle::Remote(RemotePolicy::new(&policy_addr, deadline)), enc.clone(), planner.clone(), Timing::Async(PlanWorker::spawn(source)), net.config.without, NoiseConfig::default_level(), false, orchestrator::DEFAULT_SEED)
+            .with_graph_server(GraphServer::new(&graph_addr, deadline));
         rows.push(run(&rt, &remote_sim, agent, &eps, "grpc", name)?);
     }
     let _ = stop.send(true);

@@ -176,6 +176,10 @@ pub struct RemoteArgs {
     /// sage-nav: act with policy servers (replicas as for --sim) instead of a local checkpoint.
     #[arg(long, env = "SAGENAV__POLICY__ADDR")]
     pub policy_addr: Option<String>,
+    /// sage-nav: build each episode's scene graph (and run perception) on scene-graph
+    /// servers (replicas as for --sim) instead of in process.
+    #[arg(long, env = "SAGENAV__SCENE_GRAPH__ADDR")]
+    pub scene_graph_addr: Option<String>,
 }
 
 pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
@@ -249,7 +253,11 @@ pub fn run_eval(a: &EvalArgs, progress: bool) -> anyhow::Result<orchestrator::Ev
                 "plan_latency_steps": a.plan_latency_steps,
             });
             let timing = orchestrator::Timing::Steps(a.plan_latency_steps);
-            (Box::new(SageNavAgent::with_policy(net, enc, planner, timing, without, noise_cfg, a.sample, seed)) as Box<dyn Agent>, Some(provenance), a.noise.clone())
+            let mut agent = SageNavAgent::with_policy(net, enc, planner, timing, without, noise_cfg, a.sample, seed);
+            if let Some(addr) = &a.remote.scene_graph_addr {
+                agent = agent.with_graph_server(orchestrator::remote::GraphServer::new(addr, deadline));
+            }
+            (Box::new(agent) as Box<dyn Agent>, Some(provenance), a.noise.clone())
         }
     };
     let options = EvalOptions {

@@ -37,6 +37,10 @@ pub struct TrainArgs {
     /// Steps trained on per step collected.
     #[arg(long, default_value_t = 2.0)]
     pub replay: f64,
+    /// Who labels the visited states: `scan` (turn until the target is in the graph,
+    /// then the shortest path) or `oracle` (the shortest path everywhere).
+    #[arg(long, default_value = "scan")]
+    pub teacher: orchestrator::train::Teacher,
     /// Learner threads.
     #[arg(long, default_value_t = 2)]
     pub learners: usize,
@@ -104,6 +108,7 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
         validate_every: a.validate_every,
         replay: a.replay,
         learners: a.learners,
+        teacher: a.teacher,
         seed: a.seed,
         ..DaggerConfig::default()
     };

@@ -87,6 +87,7 @@ pub fn up(a: UpArgs) -> anyhow::Result<()> {
             Err(e) => return Err(anyhow::Error::new(e).context("the sage-nav agent needs a policy checkpoint (train one with `sagenav train --benchmark ithor`, or run `up --agent oracle`)")),
         },
     };
+    let graphs = a.remote.scene_graph_addr.as_deref().map(|g| orchestrator::balance::Replicas::new(g, "scene_graph_addr").map(Arc::new)).transpose()?;
     let heuristic = Arc::new(planner::Planner::new(None, enc.clone(), Arc::new(planner::LlmCache::memory()), planner::PlannerConfig::default()));
     // The configured planner: a server (with the heuristic standing in while it is
     // down), or in process.
@@ -126,6 +127,14 @@ pub fn up(a: UpArgs) -> anyhow::Result<()> {
                             SageNavAgent::with_policy(handle, enc.clone(), p.clone(), timing, without, noise, false, seed)
                         }
                         PolicySite::Missing => return Err(ServiceError::invalid("agent", "sage-nav needs a policy checkpoint, and this process has none")),
+                    };
+                    // A graph lives on the replica that made it: one per episode, in turn.
+                    let agent = match &graphs {
+                        Some(r) => {
+                            r.resolve()?;
+                            agent.with_graph_server(orchestrator::remote::GraphServer::balanced(r.clone(), deadline))
+                        }
+                        None => agent,
                     };
                     Ok(Box::new(agent))
                 }

@@ -85,6 +85,18 @@ fn pairs(v: Vec<f32>, field: &str) -> Result<Vec<[f32; 2]>, Status> {
     Ok(v.chunks_exact(2).map(|c| [c[0], c[1]]).collect())
 }
 
+/// The subgraph settings a request asks for; an instruction over 512 bytes is refused.
+fn subgraph_config(instruction: &str, top_k: u32) -> Result<SubgraphConfig, Status> {
+    if instruction.len() > 512 {
+        return Err(invalid("instruction", "longer than 512 bytes"));
+    }
+    let mut cfg = SubgraphConfig::default();
+    if top_k > 0 {
+        cfg.top_k = top_k.min(1024) as usize;
+    }
+    Ok(cfg)
+}
+
 /// The tonic service.
 pub struct SceneGraphGrpc {
     inner: Arc<GraphService>,
@@ -103,11 +115,15 @@ impl SceneGraphRpc for SceneGraphGrpc {
         let r = r.into_inner();
         let name = if r.noise.is_empty() { "off" } else { r.noise.as_str() };
         let noise = NoiseConfig::named(name).ok_or_else(|| invalid("noise", format!("{name:?} is not off or default")))?;
-        Ok(Response::new(pb::CreateGraphResponse { graph_id: self.inner.create(noise, r.seed) }))
+        let id = self.inner.create(noise, r.seed);
+        tracing::info!(graph = id, noise = name, "graph created");
+        Ok(Response::new(pb::CreateGraphResponse { graph_id: id }))
     }
 
     async fn integrate(&self, r: Request<pb::IntegrateRequest>) -> Result<Response<pb::IntegrateResponse>, Status> {
         let r = r.into_inner();
+        // Checked before anything is integrated, so a bad request changes nothing.
+        let cfg = subgraph_config(&r.instruction, r.top_k)?;
         let pose = sim::grpc::pose_from_wire(r.pose, "pose").map_err(sim::grpc::to_status)?;
         let report = match r.input {
             Some(pb::integrate_request::Input::Observation(f)) => {
@@ -122,18 +138,13 @@ impl SceneGraphRpc for SceneGraphGrpc {
             None => return Err(invalid("input", "set observation or detections")),
         }
         .map_err(status)?;
-        Ok(Response::new(pb::IntegrateResponse { revision: report.revision, created: report.created, updated: report.updated }))
+        let subgraph = if r.instruction.is_empty() { None } else { Some(subgraph_to_wire(&self.inner.subgraph(r.graph_id, &r.instruction, &cfg).map_err(status)?, self.min_obs)) };
+        Ok(Response::new(pb::IntegrateResponse { revision: report.revision, created: report.created, updated: report.updated, subgraph }))
     }
 
     async fn subgraph(&self, r: Request<pb::SubgraphRequest>) -> Result<Response<pb::SubgraphResponse>, Status> {
         let r = r.into_inner();
-        if r.instruction.len() > 512 {
-            return Err(invalid("instruction", "longer than 512 bytes"));
-        }
-        let mut cfg = SubgraphConfig::default();
-        if r.top_k > 0 {
-            cfg.top_k = r.top_k.min(1024) as usize;
-        }
+        let cfg = subgraph_config(&r.instruction, r.top_k)?;
         let sub = self.inner.subgraph(r.graph_id, &r.instruction, &cfg).map_err(status)?;
         Ok(Response::new(subgraph_to_wire(&sub, self.min_obs)))
     }
@@ -161,7 +172,9 @@ impl SceneGraphRpc for SceneGraphGrpc {
     }
 
     async fn drop_graph(&self, r: Request<pb::DropGraphRequest>) -> Result<Response<pb::DropGraphResponse>, Status> {
-        self.inner.drop_graph(r.into_inner().graph_id).map_err(status)?;
+        let id = r.into_inner().graph_id;
+        self.inner.drop_graph(id).map_err(status)?;
+        tracing::info!(graph = id, "graph dropped");
         Ok(Response::new(pb::DropGraphResponse {}))
     }
 }

@@ -52,6 +52,11 @@ impl NoiseConfig {
         NoiseConfig { miss_rate: 0.1, confusion_rate: 0.08, false_positive_rate: 0.05, depth_noise: 0.03, min_pixels: 4 }
     }
 
+    /// The level's name (`off` or `default`), if it is one of the two.
+    pub fn name(&self) -> Option<&'static str> {
+        ["off", "default"].into_iter().find(|n| Self::named(n).as_ref() == Some(self))
+    }
+
     /// `off` or `default`, as the CLI spells them.
     pub fn named(name: &str) -> Option<Self> {
         match name {

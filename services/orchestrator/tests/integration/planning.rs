@@ -97,17 +97,20 @@ async fn a_slow_planner_is_not_waited_for() {
     }
 }
 
-/// One code path, two transports: the agent with the simulator, the planner and the
-/// policy each behind a loopback gRPC server ends every episode exactly as in process.
+/// One code path, two transports: the agent with the simulator, the scene graph (and
+/// perception), the planner and the policy each behind a loopback gRPC server ends every
+/// episode exactly as in process, and leaves no graph behind on the server.
 #[tokio::test(flavor = "multi_thread", worker_threads = 3)]
 async fn over_grpc_the_agent_acts_exactly_as_in_process() {
-    use orchestrator::remote::{RemotePlanner, RemotePolicy};
+    use orchestrator::remote::{GraphServer, RemotePlanner, RemotePolicy};
     let s = setup();
     let (local_steps, local) = run(&s, Timing::Steps(2), 2).await;
     let bind = || async { tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap() };
-    let (ls, lp, lq) = (bind().await, bind().await, bind().await);
-    let (sim_addr, planner_addr, policy_addr) = [&ls, &lp, &lq].map(|l| format!("http://{}", l.local_addr().unwrap())).into();
+    let (ls, lp, lq, lg) = (bind().await, bind().await, bind().await, bind().await);
+    let [sim_addr, planner_addr, policy_addr, graph_addr] = [&ls, &lp, &lq, &lg].map(|l| format!("http://{}", l.local_addr().unwrap()));
     tokio::spawn(sim::grpc::serve(ls, Arc::new(SimulatorService::default()), std::future::pending()));
+    let graphs = Arc::new(scenegraph::GraphService::new(s.enc.clone(), scenegraph::GraphConfig::default()));
+    tokio::spawn(scenegraph::grpc::serve(lg, graphs.clone(), scenegraph::GraphConfig::default().min_observations, std::future::pending()));
     tokio::spawn(planner::grpc::serve(lp, s.planner.clone(), std::future::pending()));
     tokio::spawn(policy::grpc::serve(lq, policy::grpc::PolicyGrpc::new(s.net.clone(), String::new(), Duration::from_secs(600)), std::future::pending()));
     let remote_sim = sim::grpc::SimulatorClient::connect(&sim_addr, Duration::from_secs(30)).await.unwrap();
@@ -122,10 +125,13 @@ async fn over_grpc_the_agent_acts_exactly_as_in_process() {
         scenegraph::NoiseConfig::default_level(),
         false,
         DEFAULT_SEED,
-    );
+    )
+    .with_graph_server(GraphServer::new(&graph_addr, Duration::from_secs(30)));
     let r = evaluate(&remote_sim, &mut agent, &eps, options(Benchmark::Ithor), |_, _| {}).await.unwrap();
     let steps: Vec<u32> = r.metrics.iter().map(|m| m.steps).collect();
     assert_eq!(steps, local_steps, "the same episodes, step for step");
+    assert!(graphs.with_graph(1, |g| g.nodes().count()).is_err() && graphs.with_graph(2, |g| g.nodes().count()).is_err(), "each episode's graph is dropped when it ends");
+    assert_eq!(graphs.create(scenegraph::NoiseConfig::off(), 0), 3, "the server made one graph per episode, so the agent built them there");
     let remote: Vec<Trace> = r.traces.into_iter().map(Option::unwrap).collect();
     for (a, b) in local.iter().zip(&remote) {
         assert_eq!(a.step_plans, b.step_plans);

@@ -43,6 +43,21 @@ async fn an_interrupted_run_resumes_without_losing_or_duplicating_episodes() {
     assert_eq!(other.resumed, 0);
 }
 
+#[test]
+fn a_run_is_keyed_by_the_checkpoint_digest_not_by_where_it_lies() {
+    use orchestrator::store::run_key;
+    let with = |path: &str, sha: &str| {
+        let mut o = options(Benchmark::Ithor);
+        o.policy = Some(serde_json::json!({ "checkpoint": path, "sha256": sha, "variant": "full" }));
+        run_key(&o.run_config("sage-nav"))
+    };
+    let here = with("/home/a/sagenav/models/policy/ithor-full", "1a4c");
+    assert_eq!(here, with("/tmp/ci/fresh/models/policy/ithor-full", "1a4c"), "another clone resumes the run");
+    assert_eq!(here, with("http://policy:50054", "1a4c"), "so does a policy server with the same weights");
+    assert_ne!(here, with("/home/a/sagenav/models/policy/ithor-full", "77e0"), "other weights are another run");
+    assert_ne!(here, run_key(&options(Benchmark::Ithor).run_config("sage-nav")), "no checkpoint is another run");
+}
+
 #[tokio::test]
 async fn an_episode_comes_back_whole_and_filters_page_through_them() {
     let sim = SimulatorService::default();

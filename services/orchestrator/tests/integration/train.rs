@@ -25,7 +25,7 @@ fn imitation_lowers_the_loss_against_the_expert() {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let mut rec = EpisodeRecord { goal: Arc::from(Vec::new()), steps: Vec::new() };
     let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default() };
-    let o = run_episode(h, &net, &ep, 1.0, &mut rng, Some(&mut rec)).unwrap();
+    let o = run_episode(h, &net, &ep, orchestrator::train::Teacher::Oracle, 1.0, &mut rng, Some(&mut rec)).unwrap();
     assert!(o.success, "the expert succeeds");
     assert_eq!(rec.steps.len() as u32, o.steps);
     assert_eq!(rec.goal.len(), enc.dim(), "the record keeps the target's embedding");
@@ -34,13 +34,47 @@ fn imitation_lowers_the_loss_against_the_expert() {
     let before = loss(&rec);
     // β stays ≈ 1 (the expert drives); the collector waits while the learner trains 5
     // steps per step collected, so the amount of training does not depend on the clock.
-    let dc = DaggerConfig { max_episodes: 12, seconds: 300.0, beta_half_life: 1e9, lr: 3e-3, batch_episodes: 1, replay: 5.0, learners: 1, validate_every: 0, ..DaggerConfig::default() };
+    let dc = DaggerConfig { max_episodes: 12, seconds: 300.0, beta_half_life: 1e9, lr: 3e-3, batch_episodes: 1, replay: 5.0, learners: 1, validate_every: 0, teacher: orchestrator::train::Teacher::Oracle, ..DaggerConfig::default() };
     let reports = dagger(h, &net, &vars, std::slice::from_ref(&ep), std::slice::from_ref(&ep), &dc, |_| {}).unwrap();
     let after = loss(&rec);
     assert_eq!(reports.len(), 1, "one report: the final validation");
     assert_eq!(reports[0].episodes, 12);
     assert!(reports[0].updates >= 12, "{:?}", reports[0]);
     assert!(after < 0.5 * before, "loss {before} → {after}");
+}
+
+/// The scan teacher says what the agent can know: it turns left in place until the
+/// target is in the agent's graph (a full turn at most), then follows the shortest
+/// path, and ends in success.
+#[test]
+fn the_scan_teacher_turns_until_the_target_is_in_the_graph_then_takes_the_shortest_path() {
+    use domain::Action;
+    use orchestrator::train::{Teacher, SCAN_TURNS};
+    let sim = SimulatorService::default();
+    let enc: Arc<dyn Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
+    let planner = Planner::new(None, enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
+    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default() };
+    let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
+    let mut found_mid_scan = 0;
+    for ep in eps.iter().filter(|e| e.optimal_actions >= 3).take(12) {
+        let mut env = EpisodeEnv::new(h, ep).unwrap().with_teacher(Teacher::Scan);
+        let mut turns_before = 0;
+        let mut found = false;
+        while !env.done {
+            let seen = env.observe().unwrap();
+            if seen.target_seen || seen.oracle == Action::Done || turns_before >= SCAN_TURNS {
+                assert_eq!(seen.expert, seen.oracle, "{}: after the scan, the shortest path", ep.id);
+                found |= seen.target_seen && turns_before < SCAN_TURNS;
+            } else {
+                assert_eq!(seen.expert, Action::RotateLeft, "{}: before the target is seen, a turn", ep.id);
+                turns_before += 1;
+            }
+            env.step(seen.expert);
+        }
+        assert!(env.success, "{}: the scan teacher reaches the target", ep.id);
+        found_mid_scan += usize::from(found);
+    }
+    assert!(found_mid_scan > 0, "some target was found before a full turn");
 }
 
 #[test]

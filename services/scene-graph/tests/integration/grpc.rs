@@ -48,7 +48,7 @@ async fn a_graph_lives_from_create_to_drop() {
     let id = c.create_graph(pb::CreateGraphRequest { episode_id: "e1".into(), noise: "off".into(), seed: 1 }).await.unwrap().into_inner().graph_id;
     // Seen twice, so both objects are confirmed.
     for _ in 0..2 {
-        let r = c.integrate(pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Toaster", 1.0, 0.9, 2.0), det("Bed", 4.0, 0.5, 4.0)]) }).await.unwrap().into_inner();
+        let r = c.integrate(pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Toaster", 1.0, 0.9, 2.0), det("Bed", 4.0, 0.5, 4.0)]), ..Default::default() }).await.unwrap().into_inner();
         assert!(r.revision > 0);
     }
     let snap = c.snapshot(pb::SnapshotRequest { graph_id: id }).await.unwrap().into_inner().graph.unwrap();
@@ -65,7 +65,7 @@ async fn a_graph_lives_from_create_to_drop() {
     let g = snap2.nodes.iter().find(|n| n.id == group).unwrap();
     assert!(g.summary == "kitchen counter" && !g.summary_stale);
     c.drop_graph(pb::DropGraphRequest { graph_id: id }).await.unwrap();
-    let e = c.integrate(pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Toaster", 1.0, 0.9, 2.0)]) }).await.unwrap_err();
+    let e = c.integrate(pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Toaster", 1.0, 0.9, 2.0)]), ..Default::default() }).await.unwrap_err();
     assert_eq!(e.code(), tonic::Code::NotFound, "detections for a dropped graph");
     stop.send(()).unwrap();
     handle.await.unwrap();
@@ -85,11 +85,27 @@ async fn observations_run_perception_on_the_server() {
             graph_id: id,
             pose: Some(sim::grpc::pose_to_wire(p)),
             input: Some(pb::integrate_request::Input::Observation(sim::grpc::features_to_wire(&f))),
+            ..Default::default()
         };
         let r = c.integrate(req).await.unwrap().into_inner();
         assert!(r.revision >= revision);
+        assert!(r.subgraph.is_none(), "no instruction, no subgraph");
         revision = r.revision;
     }
+    // With an instruction, the integration answers with the subgraph as Subgraph would.
+    let (f, _) = sim.observe_state(&scene, sim::State { cell: 0, yaw: 0, pitch: 1 }, domain::ObserveOptions { resolution: 64, frame: false }).unwrap();
+    let p = scene.world.grid.pose(sim::State { cell: 0, yaw: 0, pitch: 1 });
+    let req = pb::IntegrateRequest {
+        graph_id: id,
+        pose: Some(sim::grpc::pose_to_wire(p)),
+        input: Some(pb::integrate_request::Input::Observation(sim::grpc::features_to_wire(&f))),
+        instruction: "Toaster".into(),
+        top_k: 0,
+    };
+    let joint = c.integrate(req).await.unwrap().into_inner().subgraph.expect("a subgraph with the instruction");
+    let alone = c.subgraph(pb::SubgraphRequest { graph_id: id, instruction: "Toaster".into(), top_k: 0 }).await.unwrap().into_inner();
+    assert!(!joint.nodes.is_empty());
+    assert_eq!(joint, alone);
     let snap = c.snapshot(pb::SnapshotRequest { graph_id: id }).await.unwrap().into_inner().graph.unwrap();
     assert!(snap.nodes.iter().filter(|n| n.level == pb::Level::Object as i32 && n.confirmed).count() > 15);
     assert_eq!(snap.nodes.iter().filter(|n| n.level == pb::Level::Room as i32).count(), 1, "one kitchen");
@@ -106,13 +122,14 @@ fn orchestrator_free_lattice(scene: &sim::Scene) -> Vec<sim::State> {
 async fn bad_input_is_refused_naming_the_field_and_changes_nothing() {
     let (mut c, stop, handle) = start().await;
     let id = c.create_graph(pb::CreateGraphRequest::default()).await.unwrap().into_inner().graph_id;
-    let rev = c.integrate(pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Toaster", 1.0, 0.9, 2.0)]) }).await.unwrap().into_inner().revision;
+    let rev = c.integrate(pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Toaster", 1.0, 0.9, 2.0)]), ..Default::default() }).await.unwrap().into_inner().revision;
     let cases: Vec<(pb::IntegrateRequest, &str)> = vec![
-        (pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Toaster", 1.0, 0.9, 2.0), det("Toaster", f32::NAN, 0.9, 2.0)]) }, "`detections[1].centroid`"),
-        (pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Hovercraft", 1.0, 0.9, 2.0)]) }, "`detections[0].category`"),
-        (pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![pb::Detection { centroid: vec![1.0], ..det("Bed", 0.0, 0.0, 0.0) }]) }, "`detections[0].centroid`"),
-        (pb::IntegrateRequest { graph_id: id, pose: None, input: batch(vec![]) }, "`pose`"),
-        (pb::IntegrateRequest { graph_id: id, pose: pose(), input: None }, "`input`"),
+        (pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Toaster", 1.0, 0.9, 2.0), det("Toaster", f32::NAN, 0.9, 2.0)]), ..Default::default() }, "`detections[1].centroid`"),
+        (pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Hovercraft", 1.0, 0.9, 2.0)]), ..Default::default() }, "`detections[0].category`"),
+        (pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![pb::Detection { centroid: vec![1.0], ..det("Bed", 0.0, 0.0, 0.0) }]), ..Default::default() }, "`detections[0].centroid`"),
+        (pb::IntegrateRequest { graph_id: id, pose: None, input: batch(vec![]), ..Default::default() }, "`pose`"),
+        (pb::IntegrateRequest { graph_id: id, pose: pose(), input: None, ..Default::default() }, "`input`"),
+        (pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Bed", 4.0, 0.5, 4.0)]), instruction: "x".repeat(513), top_k: 0 }, "`instruction`"),
     ];
     for (req, field) in cases {
         let e = c.integrate(req).await.unwrap_err();
