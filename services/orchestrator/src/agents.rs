@@ -142,13 +142,7 @@ impl SageNavAgent {
         self.graph_server = Some(server);
         self
     }
-}
 
-fn internal(e: impl std::fmt::Display) -> ServiceError {
-    ServiceError::Internal(e.to_string())
-}
-
-impl SageNavAgent {
     /// Closes what a previous episode left open on servers when it was not finished.
     async fn release_last(&mut self) -> Result<()> {
         if std::mem::take(&mut self.ended) {
@@ -164,6 +158,10 @@ impl SageNavAgent {
         }
         Ok(())
     }
+}
+
+fn internal(e: impl std::fmt::Display) -> ServiceError {
+    ServiceError::Internal(e.to_string())
 }
 
 #[async_trait]

@@ -69,13 +69,27 @@ pub fn load(dir: &Path, dev: &Device) -> Result<Checkpoint, CheckpointError> {
     let bytes = std::fs::read(&weights).map_err(|e| io(&format!("policy.safetensors: {e}")))?;
     let sha256 = Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect();
     let vars = VarMap::new();
-    let bad = |message: String| CheckpointError::Weights { path: path.clone(), message };
-    let policy = Policy::new(config, VarBuilder::from_varmap(&vars, candle::DType::F32, dev)).map_err(|e| bad(e.to_string()))?;
-    let stored = candle::safetensors::load_buffer(&bytes, dev).map_err(|e| bad(e.to_string()))?;
+    let policy = Policy::new(config, VarBuilder::from_varmap(&vars, candle::DType::F32, dev)).map_err(|e| CheckpointError::Weights { path: path.clone(), message: e.to_string() })?;
+    set_weights(dir, &bytes, &vars, dev)?;
+    Ok(Checkpoint { policy, vars, dir: path, sha256, training: json.get("training").cloned().unwrap_or(Value::Null) })
+}
+
+/// Sets every variable of `vars` (an f32 network) from `dir`'s stored weights, converting
+/// them from f16: how training starts from a checkpoint (`--init`). A variable the file
+/// lacks, or of another shape, is an error naming the checkpoint and the tensor.
+pub fn load_weights_into(dir: &Path, vars: &VarMap, dev: &Device) -> Result<(), CheckpointError> {
+    let weights = dir.join("policy.safetensors");
+    let bytes = std::fs::read(&weights).map_err(|e| CheckpointError::Io { path: dir.to_path_buf(), message: format!("policy.safetensors: {e}") })?;
+    set_weights(dir, &bytes, vars, dev)
+}
+
+fn set_weights(dir: &Path, bytes: &[u8], vars: &VarMap, dev: &Device) -> Result<(), CheckpointError> {
+    let bad = |message: String| CheckpointError::Weights { path: dir.to_path_buf(), message };
+    let stored = candle::safetensors::load_buffer(bytes, dev).map_err(|e| bad(e.to_string()))?;
     for (name, var) in vars.data().lock().expect("variable map lock poisoned").iter() {
         let t = stored.get(name).ok_or_else(|| bad(format!("no tensor `{name}`")))?;
         let t = t.to_dtype(candle::DType::F32).map_err(|e| bad(format!("`{name}`: {e}")))?;
         var.set(&t).map_err(|e| bad(format!("`{name}`: {e}")))?;
     }
-    Ok(Checkpoint { policy, vars, dir: path, sha256, training: json.get("training").cloned().unwrap_or(Value::Null) })
+    Ok(())
 }

@@ -81,10 +81,9 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     let planner = Planner::new(None, enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
     let config = PolicyConfig { embed_dim: enc.dim(), without, ..PolicyConfig::default() };
     let dev = candle::Device::Cpu;
-    let (net, mut vars) = policy::fresh(config.clone(), &dev, a.seed)?;
+    let (net, vars) = policy::fresh(config.clone(), &dev, a.seed)?;
     if let Some(dir) = &a.init {
-        let path = dir.join("policy.safetensors");
-        vars.load(&path).with_context(|| format!("--init: loading {}", path.display()))?;
+        policy::checkpoint::load_weights_into(dir, &vars, &dev).context("--init")?;
     }
     let mut train_eps = orchestrator::load_episodes(sim.scenes_store(), a.benchmark, Split::Train, a.seed)?;
     if a.zero_shot {

@@ -331,6 +331,13 @@ fn a_saved_checkpoint_loads_with_its_config_and_digest_and_a_mismatch_names_the_
         assert_eq!(want, got, "{name}");
     }
     assert!(a.iter().zip(&b).all(|(x, y)| (x - y).abs() <= 1e-2 * x.abs().max(1.0)), "{a:?} vs {b:?}");
+    // Training from it (`--init`): a fresh f32 network takes the same weights.
+    let (_, init) = fresh(c.clone(), &dev, 7).unwrap();
+    policy::checkpoint::load_weights_into(&dir, &init, &dev).unwrap();
+    for (name, var) in init.data().lock().unwrap().iter() {
+        assert_eq!(var.as_tensor().dtype(), DType::F32, "{name}");
+        assert_eq!(var.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap(), back[name].as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap(), "{name}");
+    }
     // A config that describes another network: the error names the checkpoint.
     let other = PolicyConfig { without: Without { gafn: true, ..Without::default() }, ..c };
     std::fs::write(dir.join("config.json"), serde_json::to_string(&serde_json::json!({"policy": other})).unwrap()).unwrap();
