@@ -162,7 +162,8 @@ pub fn up(a: UpArgs) -> anyhow::Result<()> {
         let listener = tokio::net::TcpListener::bind(a.http).await.with_context(|| format!("binding --http {}", a.http))?;
         let addr = listener.local_addr()?;
         let sim_at = a.remote.sim.as_deref().unwrap_or("in process");
-        eprintln!("sagenav up: dashboard at http://{addr}/ (simulator {sim_at}, planner {}, policy {checkpoint}, database {})", a.remote.planner_addr.as_deref().unwrap_or(&a.planner.backend), a.db.display());
+        let graph_at = a.remote.scene_graph_addr.as_deref().unwrap_or("in process");
+        eprintln!("sagenav up: dashboard at http://{addr}/ (simulator {sim_at}, scene graph {graph_at}, planner {}, policy {checkpoint}, database {})", a.remote.planner_addr.as_deref().unwrap_or(&a.planner.backend), a.db.display());
         axum::serve(listener, orchestrator::api::router(runner)).with_graceful_shutdown(shutdown_signal()).await?;
         eprintln!("sagenav up: stopped");
         anyhow::Ok(())
