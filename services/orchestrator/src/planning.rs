@@ -24,17 +24,29 @@ use serde::{Deserialize, Serialize};
 /// client of a remote one.
 pub trait PlanSource: Send + Sync {
     fn plan(&self, req: &PlanRequest<'_>) -> Result<(Plan, Accounting), ServiceError>;
+
+    /// [`PlanSource::plan`], given up (`None`) once `cancelled()` says so. A source that
+    /// cannot stop part-way checks once, before it starts.
+    fn plan_unless(&self, req: &PlanRequest<'_>, cancelled: &dyn Fn() -> bool) -> Option<Result<(Plan, Accounting), ServiceError>> {
+        (!cancelled()).then(|| self.plan(req))
+    }
 }
 
 impl PlanSource for Planner {
     fn plan(&self, req: &PlanRequest<'_>) -> Result<(Plan, Accounting), ServiceError> {
         Ok(Planner::plan(self, req))
     }
+    fn plan_unless(&self, req: &PlanRequest<'_>, cancelled: &dyn Fn() -> bool) -> Option<Result<(Plan, Accounting), ServiceError>> {
+        Planner::plan_unless(self, req, cancelled).map(Ok)
+    }
 }
 
 impl<P: PlanSource + ?Sized> PlanSource for Arc<P> {
     fn plan(&self, req: &PlanRequest<'_>) -> Result<(Plan, Accounting), ServiceError> {
         P::plan(self, req)
+    }
+    fn plan_unless(&self, req: &PlanRequest<'_>, cancelled: &dyn Fn() -> bool) -> Option<Result<(Plan, Accounting), ServiceError>> {
+        P::plan_unless(self, req, cancelled)
     }
 }
 
@@ -45,6 +57,10 @@ impl<P: PlanSource> PlanSource for Slow<P> {
     fn plan(&self, req: &PlanRequest<'_>) -> Result<(Plan, Accounting), ServiceError> {
         std::thread::sleep(self.1);
         self.0.plan(req)
+    }
+    fn plan_unless(&self, req: &PlanRequest<'_>, cancelled: &dyn Fn() -> bool) -> Option<Result<(Plan, Accounting), ServiceError>> {
+        std::thread::sleep(self.1);
+        self.0.plan_unless(req, cancelled)
     }
 }
 
@@ -151,7 +167,16 @@ pub struct PlanJob {
 
 impl PlanJob {
     pub fn run(&self, source: &dyn PlanSource) -> Result<(Plan, Accounting), ServiceError> {
-        source.plan(&PlanRequest { target: self.target, target_embedding: &self.target_embedding, subgraph: &self.subgraph, agent: self.agent, visited: &self.visited })
+        source.plan(&self.request())
+    }
+
+    /// [`Self::run`], given up once `cancelled()` says so.
+    pub fn run_unless(&self, source: &dyn PlanSource, cancelled: &dyn Fn() -> bool) -> Option<Result<(Plan, Accounting), ServiceError>> {
+        source.plan_unless(&self.request(), cancelled)
+    }
+
+    fn request(&self) -> PlanRequest<'_> {
+        PlanRequest { target: self.target, target_embedding: &self.target_embedding, subgraph: &self.subgraph, agent: self.agent, visited: &self.visited }
     }
 }
 
@@ -184,8 +209,9 @@ impl PlanWorker {
             .spawn(move || {
                 for (job, wanted, reply, trace) in rx {
                     let _trace = domain::trace::enter(trace);
-                    if wanted.upgrade().is_some() {
-                        let _ = reply.send(job.run(source.as_ref()));
+                    // Skipped if withdrawn while queued; abandoned if withdrawn mid-plan.
+                    if let Some(answer) = job.run_unless(source.as_ref(), &|| wanted.strong_count() == 0) {
+                        let _ = reply.send(answer);
                     }
                 }
             })

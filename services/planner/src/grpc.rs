@@ -3,6 +3,7 @@
 //! shutdown as every SageNav server.
 
 use std::collections::BTreeSet;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -52,11 +53,18 @@ impl PlannerRpc for PlannerGrpc {
         let visited: BTreeSet<u64> = r.visited.into_iter().collect();
         let planner = self.planner.clone();
         let episode = r.episode_id;
+        // Set when this handler is dropped: the caller went away or its deadline passed.
+        // The plan then stops at its next LLM call instead of computing for nobody.
+        let gone = Arc::new(AtomicBool::new(false));
+        let _on_drop = SetOnDrop(gone.clone());
         let (plan, acct) = tokio::task::spawn_blocking(move || {
             let _span = tracing::info_span!("plan", episode = %episode, target = %target).entered();
             let q = planner.encoder().embed(target.name()).map_err(|e| Status::internal(format!("embedding the target: {e}")))?;
             let req = PlanRequest { target, target_embedding: &q, subgraph: &sub, agent, visited: &visited };
-            Ok::<_, Status>(planner.plan(&req))
+            planner.plan_unless(&req, &|| gone.load(Ordering::Relaxed)).ok_or_else(|| {
+                tracing::info!("plan abandoned: the caller is gone");
+                Status::cancelled("the caller went away")
+            })
         })
         .await
         .map_err(blocking_err)??;
@@ -85,6 +93,15 @@ impl PlannerRpc for PlannerGrpc {
         .map_err(blocking_err)?;
         let backend = if acct.fallback.is_some() { "heuristic" } else { self.planner.backend_name() };
         Ok(Response::new(pb::SummarizeResponse { summary, backend: backend.into(), cache_hit: acct.cache_hits > 0 }))
+    }
+}
+
+/// Sets its flag when dropped.
+struct SetOnDrop(Arc<AtomicBool>);
+
+impl Drop for SetOnDrop {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Relaxed);
     }
 }
 

@@ -164,6 +164,13 @@ impl Planner {
 
     /// Plans: summaries for the unvisited groups, φ if the target is unseen, then TSPP.
     pub fn plan(&self, req: &PlanRequest<'_>) -> (Plan, Accounting) {
+        self.plan_unless(req, &|| false).expect("never cancelled")
+    }
+
+    /// [`Self::plan`], giving up (`None`) as soon as `cancelled()` says so: it is asked
+    /// before each summary and before the prior, so a plan nobody waits for any more
+    /// stops spending the cores within one LLM call.
+    pub fn plan_unless(&self, req: &PlanRequest<'_>, cancelled: &dyn Fn() -> bool) -> Option<(Plan, Accounting)> {
         let t0 = Instant::now();
         let mut acct = Accounting::default();
         let groups: Vec<&Node> = req.subgraph.nodes.iter().map(|n| &n.node).filter(|n| n.level == Level::Group && !req.visited.contains(&n.id)).collect();
@@ -171,6 +178,9 @@ impl Planner {
         let mut summaries = BTreeMap::new();
         let mut summary_embeddings = BTreeMap::new();
         for g in &groups {
+            if cancelled() {
+                return None;
+            }
             let s = self.summary(g, &mut acct);
             match self.encoder.embed(&s) {
                 Ok(e) => {
@@ -181,6 +191,9 @@ impl Planner {
             summaries.insert(g.id, s);
         }
         let mut prior = None;
+        if cancelled() {
+            return None;
+        }
         if !seen && !groups.is_empty() {
             let places: Vec<Place> = groups.iter().map(|g| Place { id: g.id, summary: summaries[&g.id].clone(), members: members(g) }).collect();
             if let Some(scores) = self.compatibility(req.target, &places, &mut acct) {
@@ -194,7 +207,7 @@ impl Planner {
         plan.summaries = summaries;
         plan.llm_invocations = acct.llm_invocations;
         acct.latency_ms = t0.elapsed().as_secs_f64() * 1e3;
-        (plan, acct)
+        Some((plan, acct))
     }
 }
 

@@ -89,3 +89,33 @@ pub fn labelled_subgraph(enc: &std::sync::Arc<dyn scenegraph::Embedder>) -> Subg
     ];
     Subgraph { instruction: "AlarmClock".into(), revision: 1, nodes, edges: vec![] }
 }
+
+/// A plan whose caller has gone stops at the next check and returns nothing; one that is
+/// never cancelled equals `plan`. The checks come before each summary and the prior.
+#[test]
+fn a_cancelled_plan_stops_at_its_next_check() {
+    use std::cell::Cell;
+    let enc: std::sync::Arc<dyn scenegraph::Embedder> = std::sync::Arc::new(scenegraph::TextEncoder::load_default().unwrap());
+    let p = planner::Planner::new(None, enc.clone(), std::sync::Arc::new(planner::LlmCache::memory()), PlannerConfig::default());
+    let sub = labelled_subgraph(&enc);
+    let q = enc.embed("AlarmClock").unwrap();
+    let visited = BTreeSet::new();
+    let req = PlanRequest { target: Category::AlarmClock, target_embedding: &q, subgraph: &sub, agent: [0.0; 3], visited: &visited };
+    let checks = Cell::new(0);
+    let counted = || {
+        checks.set(checks.get() + 1);
+        false
+    };
+    let whole = p.plan_unless(&req, &counted).expect("not cancelled");
+    assert_eq!(checks.get(), 3, "one check per group (2) and one before the prior");
+    assert_eq!(whole.0.waypoints, p.plan(&req).0.waypoints);
+    for stop_at in 1..=3 {
+        checks.set(0);
+        let cancel = || {
+            checks.set(checks.get() + 1);
+            checks.get() >= stop_at
+        };
+        assert!(p.plan_unless(&req, &cancel).is_none(), "cancelled at check {stop_at}");
+        assert_eq!(checks.get(), stop_at, "nothing is asked after the cancellation");
+    }
+}
