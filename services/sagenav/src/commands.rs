@@ -365,6 +365,10 @@ pub struct ServeArgs {
     /// Policy only: sessions idle this many seconds are evicted.
     #[arg(long, default_value_t = 300, env = "SAGENAV__POLICY__IDLE_TIMEOUT_S")]
     pub idle_timeout_s: u64,
+    /// Scene graph only: graphs untouched this many seconds are dropped (their client
+    /// died mid-episode), when the next graph is made.
+    #[arg(long, default_value_t = 300, env = "SAGENAV__SCENE_GRAPH__IDLE_TIMEOUT_S")]
+    pub graph_idle_timeout_s: u64,
 }
 
 pub fn serve(a: ServeArgs) -> anyhow::Result<()> {
@@ -382,7 +386,7 @@ pub fn serve(a: ServeArgs) -> anyhow::Result<()> {
             ServiceKind::SceneGraph => {
                 let encoder: std::sync::Arc<dyn scenegraph::Embedder> = std::sync::Arc::new(scenegraph::TextEncoder::load_default()?);
                 let config = scenegraph::GraphConfig::default();
-                let service = std::sync::Arc::new(scenegraph::GraphService::new(encoder, config));
+                let service = std::sync::Arc::new(scenegraph::GraphService::with_idle_timeout(encoder, config, std::time::Duration::from_secs(a.graph_idle_timeout_s)));
                 tracing::info!(%addr, "scene-graph serving (gRPC, health, reflection)");
                 scenegraph::grpc::serve(listener, service, config.min_observations, shutdown_signal()).await?;
             }

@@ -146,3 +146,20 @@ async fn bad_input_is_refused_naming_the_field_and_changes_nothing() {
     stop.send(()).unwrap();
     handle.await.unwrap();
 }
+
+/// A graph nobody touches for the idle timeout is dropped when the next one is made (its
+/// client died mid-episode); a graph still in use is kept, whatever its age.
+#[test]
+fn idle_graphs_are_dropped_and_used_ones_kept() {
+    use std::time::Duration;
+    let service = GraphService::with_idle_timeout(encoder(), GraphConfig::default(), Duration::from_secs(1));
+    let noise = scenegraph::NoiseConfig::off();
+    let (used, abandoned) = (service.create(noise, 1), service.create(noise, 2));
+    std::thread::sleep(Duration::from_millis(700));
+    service.subgraph(used, "Toaster", &scenegraph::SubgraphConfig::default()).unwrap(); // a touch
+    std::thread::sleep(Duration::from_millis(700));
+    let fresh = service.create(noise, 3);
+    assert_eq!(service.len(), 2, "the abandoned graph went");
+    assert!(matches!(service.with_graph(abandoned, |_| ()), Err(scenegraph::GraphError::GraphNotFound(id)) if id == abandoned));
+    assert!(service.with_graph(used, |_| ()).is_ok() && service.with_graph(fresh, |_| ()).is_ok());
+}
