@@ -76,11 +76,12 @@ pub struct Harness<'a> {
 pub enum Teacher {
     /// The shortest-path expert everywhere. It knows where the target is before the
     /// agent has seen it, so its first turns cannot be predicted from what the agent sees.
+    /// The default: the committed checkpoints were trained with it.
+    #[default]
     Oracle,
     /// A teacher the agent can follow from its own inputs: until the target is in the
     /// agent's scene graph, turn in place (one full turn at most); once it is, or once
     /// the turn is done, the shortest path; Done where the task counts success.
-    #[default]
     Scan,
 }
 
@@ -278,7 +279,7 @@ pub struct DaggerConfig {
 
 impl Default for DaggerConfig {
     fn default() -> Self {
-        DaggerConfig { max_episodes: 2000, seconds: 3600.0, beta_half_life: 150.0, lr: 1e-3, batch_episodes: 4, buffer_steps: 60_000, validate_every: 200, replay: 2.0, learners: 2, teacher: Teacher::Scan, seed: 1 }
+        DaggerConfig { max_episodes: 2000, seconds: 3600.0, beta_half_life: 150.0, lr: 1e-3, batch_episodes: 4, buffer_steps: 60_000, validate_every: 200, replay: 2.0, learners: 2, teacher: Teacher::Oracle, seed: 1 }
     }
 }
 

@@ -37,9 +37,10 @@ pub struct TrainArgs {
     /// Steps trained on per step collected.
     #[arg(long, default_value_t = 2.0)]
     pub replay: f64,
-    /// Who labels the visited states: `scan` (turn until the target is in the graph,
-    /// then the shortest path) or `oracle` (the shortest path everywhere).
-    #[arg(long, default_value = "scan")]
+    /// Who labels the visited states: `oracle` (the shortest path everywhere; the
+    /// committed checkpoints' teacher) or `scan` (turn until the target is in the
+    /// graph, then the shortest path).
+    #[arg(long, default_value = "oracle")]
     pub teacher: orchestrator::train::Teacher,
     /// Learner threads.
     #[arg(long, default_value_t = 2)]
