@@ -11,7 +11,7 @@ use scenegraph::{Embedder, NoiseConfig};
 
 use crate::navigator::Navigator;
 use crate::planning::{PlanRecord, PlanSource, Timing};
-use crate::remote::{GraphServer, RemoteGraph, RemotePolicy};
+use crate::remote::{GraphServer, RemotePolicy};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -116,12 +116,8 @@ pub struct SageNavAgent {
     /// The episode's navigator and, for a local network, its recurrent state.
     episode: Option<(Navigator, Option<Recurrent>)>,
     step_plans: Vec<Option<u32>>,
-    /// A remote session of the last episode, closed at the next act.
-    ended: bool,
     /// Build each episode's graph on this scene-graph server instead of in process.
     graph_server: Option<GraphServer>,
-    /// The last episode's remote graph, dropped on the server at the next act.
-    retired: Option<RemoteGraph>,
 }
 
 impl SageNavAgent {
@@ -134,29 +130,13 @@ impl SageNavAgent {
 
     #[allow(clippy::too_many_arguments)]
     pub fn with_policy(net: PolicyHandle, encoder: Arc<dyn Embedder>, planner: Arc<dyn PlanSource>, timing: Timing, without: Without, noise: NoiseConfig, sample: bool, seed: u64) -> Self {
-        SageNavAgent { net, encoder, planner, timing, without, noise, sample, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), ended: false, graph_server: None, retired: None }
+        SageNavAgent { net, encoder, planner, timing, without, noise, sample, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), graph_server: None }
     }
 
     /// Builds every episode's scene graph on `server` (perception runs there too).
     pub fn with_graph_server(mut self, server: GraphServer) -> Self {
         self.graph_server = Some(server);
         self
-    }
-
-    /// Closes what a previous episode left open on servers when it was not finished.
-    async fn release_last(&mut self) -> Result<()> {
-        if std::mem::take(&mut self.ended) {
-            if let PolicyHandle::Remote(r) = &mut self.net {
-                r.close().await?;
-            }
-        }
-        if let Some(mut g) = self.retired.take() {
-            // Best effort: the new episode does not need the old graph.
-            if let Err(e) = g.close().await {
-                tracing::warn!(error = %e, "could not drop the last episode's scene graph");
-            }
-        }
-        Ok(())
     }
 }
 
@@ -171,14 +151,11 @@ impl Agent for SageNavAgent {
     }
     fn reset(&mut self, episode: &Episode) {
         self.rng = ChaCha8Rng::seed_from_u64(self.seed ^ sim::fnv1a(episode.id.as_bytes()));
-        self.ended = self.episode.is_some();
-        if let Some((nav, _)) = self.episode.take() {
-            self.retired = nav.into_remote_graph();
-        }
+        // An episode not finished leaves its session and graph to the servers' idle eviction.
+        self.episode = None;
         self.step_plans.clear();
     }
     async fn act(&mut self, sim: &dyn Simulator, session: SessionId, episode: &Episode) -> Result<Action> {
-        self.release_last().await?;
         let obs = sim.observe(session, ObserveOptions { resolution: 64, frame: false }).await?;
         if self.episode.is_none() {
             let seed = sim::fnv1a(episode.id.as_bytes());
@@ -231,7 +208,6 @@ impl Agent for SageNavAgent {
         self.graph_server.as_ref().map(|g| g.addr()).filter(|a| !a.is_empty())
     }
     async fn finish(&mut self) -> Result<()> {
-        self.release_last().await?;
         if let PolicyHandle::Remote(r) = &mut self.net {
             r.close().await?;
         }

@@ -109,14 +109,6 @@ impl Navigator {
         self
     }
 
-    /// The remote graph, to drop on the server once the episode is over.
-    pub fn into_remote_graph(self) -> Option<RemoteGraph> {
-        match self.graph {
-            GraphHandle::Remote(r) => Some(r),
-            GraphHandle::Local { .. } => None,
-        }
-    }
-
     /// The target's embedding.
     pub fn goal(&self) -> Arc<[f32]> {
         self.q.clone()

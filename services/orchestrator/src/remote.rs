@@ -217,11 +217,6 @@ pub struct RemoteGraph {
 }
 
 impl RemoteGraph {
-    /// The server's id of this graph.
-    pub fn id(&self) -> u64 {
-        self.id
-    }
-
     fn req<T>(&self, msg: T) -> tonic::Request<T> {
         sim::grpc::traced(msg, self.server.deadline)
     }

@@ -53,15 +53,10 @@ impl GraphService {
         self.started.elapsed().as_millis() as u64
     }
 
-    fn entry(&self, id: u64) -> Result<Arc<Entry>> {
+    /// Runs `f` on graph `id`'s slot under its lock, marking the graph used.
+    fn with_slot<T>(&self, id: u64, f: impl FnOnce(&mut Slot) -> T) -> Result<T> {
         let e = self.graphs.lock().expect("graphs lock").get(&id).cloned().ok_or(GraphError::GraphNotFound(id))?;
         e.used_ms.store(self.now_ms(), Ordering::Relaxed);
-        Ok(e)
-    }
-
-    /// Runs `f` on graph `id`'s slot under its lock.
-    fn with_slot<T>(&self, id: u64, f: impl FnOnce(&mut Slot) -> T) -> Result<T> {
-        let e = self.entry(id)?;
         let mut s = e.slot.lock().expect("graph lock");
         Ok(f(&mut s))
     }
