@@ -3,6 +3,7 @@
 //! the learned `sage-nav` agent.
 
 use std::sync::Arc;
+use std::time::Instant;
 
 use async_trait::async_trait;
 use domain::{Action, Episode, ObserveOptions, Result, ServiceError, SessionId, Simulator};
@@ -118,6 +119,17 @@ pub struct SageNavAgent {
     step_plans: Vec<Option<u32>>,
     /// Build each episode's graph on this scene-graph server instead of in process.
     graph_server: Option<GraphServer>,
+    /// Per-step stage times, kept when asked for ([`SageNavAgent::with_stage_times`]).
+    stages: Option<Vec<StageTimes>>,
+}
+
+/// Where one step's time went, milliseconds: the observation, perception through to the
+/// policy's inputs (detection, the graph, the subgraph, F_v), and the policy's action.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct StageTimes {
+    pub observe_ms: f64,
+    pub perceive_ms: f64,
+    pub act_ms: f64,
 }
 
 impl SageNavAgent {
@@ -130,7 +142,18 @@ impl SageNavAgent {
 
     #[allow(clippy::too_many_arguments)]
     pub fn with_policy(net: PolicyHandle, encoder: Arc<dyn Embedder>, planner: Arc<dyn PlanSource>, timing: Timing, without: Without, noise: NoiseConfig, sample: bool, seed: u64) -> Self {
-        SageNavAgent { net, encoder, planner, timing, without, noise, sample, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), graph_server: None }
+        SageNavAgent { net, encoder, planner, timing, without, noise, sample, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), graph_server: None, stages: None }
+    }
+
+    /// Keeps every step's [`StageTimes`], across episodes (for benchmarks).
+    pub fn with_stage_times(mut self) -> Self {
+        self.stages = Some(Vec::new());
+        self
+    }
+
+    /// The stage times kept so far (empty unless [`SageNavAgent::with_stage_times`]).
+    pub fn stage_times(&self) -> &[StageTimes] {
+        self.stages.as_deref().unwrap_or(&[])
     }
 
     /// Builds every episode's scene graph on `server` (perception runs there too).
@@ -156,7 +179,9 @@ impl Agent for SageNavAgent {
         self.step_plans.clear();
     }
     async fn act(&mut self, sim: &dyn Simulator, session: SessionId, episode: &Episode) -> Result<Action> {
+        let t0 = Instant::now();
         let obs = sim.observe(session, ObserveOptions { resolution: 64, frame: false }).await?;
+        let t1 = Instant::now();
         if self.episode.is_none() {
             let seed = sim::fnv1a(episode.id.as_bytes());
             let mut nav = Navigator::new(self.encoder.clone(), episode.target, self.noise.clone(), seed, self.without, self.timing.clone())?;
@@ -179,6 +204,7 @@ impl Agent for SageNavAgent {
             None => nav.perceive(self.planner.as_ref(), &obs.features, &obs.pose)?,
         };
         self.step_plans.push(inputs.plan);
+        let t2 = Instant::now();
         let i = match (&mut self.net, state) {
             (PolicyHandle::Local(net), Some(state)) => {
                 let out = net.step(&inputs.visual, &inputs.graph, &inputs.waypoint, state, false).map_err(internal)?;
@@ -193,6 +219,10 @@ impl Agent for SageNavAgent {
             (PolicyHandle::Remote(r), _) => r.act(policy::grpc::input_to_wire(&inputs.visual, &inputs.graph, &inputs.waypoint), self.sample).await?,
             (PolicyHandle::Local(_), None) => return Err(internal("a local policy without its state")),
         };
+        if let Some(stages) = &mut self.stages {
+            let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1000.0;
+            stages.push(StageTimes { observe_ms: ms(t0, t1), perceive_ms: ms(t1, t2), act_ms: ms(t2, Instant::now()) });
+        }
         Action::ALL.get(i).copied().ok_or_else(|| ServiceError::invalid("action", format!("the policy chose action {i} of {}", Action::ALL.len())))
     }
     fn current_plan(&self) -> Option<u32> {

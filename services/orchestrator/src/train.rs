@@ -239,15 +239,11 @@ pub fn run_episode(
 /// Summed cross-entropy of the policy against the expert over one episode's steps,
 /// unrolled through the LSTM from its initial state.
 pub fn episode_loss_sum(net: &Policy, encoder: &dyn Embedder, ep: &EpisodeRecord) -> candle::Result<Tensor> {
-    let mut state = net.initial_state()?;
-    let mut logits = Vec::with_capacity(ep.steps.len());
-    for r in &ep.steps {
-        let visual = semantic_map(&r.cells, encoder, &ep.goal).map_err(candle::Error::wrap)?;
-        let out = net.step(&visual, &r.graph, &r.waypoint, &state, true)?;
-        state = out.state;
-        logits.push(out.logits);
-    }
-    let logits = Tensor::cat(&logits, 0)?;
+    let visuals = ep.steps.iter().map(|r| semantic_map(&r.cells, encoder, &ep.goal).map_err(candle::Error::wrap)).collect::<candle::Result<Vec<_>>>()?;
+    // The encoders over every step at once; only the LSTM runs step by step.
+    let inputs: Vec<_> = ep.steps.iter().zip(&visuals).map(|(r, v)| (v.as_slice(), &r.graph, &r.waypoint)).collect();
+    let x = net.features_batch(&inputs, true)?;
+    let (logits, _, _) = net.unroll(&x, &net.initial_state()?)?;
     let targets: Vec<u32> = ep.steps.iter().map(|r| r.expert as u32).collect();
     candle_nn::loss::cross_entropy(&logits, &Tensor::new(targets.as_slice(), &Device::Cpu)?)? * ep.steps.len() as f64
 }

@@ -22,7 +22,9 @@ pub enum CheckpointError {
     Weights { path: PathBuf, message: String },
 }
 
-/// A loaded policy, its variables and where they came from.
+/// A loaded policy, its variables and where they came from. The policy is for
+/// inference: it is built over detached views of `vars` (the same storage) and frozen
+/// ([`Policy::freeze`]); train `vars` through a network of its own.
 pub struct Checkpoint {
     pub policy: Policy,
     pub vars: VarMap,
@@ -69,8 +71,15 @@ pub fn load(dir: &Path, dev: &Device) -> Result<Checkpoint, CheckpointError> {
     let bytes = std::fs::read(&weights).map_err(|e| io(&format!("policy.safetensors: {e}")))?;
     let sha256 = Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect();
     let vars = VarMap::new();
-    let policy = Policy::new(config, VarBuilder::from_varmap(&vars, candle::DType::F32, dev)).map_err(|e| CheckpointError::Weights { path: path.clone(), message: e.to_string() })?;
+    let weights_err = |e: candle::Error| CheckpointError::Weights { path: path.clone(), message: e.to_string() };
+    Policy::new(config.clone(), VarBuilder::from_varmap(&vars, candle::DType::F32, dev)).map_err(weights_err)?;
     set_weights(dir, &bytes, &vars, dev)?;
+    // A loaded checkpoint is run, not trained (`train --init` uses `load_weights_into`):
+    // its network is built over plain tensors, so candle records no backward graph, and
+    // the encoder's weights are stacked once.
+    let plain = vars.data().lock().expect("variable map lock poisoned").iter().map(|(name, var)| (name.clone(), var.as_tensor().detach())).collect();
+    let mut policy = Policy::new(config, VarBuilder::from_tensors(plain, candle::DType::F32, dev)).map_err(weights_err)?;
+    policy.freeze().map_err(weights_err)?;
     Ok(Checkpoint { policy, vars, dir: path, sha256, training: json.get("training").cloned().unwrap_or(Value::Null) })
 }
 

@@ -50,15 +50,15 @@ pub struct Gafn {
     kappa: f64,
 }
 
-/// What GAFN computed, for inspection and tests.
+/// What GAFN computed over a batch of `B` samples, for inspection and tests.
 pub struct GafnOut {
-    /// `(1, out)`.
+    /// `(B, out)`.
     pub fused: Tensor,
-    /// λ, `(cells, width)`.
+    /// λ, `(B, cells, width)`.
     pub gate: Tensor,
-    /// α_t, `(cells, 1)`.
+    /// α_t, `(B, cells, 1)`.
     pub alignment: Tensor,
-    /// Attention weights, `(cells, tokens)`.
+    /// Attention weights, `(B, cells, tokens)`.
     pub attention: Tensor,
 }
 
@@ -81,33 +81,34 @@ impl Gafn {
         })
     }
 
-    /// λ = σ(MLP([F_v; F_a; E_w; α_t]))·(1 − η·σ(κ·α_t)), `(cells, width)`, from the
-    /// projected `f_v`, `f_a` (`(cells, width)`), `e` (`(1, width)`) and `alignment` (`(cells, 1)`).
+    /// λ = σ(MLP([F_v; F_a; E_w; α_t]))·(1 − η·σ(κ·α_t)), `([B,] cells, width)`, from
+    /// the projected `f_v`, `f_a` (`([B,] cells, width)`), `e` (`([B,] 1, width)`) and
+    /// `alignment` (`([B,] cells, 1)`).
     pub fn gate(&self, f_v: &Tensor, f_a: &Tensor, e: &Tensor, alignment: &Tensor) -> Result<Tensor> {
-        let cells = f_v.dim(0)?;
-        let gate_in = Tensor::cat(&[f_v, f_a, &e.broadcast_as((cells, self.width))?.contiguous()?, alignment], D::Minus1)?;
+        let gate_in = Tensor::cat(&[f_v, f_a, &e.broadcast_as(f_v.shape())?.contiguous()?, alignment], D::Minus1)?;
         let raw = candle_nn::ops::sigmoid(&self.gate2.forward(&self.gate1.forward(&gate_in)?.relu()?)?)?;
         raw.broadcast_mul(&damping(alignment, self.eta, self.kappa)?)
     }
 
-    /// `visual`: `(cells, visual_dim)`; `tokens`: `(k, token_dim)`; `e_w`: `(1, e_w_dim)`.
+    /// `visual`: `(B, cells, visual_dim)`; `tokens`: `(B, k, token_dim)`; `e_w`: `(B, e_w_dim)`.
     pub fn forward(&self, visual: &Tensor, tokens: &Tensor, e_w: &Tensor) -> Result<GafnOut> {
-        let f_v = self.visual.forward(visual)?; // (cells, w)
-        let e = self.e_w.forward(e_w)?; // (1, w)
+        let b = visual.dim(0)?;
+        let f_v = self.visual.forward(visual)?; // (B, cells, w)
+        let e = self.e_w.forward(e_w)?.unsqueeze(1)?; // (B, 1, w)
         let q = self.q.forward(&f_v)?;
         let k = self.k.forward(tokens)?;
         let v = self.v.forward(tokens)?;
         // `softmax`, not the fused `softmax_last_dim`, which has no backward pass.
-        let attention = candle_nn::ops::softmax(&(q.matmul(&k.t()?)? / (self.width as f64).sqrt())?, D::Minus1)?; // (cells, k)
-        let f_a = attention.matmul(&v)?; // (cells, w)
+        let attention = candle_nn::ops::softmax(&(q.matmul(&k.t()?)? / (self.width as f64).sqrt())?, D::Minus1)?; // (B, cells, k)
+        let f_a = attention.matmul(&v)?; // (B, cells, w)
         // α_t = cos(F_v_t, E_w).
         let dot = f_v.broadcast_mul(&e)?.sum_keepdim(D::Minus1)?;
         let norms = f_v.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?.broadcast_mul(&e.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?)?;
-        let alignment = (dot / (norms + 1e-6)?)?; // (cells, 1)
+        let alignment = (dot / (norms + 1e-6)?)?; // (B, cells, 1)
         let gate = self.gate(&f_v, &f_a, &e, &alignment)?;
         let one_minus = (1.0 - &gate)?;
         let fused = ((&gate * &f_v)? + (one_minus * &f_a)?)?;
-        let fused = self.out.forward(&self.squeeze.forward(&fused)?.flatten_all()?.unsqueeze(0)?)?;
+        let fused = self.out.forward(&self.squeeze.forward(&fused)?.reshape((b, ()))?)?;
         Ok(GafnOut { fused, gate, alignment, attention })
     }
 }

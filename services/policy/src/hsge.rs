@@ -8,6 +8,23 @@
 //! nodes, `h̃_v = h_v + α_v·x_w`; level-wise mean pooling; the three pools concatenated
 //! and an MLP give the 64-D E_w. GAFN attends over four tokens: the three level pools and
 //! the waypoint's own projection.
+//!
+//! **One pass for every level and every sample.** The three level encoders and a whole
+//! batch of graphs run as a handful of batched matrix products: graphs are padded to
+//! the batch's largest, the levels' weights are stacked (`(levels, in, out)`), and the
+//! relations are folded into one product with the adjacency laid out as
+//! `(node, relation × node)`. The per-module layout of the weights (and so the
+//! checkpoint's `vb.pp` names) is unchanged; [`Hsge::freeze`] stacks them once for a
+//! network that will not be trained further, otherwise they are stacked per call so
+//! gradients reach every variable.
+//!
+//! **The waypoint attention, in closed form.** Under mean pooling the attention term
+//! sums to the same thing whatever the weights are: `mean_v(h_v + α_v·x_w) = mean_v(h_v)
+//! + x_w/n` because `Σ_v α_v = 1`. So the pool is computed as that, exactly, without the
+//! softmax (a test checks the encoder against the formulas written out with the explicit
+//! softmax). The paper's attention would only matter if the pooling were weighted by
+//! it; we keep the paper's pooling, so E_w depends on the waypoint through `x_w/n` and
+//! GAFN's waypoint token.
 
 use candle::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::{linear, linear_no_bias, Linear, VarBuilder};
@@ -17,6 +34,8 @@ use crate::input::{GraphInput, WaypointInput};
 
 /// Relation types an R-GCN layer has weights for.
 pub const RELATIONS: usize = 3;
+/// Levels of the hierarchy, each with its own encoder.
+pub const LEVELS: usize = 3;
 
 fn relation_index(r: Relation) -> usize {
     match r {
@@ -26,26 +45,35 @@ fn relation_index(r: Relation) -> usize {
     }
 }
 
-/// Row-normalized adjacency per relation, `(RELATIONS, n, n)`: row i averages i's
-/// neighbours under that relation.
+fn level_index(l: Level) -> usize {
+    Level::ALL.iter().position(|&x| x == l).expect("a level of Level::ALL")
+}
+
+/// Row-normalized adjacency of one graph padded to `n` nodes, laid out `(n, RELATIONS·n)`:
+/// row `i`, block `r` averages i's neighbours under relation `r`. Edges deliver `from`'s
+/// state to `to`; self edges are dropped (the self loop has its own weight).
+pub fn adjacency_rows(g: &GraphInput, n: usize) -> Vec<f32> {
+    let width = RELATIONS * n;
+    let mut a = vec![0f32; n * width];
+    let real = g.nodes.len().min(n);
+    for &(from, to, r) in &g.edges {
+        if from < real && to < real && from != to {
+            a[to * width + relation_index(r) * n + from] = 1.0;
+        }
+    }
+    for row in a.chunks_mut(n) {
+        let deg: f32 = row.iter().sum();
+        if deg > 0.0 {
+            row.iter_mut().for_each(|v| *v /= deg);
+        }
+    }
+    a
+}
+
+/// [`adjacency_rows`] of one unpadded graph as a tensor, `(n, RELATIONS·n)`.
 pub fn adjacency(g: &GraphInput, dev: &Device) -> Result<Tensor> {
     let n = g.nodes.len();
-    let mut a = vec![0f32; RELATIONS * n * n];
-    for &(from, to, r) in &g.edges {
-        if from < n && to < n && from != to {
-            a[relation_index(r) * n * n + to * n + from] = 1.0;
-        }
-    }
-    for r in 0..RELATIONS {
-        for i in 0..n {
-            let row = &mut a[r * n * n + i * n..r * n * n + (i + 1) * n];
-            let deg: f32 = row.iter().sum();
-            if deg > 0.0 {
-                row.iter_mut().for_each(|v| *v /= deg);
-            }
-        }
-    }
-    Tensor::from_vec(a, (RELATIONS, n, n), dev)
+    Tensor::from_vec(adjacency_rows(g, n), (n, RELATIONS * n), dev)
 }
 
 /// LayerNorm from differentiable primitives. candle-nn's `LayerNorm` takes a fused
@@ -59,13 +87,14 @@ impl Norm {
     pub fn new(dim: usize, vb: VarBuilder) -> Result<Self> {
         Ok(Norm { weight: vb.get_with_hints(dim, "weight", candle_nn::Init::Const(1.0))?, bias: vb.get_with_hints(dim, "bias", candle_nn::Init::Const(0.0))? })
     }
+}
 
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let mean = x.mean_keepdim(D::Minus1)?;
-        let centred = x.broadcast_sub(&mean)?;
-        let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
-        centred.broadcast_div(&(var + 1e-5)?.sqrt()?)?.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)
-    }
+/// Normalizes the last dimension and applies `weight`/`bias` (broadcast from the left).
+fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    let mean = x.mean_keepdim(D::Minus1)?;
+    let centred = x.broadcast_sub(&mean)?;
+    let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
+    centred.broadcast_div(&(var + 1e-5)?.sqrt()?)?.broadcast_mul(weight)?.broadcast_add(bias)
 }
 
 /// One R-GCN layer: `m_i = W_self·h_i + b + Σ_r W_r · mean_{j ∈ N_r(i)} h_j`, then
@@ -82,17 +111,65 @@ impl RgcnLayer {
         Ok(RgcnLayer { relations, self_loop: linear(dim, dim, vb.pp("self"))?, norm: Norm::new(dim, vb.pp("norm"))? })
     }
 
-    /// The messages `m`, before normalization: `h` is `(n, dim)`, `adj` from [`adjacency`].
-    pub fn messages(&self, h: &Tensor, adj: &Tensor) -> Result<Tensor> {
-        let mut m = self.self_loop.forward(h)?;
-        for (r, w) in self.relations.iter().enumerate() {
-            m = (m + adj.get(r)?.matmul(&w.forward(h)?)?)?;
+    /// `[W_selfᵀ | W_0ᵀ | W_1ᵀ | W_2ᵀ]`, `(dim, (1 + RELATIONS)·dim)`.
+    fn stacked(&self) -> Result<Tensor> {
+        let mut parts = vec![self.self_loop.weight().t()?];
+        for w in &self.relations {
+            parts.push(w.weight().t()?);
         }
-        Ok(m)
+        Tensor::cat(&parts, 1)
     }
 
-    pub fn forward(&self, h: &Tensor, adj: &Tensor, dropout: f32, train: bool) -> Result<Tensor> {
-        let out = self.norm.forward(&self.messages(h, adj)?)?.relu()?;
+    fn bias(&self) -> Result<Tensor> {
+        self.self_loop.bias().cloned().ok_or_else(|| candle::Error::Msg("R-GCN self loop without a bias".into()))
+    }
+
+    /// The messages `m`, before normalization, of one graph: `h` is `(n, dim)`, `adj`
+    /// from [`adjacency`]. The same computation the encoder runs, for one level.
+    pub fn messages(&self, h: &Tensor, adj: &Tensor) -> Result<Tensor> {
+        let (n, dim) = h.dims2()?;
+        let w = Stack { weight: self.stacked()?.unsqueeze(0)?, bias: self.bias()?.reshape((1, 1, dim))?, norm_w: self.norm.weight.clone(), norm_b: self.norm.bias.clone() };
+        w.messages(&h.unsqueeze(0)?, &adj.unsqueeze(0)?, 1, n)?.squeeze(0)
+    }
+}
+
+/// One R-GCN depth of all levels' encoders, weights stacked over the levels.
+struct Stack {
+    /// `(levels, dim, (1 + RELATIONS)·dim)`.
+    weight: Tensor,
+    /// Self-loop bias, LayerNorm weight and bias, each `(levels, 1, dim)`.
+    bias: Tensor,
+    norm_w: Tensor,
+    norm_b: Tensor,
+}
+
+impl Stack {
+    fn of(layers: &[&RgcnLayer]) -> Result<Self> {
+        let dim = layers[0].norm.weight.dim(0)?;
+        let each = |f: &dyn Fn(&RgcnLayer) -> Result<Tensor>| -> Result<Tensor> { Tensor::stack(&layers.iter().map(|l| f(l)).collect::<Result<Vec<_>>>()?, 0) };
+        Ok(Stack {
+            weight: each(&|l| l.stacked())?,
+            bias: each(&|l| l.bias()?.reshape((1, dim)))?,
+            norm_w: each(&|l| l.norm.weight.reshape((1, dim)))?,
+            norm_b: each(&|l| l.norm.bias.reshape((1, dim)))?,
+        })
+    }
+
+    /// `h`: `(levels, batch·n, dim)`; `adj`: `(batch, n, RELATIONS·n)`. Returns the
+    /// messages, `(levels, batch·n, dim)`.
+    fn messages(&self, h: &Tensor, adj: &Tensor, batch: usize, n: usize) -> Result<Tensor> {
+        let (levels, _, dim) = h.dims3()?;
+        let hw = h.matmul(&self.weight)?; // (L, B·n, (1+R)·dim)
+        let own = hw.narrow(2, 0, dim)?.broadcast_add(&self.bias)?;
+        // Each neighbour's transformed state, arranged (B, R·n, L·dim) so that one
+        // product with the adjacency sums over relations and neighbours at once.
+        let rel = hw.narrow(2, dim, RELATIONS * dim)?.contiguous()?.reshape((levels, batch, n, RELATIONS, dim))?.permute((1, 3, 2, 0, 4))?.contiguous()?.reshape((batch, RELATIONS * n, levels * dim))?;
+        let heard = adj.matmul(&rel)?.reshape((batch, n, levels, dim))?.permute((2, 0, 1, 3))?.contiguous()?.reshape((levels, batch * n, dim))?;
+        own + heard
+    }
+
+    fn forward(&self, h: &Tensor, adj: &Tensor, batch: usize, n: usize, dropout: f32, train: bool) -> Result<Tensor> {
+        let out = layer_norm(&self.messages(h, adj, batch, n)?, &self.norm_w, &self.norm_b)?.relu()?;
         if train && dropout > 0.0 { candle_nn::ops::dropout(&out, dropout) } else { Ok(out) }
     }
 }
@@ -111,21 +188,22 @@ impl LevelEncoder {
             residual: linear_no_bias(in_dim, hidden, vb.pp("residual"))?,
         })
     }
-
-    fn forward(&self, x: &Tensor, adj: &Tensor, dropout: f32, train: bool) -> Result<Tensor> {
-        let mut h = self.input.forward(x)?;
-        for l in &self.layers {
-            h = l.forward(&h, adj, dropout, train)?;
-        }
-        h + self.residual.forward(x)?
-    }
 }
 
-/// HSGE's output.
+/// The levels' weights stacked for the one-pass forward.
+struct Stacked {
+    /// `[W_inᵀ per level | W_resᵀ per level]`, `(in, 2·levels·hidden)`, and the input
+    /// bias, `(levels·hidden)`.
+    input: Tensor,
+    input_bias: Tensor,
+    depths: Vec<Stack>,
+}
+
+/// HSGE's output over a batch of `B` graphs.
 pub struct HsgeOut {
-    /// E_w, `(1, out)`.
+    /// E_w, `(B, out)`.
     pub e_w: Tensor,
-    /// Keys/values for GAFN, `(4, hidden)`: object, group and room pools, the waypoint.
+    /// Keys/values for GAFN, `(B, 4, hidden)`: object, group and room pools, the waypoint.
     pub tokens: Tensor,
 }
 
@@ -137,51 +215,94 @@ pub struct Hsge {
     mlp2: Linear,
     hidden: usize,
     dropout: f32,
+    frozen: Option<Stacked>,
 }
 
 impl Hsge {
     pub fn new(in_dim: usize, hidden: usize, depth: usize, out: usize, dropout: f32, vb: VarBuilder) -> Result<Self> {
         Ok(Hsge {
-            levels: Level::ALL.iter().enumerate().map(|(i, _)| LevelEncoder::new(in_dim, hidden, depth, vb.pp(format!("level{i}")))).collect::<Result<_>>()?,
+            levels: (0..LEVELS).map(|i| LevelEncoder::new(in_dim, hidden, depth, vb.pp(format!("level{i}")))).collect::<Result<_>>()?,
             waypoint: linear(in_dim, hidden, vb.pp("waypoint"))?,
-            mlp1: linear(3 * hidden, hidden, vb.pp("mlp1"))?,
+            mlp1: linear(LEVELS * hidden, hidden, vb.pp("mlp1"))?,
             mlp2: linear(hidden, out, vb.pp("mlp2"))?,
             hidden,
             dropout,
+            frozen: None,
         })
     }
 
-    pub fn forward(&self, g: &GraphInput, w: &WaypointInput, dev: &Device, train: bool) -> Result<HsgeOut> {
-        let x_w = self.waypoint.forward(&Tensor::new(w.x.as_slice(), dev)?.unsqueeze(0)?)?; // (1, hidden)
-        let mut pools = Vec::with_capacity(3);
-        if g.nodes.is_empty() {
-            for _ in 0..3 {
-                pools.push(Tensor::zeros((1, self.hidden), DType::F32, dev)?);
-            }
-        } else {
-            let in_dim = g.nodes[0].x.len();
-            let flat: Vec<f32> = g.nodes.iter().flat_map(|n| n.x.iter().copied()).collect();
-            let x = Tensor::from_vec(flat, (g.nodes.len(), in_dim), dev)?;
-            let adj = adjacency(g, dev)?;
-            for (li, level) in Level::ALL.iter().enumerate() {
-                let idx: Vec<u32> = g.nodes.iter().enumerate().filter(|(_, n)| n.level == *level).map(|(i, _)| i as u32).collect();
-                if idx.is_empty() {
-                    pools.push(Tensor::zeros((1, self.hidden), DType::F32, dev)?);
-                    continue;
-                }
-                let h = self.levels[li].forward(&x, &adj, self.dropout, train)?;
-                let h = h.index_select(&Tensor::new(idx.as_slice(), dev)?, 0)?; // (n_l, hidden)
-                // α_v ∝ exp(x_wᵀ h_v), scaled by √d to keep the softmax out of saturation.
-                let scores = (h.matmul(&x_w.t()?)? / (self.hidden as f64).sqrt())?; // (n_l, 1)
-                let alpha = candle_nn::ops::softmax(&scores, 0)?;
-                let h_tilde = h.broadcast_add(&alpha.broadcast_mul(&x_w)?)?;
-                pools.push(h_tilde.mean_keepdim(0)?);
-            }
+    fn stacked(&self) -> Result<Stacked> {
+        let mut input: Vec<Tensor> = self.levels.iter().map(|l| l.input.weight().t()).collect::<Result<_>>()?;
+        for l in &self.levels {
+            input.push(l.residual.weight().t()?);
         }
-        let cat = Tensor::cat(&pools, D::Minus1)?; // (1, 3·hidden)
-        let e_w = self.mlp2.forward(&self.mlp1.forward(&cat)?.relu()?)?;
-        let mut toks = pools;
-        toks.push(x_w);
-        Ok(HsgeOut { e_w, tokens: Tensor::cat(&toks, 0)? })
+        let bias = self.levels.iter().map(|l| l.input.bias().cloned().ok_or_else(|| candle::Error::Msg("HSGE input without a bias".into()))).collect::<Result<Vec<_>>>()?;
+        let depths = (0..self.levels[0].layers.len()).map(|d| Stack::of(&self.levels.iter().map(|l| &l.layers[d]).collect::<Vec<_>>())).collect::<Result<_>>()?;
+        Ok(Stacked { input: Tensor::cat(&input, 1)?, input_bias: Tensor::cat(&bias, 0)?, depths })
+    }
+
+    /// Stacks the weights once, for a network that will not be trained further (a
+    /// loaded checkpoint). Changing the variables afterwards would not reach the encoder.
+    pub fn freeze(&mut self) -> Result<()> {
+        self.frozen = Some(self.stacked()?);
+        Ok(())
+    }
+
+    /// One graph and its waypoint: E_w `(1, out)` and the tokens `(1, 4, hidden)`.
+    pub fn forward(&self, g: &GraphInput, w: &WaypointInput, dev: &Device, train: bool) -> Result<HsgeOut> {
+        self.forward_batch(&[g], &[w], dev, train)
+    }
+
+    /// Many graphs, each with its waypoint, in one pass (graphs padded to the largest).
+    pub fn forward_batch(&self, graphs: &[&GraphInput], waypoints: &[&WaypointInput], dev: &Device, train: bool) -> Result<HsgeOut> {
+        let (b, hid) = (graphs.len(), self.hidden);
+        if b == 0 || waypoints.len() != b {
+            candle::bail!("HSGE over {} graphs and {} waypoints", b, waypoints.len());
+        }
+        let in_dim = waypoints[0].x.len();
+        let wx: Vec<f32> = waypoints.iter().flat_map(|w| w.x.iter().copied()).collect();
+        let x_w = self.waypoint.forward(&Tensor::from_vec(wx, (b, in_dim), dev)?)?; // (B, hidden)
+        // Padded to n ≥ 1 so that an empty graph still has a (masked-out) row.
+        let n = graphs.iter().map(|g| g.nodes.len()).max().unwrap_or(0).max(1);
+        let (mut x, mut adj, mut mask) = (vec![0f32; b * n * in_dim], Vec::with_capacity(b * n * RELATIONS * n), vec![0f32; LEVELS * b * n]);
+        for (s, g) in graphs.iter().enumerate() {
+            for (i, node) in g.nodes.iter().enumerate() {
+                if node.x.len() != in_dim {
+                    candle::bail!("a graph node has width {}, the waypoint {in_dim}", node.x.len());
+                }
+                x[(s * n + i) * in_dim..(s * n + i + 1) * in_dim].copy_from_slice(&node.x);
+                mask[(level_index(node.level) * b + s) * n + i] = 1.0;
+            }
+            adj.extend(adjacency_rows(g, n));
+        }
+        let x = Tensor::from_vec(x, (b * n, in_dim), dev)?;
+        let adj = Tensor::from_vec(adj, (b, n, RELATIONS * n), dev)?;
+        let mask = Tensor::from_vec(mask, (LEVELS, b, n, 1), dev)?;
+        let fresh;
+        let st = match &self.frozen {
+            Some(s) => s,
+            None => {
+                fresh = self.stacked()?;
+                &fresh
+            }
+        };
+        // Every level's input projection and residual in one product.
+        let xw = x.matmul(&st.input)?; // (B·n, 2·L·hidden)
+        let to_levels = |t: Tensor| -> Result<Tensor> { t.reshape((b * n, LEVELS, hid))?.transpose(0, 1)?.contiguous() };
+        let mut h = to_levels(xw.narrow(1, 0, LEVELS * hid)?.broadcast_add(&st.input_bias)?)?; // (L, B·n, hidden)
+        let residual = to_levels(xw.narrow(1, LEVELS * hid, LEVELS * hid)?)?;
+        for depth in &st.depths {
+            h = depth.forward(&h, &adj, b, n, self.dropout, train)?;
+        }
+        let h = (h + residual)?.reshape((LEVELS, b, n, hid))?;
+        // Pool each level over its own nodes: mean_v(h_v + α_v·x_w) = mean_v(h_v) + x_w/n_l
+        // (module doc); a level with no nodes pools to zero.
+        let count = mask.sum(2)?; // (L, B, 1)
+        let inv = count.ge(1.0)?.to_dtype(DType::F32)?.broadcast_div(&count.maximum(1.0)?)?;
+        let pools = (h.broadcast_mul(&mask)?.sum(2)?.broadcast_mul(&inv)? + inv.broadcast_mul(&x_w.unsqueeze(0)?)?)?; // (L, B, hidden)
+        let pools = pools.transpose(0, 1)?.contiguous()?; // (B, L, hidden)
+        let e_w = self.mlp2.forward(&self.mlp1.forward(&pools.reshape((b, LEVELS * hid))?)?.relu()?)?;
+        let tokens = Tensor::cat(&[&pools, &x_w.unsqueeze(1)?], 1)?;
+        Ok(HsgeOut { e_w, tokens })
     }
 }

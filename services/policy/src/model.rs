@@ -159,25 +159,41 @@ impl Policy {
     /// The LSTM's input for one step, `(1, fused + e_w)`: HSGE and GAFN (or their
     /// ablation stand-ins) over one sample. `visual` is F_v, `CELLS × visual_dim`, row-major.
     pub fn features(&self, visual: &[f32], graph: &GraphInput, waypoint: &WaypointInput, train: bool) -> Result<Tensor> {
+        self.features_batch(&[(visual, graph, waypoint)], train)
+    }
+
+    /// The LSTM's inputs for many samples at once, `(B, fused + e_w)`: the encoders run
+    /// once over the whole batch (graphs padded to the largest).
+    pub fn features_batch(&self, inputs: &[(&[f32], &GraphInput, &WaypointInput)], train: bool) -> Result<Tensor> {
         let c = &self.config;
-        if visual.len() != CELLS * c.visual_dim() {
-            candle::bail!("visual has {} values, expected {} × {}", visual.len(), CELLS, c.visual_dim());
+        let b = inputs.len();
+        if b == 0 {
+            candle::bail!("features of an empty batch");
         }
-        if waypoint.x.len() != c.node_dim() {
-            candle::bail!("waypoint has width {}, expected {}", waypoint.x.len(), c.node_dim());
+        for (visual, graph, waypoint) in inputs {
+            if visual.len() != CELLS * c.visual_dim() {
+                candle::bail!("visual has {} values, expected {} × {}", visual.len(), CELLS, c.visual_dim());
+            }
+            if waypoint.x.len() != c.node_dim() {
+                candle::bail!("waypoint has width {}, expected {}", waypoint.x.len(), c.node_dim());
+            }
+            if let Some(n) = graph.nodes.iter().find(|n| n.x.len() != c.node_dim()) {
+                candle::bail!("a graph node has width {}, expected {}", n.x.len(), c.node_dim());
+            }
         }
-        if let Some(n) = graph.nodes.iter().find(|n| n.x.len() != c.node_dim()) {
-            candle::bail!("a graph node has width {}, expected {}", n.x.len(), c.node_dim());
-        }
-        let f_v = Tensor::from_slice(visual, (CELLS, c.visual_dim()), &self.dev)?;
+        let visual: Vec<f32> = inputs.iter().flat_map(|(v, _, _)| v.iter().copied()).collect();
+        let f_v = Tensor::from_vec(visual, (b, CELLS, c.visual_dim()), &self.dev)?;
+        let waypoints: Vec<&WaypointInput> = inputs.iter().map(|(_, _, w)| *w).collect();
         let (e_w, tokens) = match (&self.hsge, &self.waypoint_only, &self.null_token) {
             (Some(h), _, _) => {
-                let o = h.forward(graph, waypoint, &self.dev, train)?;
+                let graphs: Vec<&GraphInput> = inputs.iter().map(|(_, g, _)| *g).collect();
+                let o = h.forward_batch(&graphs, &waypoints, &self.dev, train)?;
                 (o.e_w, o.tokens)
             }
             (None, Some(w), Some(null)) => {
-                let x = w.forward(&Tensor::new(waypoint.x.as_slice(), &self.dev)?.unsqueeze(0)?)?;
-                let toks = Tensor::cat(&[&x, null], 0)?;
+                let wx: Vec<f32> = waypoints.iter().flat_map(|w| w.x.iter().copied()).collect();
+                let x = w.forward(&Tensor::from_vec(wx, (b, c.node_dim()), &self.dev)?)?; // (B, hidden)
+                let toks = Tensor::cat(&[&x.unsqueeze(1)?, &null.unsqueeze(0)?.broadcast_as((b, 1, c.hidden))?.contiguous()?], 1)?;
                 (x, toks)
             }
             _ => candle::bail!("policy built without an encoder"),
@@ -185,7 +201,7 @@ impl Policy {
         let fused = match (&self.gafn, &self.concat) {
             (Some(g), _) => g.forward(&f_v, &tokens, &e_w)?.fused,
             (None, Some((vis, out))) => {
-                let v = vis.forward(&f_v)?.flatten_all()?.unsqueeze(0)?;
+                let v = vis.forward(&f_v)?.reshape((b, ()))?;
                 out.forward(&Tensor::cat(&[&v, &e_w], D::Minus1)?)?
             }
             _ => candle::bail!("policy built without a fusion"),
@@ -193,9 +209,35 @@ impl Policy {
         Tensor::cat(&[&fused, &e_w], D::Minus1)
     }
 
+    /// Stacks the encoder's weights once: for a network that will only be run (a loaded
+    /// checkpoint). Training a frozen network would not reach its graph encoder.
+    pub fn freeze(&mut self) -> Result<()> {
+        match &mut self.hsge {
+            Some(h) => h.freeze(),
+            None => Ok(()),
+        }
+    }
+
+    /// Unrolls the recurrent core over one episode's precomputed inputs `x`, `(T, fused +
+    /// e_w)`, from `state`, for training: the logits `(T, 6)`, the values `(T, 1)` and the
+    /// final state, all differentiable.
+    pub fn unroll(&self, x: &Tensor, state: &Recurrent) -> Result<(Tensor, Tensor, Recurrent)> {
+        let mut state = state.clone();
+        let (mut logits, mut values) = (Vec::new(), Vec::new());
+        for t in 0..x.dim(0)? {
+            let out = self.core(&x.narrow(0, t, 1)?, &[&state], true)?.remove(0);
+            logits.push(out.logits);
+            values.push(out.value);
+            state = out.state;
+        }
+        Ok((Tensor::cat(&logits, 0)?, Tensor::cat(&values, 0)?, state))
+    }
+
     /// The recurrent core and the heads over a batch: `x` is `(B, fused + e_w)`, one
     /// state per row (each `(1, lstm)`).
-    fn core(&self, x: &Tensor, states: &[&Recurrent]) -> Result<Vec<StepOut>> {
+    /// Outside training the outputs are detached: a state carried from step to step
+    /// would otherwise keep every earlier step's backward graph alive.
+    fn core(&self, x: &Tensor, states: &[&Recurrent], train: bool) -> Result<Vec<StepOut>> {
         let stack = |layer: usize, h: bool| -> Result<Tensor> {
             let parts: Vec<&Tensor> = states.iter().map(|s| if h { &s.layers[layer].h } else { &s.layers[layer].c }).collect();
             Tensor::cat(&parts, 0)
@@ -207,7 +249,10 @@ impl Policy {
         let (logits, value) = (self.pi.forward(&s1.h)?, self.v.forward(&s1.h)?);
         (0..states.len())
             .map(|i| {
-                let row = |t: &Tensor| t.narrow(0, i, 1);
+                let row = |t: &Tensor| -> Result<Tensor> {
+                    let r = t.narrow(0, i, 1)?;
+                    Ok(if train { r } else { r.detach() })
+                };
                 Ok(StepOut {
                     logits: row(&logits)?,
                     value: row(&value)?,
@@ -220,11 +265,10 @@ impl Policy {
     /// One control step of one episode.
     pub fn step(&self, visual: &[f32], graph: &GraphInput, waypoint: &WaypointInput, state: &Recurrent, train: bool) -> Result<StepOut> {
         let x = self.features(visual, graph, waypoint, train)?;
-        Ok(self.core(&x, &[state])?.remove(0))
+        Ok(self.core(&x, &[state], train)?.remove(0))
     }
 
-    /// One step of many episodes: the encoders per sample, the LSTM and heads once over
-    /// the batch (inference; dropout off).
+    /// One step of many episodes, everything batched (inference; dropout off).
     pub fn step_batch(&self, inputs: &[(&[f32], &GraphInput, &WaypointInput)], states: &[&Recurrent]) -> Result<Vec<StepOut>> {
         if inputs.len() != states.len() {
             candle::bail!("{} inputs but {} states", inputs.len(), states.len());
@@ -232,8 +276,7 @@ impl Policy {
         if inputs.is_empty() {
             return Ok(Vec::new());
         }
-        let xs = inputs.iter().map(|(v, g, w)| self.features(v, g, w, false)).collect::<Result<Vec<_>>>()?;
-        self.core(&Tensor::cat(&xs, 0)?, states)
+        self.core(&self.features_batch(inputs, false)?, states, false)
     }
 
     /// A zero F_v of the right size (for tests and warm-up).

@@ -36,7 +36,7 @@ pub fn loop_bench(a: LoopBenchArgs) -> anyhow::Result<()> {
     let (net, weights) = crate::bench_policy::load_or_fresh(a.checkpoint.as_deref())?;
     let net = Arc::new(net);
     let sim = sim::SimulatorService::default();
-    let enc: Arc<dyn Embedder> = Arc::new(TextEncoder::load_default().context("loading MiniLM (run `sagenav models fetch`)")?);
+    let enc: Arc<dyn Embedder> = Arc::new(TextEncoder::load_warm().context("loading MiniLM (run `sagenav models fetch`)")?);
     let planner = Arc::new(a.planner.planner(enc.clone())?);
     let eps = orchestrator::stratified_subset(&orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED)?, a.episodes);
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
@@ -48,7 +48,7 @@ pub fn loop_bench(a: LoopBenchArgs) -> anyhow::Result<()> {
         ("down", Arc::new(Down) as Arc<dyn PlanSource>),
     ] {
         eprintln!("bench loop: inproc, planner {name}, {} episodes", eps.len());
-        let agent = SageNavAgent::new(net.clone(), enc.clone(), planner.clone(), Timing::Async(PlanWorker::spawn(source)), net.config.without, NoiseConfig::default_level(), false, orchestrator::DEFAULT_SEED);
+        let agent = SageNavAgent::new(net.clone(), enc.clone(), planner.clone(), Timing::Async(PlanWorker::spawn(source)), net.config.without, NoiseConfig::default_level(), false, orchestrator::DEFAULT_SEED).with_stage_times();
         rows.push(run(&rt, &sim, agent, &eps, "inproc", name)?);
     }
     // Over loopback gRPC: the simulator, the scene graph (with perception), the planner
@@ -81,7 +81,8 @@ pub fn loop_bench(a: LoopBenchArgs) -> anyhow::Result<()> {
         let remote = RemotePlanner::connect(if name == "down" { format!("http://{dead}") } else { planner_addr.clone() }.as_str(), deadline)?;
         let source: Arc<dyn PlanSource> = if name == "slow" { Arc::new(Slow(remote, Duration::from_millis(a.slow_ms))) } else { Arc::new(remote) };
         let agent = SageNavAgent::with_policy(PolicyHandle::Remote(RemotePolicy::new(&policy_addr, deadline)), enc.clone(), planner.clone(), Timing::Async(PlanWorker::spawn(source)), net.config.without, NoiseConfig::default_level(), false, orchestrator::DEFAULT_SEED)
-            .with_graph_server(GraphServer::new(&graph_addr, deadline));
+            .with_graph_server(GraphServer::new(&graph_addr, deadline))
+            .with_stage_times();
         rows.push(run(&rt, &remote_sim, agent, &eps, "grpc", name)?);
     }
     let _ = stop.send(true);
@@ -90,11 +91,12 @@ pub fn loop_bench(a: LoopBenchArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string(&json!({ "setup": setup, "results": rows }))?);
     } else {
         println!("control loop, one step = observe + perceive + act + simulate: {setup}\n");
-        println!("| transport | planner | p50 ms | p99 ms | steps | steps with a plan | plans applied / failed | LLM calls |\n|---|---|---|---|---|---|---|---|");
+        println!("| transport | planner | p50 ms | p99 ms | observe / perceive / act / simulate p50 ms | steps | steps with a plan | plans applied / failed | LLM calls |\n|---|---|---|---|---|---|---|---|---|");
         for r in &rows {
+            let st = |k: &str| r["stages"][k]["p50_ms"].to_string();
             println!(
-                "| {} | {} | {} | {} | {} | {} | {} / {} | {} |",
-                r["transport"].as_str().unwrap_or(""), r["planner"].as_str().unwrap_or(""), r["p50_ms"], r["p99_ms"], r["steps"], r["steps_with_a_plan"], r["plans_applied"], r["plans_failed"], r["llm_invocations"]
+                "| {} | {} | {} | {} | {} / {} / {} / {} | {} | {} | {} / {} | {} |",
+                r["transport"].as_str().unwrap_or(""), r["planner"].as_str().unwrap_or(""), r["p50_ms"], r["p99_ms"], st("observe"), st("perceive"), st("act"), st("simulate"), r["steps"], r["steps_with_a_plan"], r["plans_applied"], r["plans_failed"], r["llm_invocations"]
             );
         }
     }
@@ -114,6 +116,21 @@ fn run(rt: &tokio::runtime::Runtime, sim: &dyn domain::Simulator, mut agent: Sag
         policy: None,
     };
     let report = rt.block_on(evaluate(sim, &mut agent, eps, options, |_, _| {}))?;
+    // Where the steps' time went; the simulator's step is what the agent's act leaves.
+    let stages = agent.stage_times();
+    anyhow::ensure!(stages.len() == report.step_latency_ms.len(), "{} stage records for {} steps", stages.len(), report.step_latency_ms.len());
+    let summary = |f: &dyn Fn(usize) -> f64| -> serde_json::Value {
+        let mut v: Vec<f64> = (0..stages.len()).map(f).collect();
+        v.sort_by(f64::total_cmp);
+        let r = |q| (orchestrator::eval::percentile(&v, q) * 1000.0).round() / 1000.0;
+        json!({ "p50_ms": r(0.5), "p99_ms": r(0.99) })
+    };
+    let stage_json = json!({
+        "observe": summary(&|i| stages[i].observe_ms),
+        "perceive": summary(&|i| stages[i].perceive_ms),
+        "act": summary(&|i| stages[i].act_ms),
+        "simulate": summary(&|i| report.step_latency_ms[i] - stages[i].observe_ms - stages[i].perceive_ms - stages[i].act_ms),
+    });
     let mut lat = report.step_latency_ms.clone();
     lat.sort_by(f64::total_cmp);
     let plans: Vec<&orchestrator::PlanRecord> = report.traces.iter().flatten().flat_map(|t| &t.plans).collect();
@@ -129,5 +146,6 @@ fn run(rt: &tokio::runtime::Runtime, sim: &dyn domain::Simulator, mut agent: Sag
         "plans_applied": plans.iter().filter(|p| p.applied_at.is_some()).count(),
         "plans_failed": plans.iter().filter(|p| p.error.is_some()).count(),
         "llm_invocations": plans.iter().map(|p| p.llm_invocations).sum::<u32>(),
+        "stages": stage_json,
     }))
 }

@@ -217,7 +217,7 @@ pub fn run_eval(a: &EvalArgs, progress: bool) -> anyhow::Result<orchestrator::Ev
             let without = policy::Without::parse(&a.without).map_err(anyhow::Error::msg)?;
             let zero_shot = a.zero_shot;
             let noise_cfg = scenegraph::NoiseConfig::named(&a.noise).with_context(|| format!("--noise takes off or default, got {:?}", a.noise))?;
-            let enc: Arc<dyn scenegraph::Embedder> = Arc::new(scenegraph::TextEncoder::load_default().context("loading MiniLM (run `sagenav models fetch`)")?);
+            let enc: Arc<dyn scenegraph::Embedder> = Arc::new(scenegraph::TextEncoder::load_warm().context("loading MiniLM (run `sagenav models fetch`)")?);
             let deadline = std::time::Duration::from_secs(60);
             let planner: Arc<dyn orchestrator::PlanSource> = match &a.remote.planner_addr {
                 Some(addr) => Arc::new(orchestrator::remote::RemotePlanner::connect(addr, deadline)?),
@@ -384,14 +384,14 @@ pub fn serve(a: ServeArgs) -> anyhow::Result<()> {
                 sim::grpc::serve(listener, service, shutdown_signal()).await?;
             }
             ServiceKind::SceneGraph => {
-                let encoder: std::sync::Arc<dyn scenegraph::Embedder> = std::sync::Arc::new(scenegraph::TextEncoder::load_default()?);
+                let encoder: std::sync::Arc<dyn scenegraph::Embedder> = std::sync::Arc::new(scenegraph::TextEncoder::load_warm()?);
                 let config = scenegraph::GraphConfig::default();
                 let service = std::sync::Arc::new(scenegraph::GraphService::with_idle_timeout(encoder, config, std::time::Duration::from_secs(a.graph_idle_timeout_s)));
                 tracing::info!(%addr, "scene-graph serving (gRPC, health, reflection)");
                 scenegraph::grpc::serve(listener, service, config.min_observations, shutdown_signal()).await?;
             }
             ServiceKind::Planner => {
-                let encoder: std::sync::Arc<dyn scenegraph::Embedder> = std::sync::Arc::new(scenegraph::TextEncoder::load_default()?);
+                let encoder: std::sync::Arc<dyn scenegraph::Embedder> = std::sync::Arc::new(scenegraph::TextEncoder::load_warm()?);
                 let planner = std::sync::Arc::new(a.llm.planner(encoder)?);
                 tracing::info!(%addr, backend = planner.backend_name(), "planner serving (gRPC, health, reflection)");
                 planner::grpc::serve(listener, planner, shutdown_signal()).await?;

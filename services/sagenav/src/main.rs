@@ -37,6 +37,38 @@ fn apply_llm_threads(n: usize) {
     }
 }
 
+/// Fixes the thread count of candle's f32 matrix products (`RAYON_NUM_THREADS`, default
+/// 1). Unset, candle 0.11 recomputes it for every product by parsing `/proc/cpuinfo`
+/// (`num_cpus::get_physical`): that was half of a policy step. One thread, not the two
+/// cores, because the products here are small and the services share the cores: in
+/// `bench policy`, batch 1 in process took 1.30 ms p50 with one thread, 1.62–1.73 with
+/// two, 2.8 with the per-product lookup. The LLM's quantized kernels have their own
+/// budget (`--llm-threads`).
+#[allow(unsafe_code)]
+fn fix_matmul_threads() {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        // SAFETY: called at the top of `main`, before any thread exists that could read
+        // or write the environment concurrently.
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", "1") };
+    }
+}
+
+/// Keeps freed memory for reuse. glibc's malloc serves blocks over 128 KiB from fresh
+/// `mmap`s and unmaps them on free (and trims the heap's top), so every batched tensor
+/// was faulted in and zeroed by the kernel anew (1.2 M page faults in one `bench
+/// policy` run; 89 k with this). Raising both thresholds lets the steady state reuse
+/// what it freed.
+#[allow(unsafe_code)]
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: `mallopt` only sets allocator parameters; called at the top of `main`,
+    // before any other thread exists.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+    }
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Run the whole system in one process: episodes continuously, the dashboard and REST API.
@@ -68,6 +100,8 @@ enum Command {
 }
 
 fn main() -> anyhow::Result<()> {
+    keep_freed_memory();
+    fix_matmul_threads();
     let cli = Cli::parse();
     // Benchmarks start servers in process; their per-call log lines would bury the
     // figures, so by default a benchmark logs warnings only (RUST_LOG overrides).

@@ -71,7 +71,7 @@ pub fn up(a: UpArgs) -> anyhow::Result<()> {
             models::fetch_split(&cache, spec).with_context(|| format!("fetching {}", spec.name))?;
         }
     }
-    let enc: Arc<dyn Embedder> = Arc::new(TextEncoder::load_default().context("loading MiniLM")?);
+    let enc: Arc<dyn Embedder> = Arc::new(TextEncoder::load_warm().context("loading MiniLM")?);
     let deadline = std::time::Duration::from_millis(a.remote_deadline_ms);
     let dir = a.checkpoint.clone().unwrap_or_else(|| policy::checkpoint::default_dir(a.benchmark.name(), policy::Without::default(), false));
     // The policy: required when the continuous episodes are sage-nav's; otherwise

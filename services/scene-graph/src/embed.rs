@@ -40,6 +40,18 @@ impl TextEncoder {
         TextEncoder::load(&dir)
     }
 
+    /// [`TextEncoder::load_default`] with every category name already embedded, as
+    /// `embed` embeds it (one at a time, so the values are the same): a long-running
+    /// loop then never meets a cold cache, which cost a step 11–13 ms per new name —
+    /// the p99 of the first `bench loop` condition was 59 ms from that alone.
+    pub fn load_warm() -> Result<TextEncoder> {
+        let enc = TextEncoder::load_default()?;
+        for c in domain::Category::ALL {
+            enc.embed(c.name())?;
+        }
+        Ok(enc)
+    }
+
     /// Loads config.json, tokenizer.json and model.safetensors from `dir`.
     pub fn load(dir: &Path) -> Result<TextEncoder> {
         let read = |f: &str| std::fs::read(dir.join(f)).map_err(|e| GraphError::Encoder(format!("{}: {e}", dir.join(f).display())));

@@ -102,19 +102,19 @@ fn the_gate_stays_inside_its_alignment_bound_and_attention_chooses_among_keys() 
     let vb = policy::seeded(&vm, 7, &dev);
     let cfg = GafnConfig { visual_dim: 19, cells: CELLS, token_dim: 24, e_w_dim: 12, width: 20, out: 10, eta: 0.5, kappa: 2.0 };
     let g = Gafn::new(&cfg, vb).unwrap();
-    let visual = Tensor::from_vec(pattern(CELLS * 19, 0.3), (CELLS, 19), &dev).unwrap();
-    let tokens = Tensor::from_vec(pattern(4 * 24, 2.0), (4, 24), &dev).unwrap();
+    let visual = Tensor::from_vec(pattern(CELLS * 19, 0.3), (1, CELLS, 19), &dev).unwrap();
+    let tokens = Tensor::from_vec(pattern(4 * 24, 2.0), (1, 4, 24), &dev).unwrap();
     let e_w = Tensor::from_vec(pattern(12, 5.0), (1, 12), &dev).unwrap();
     let o = g.forward(&visual, &tokens, &e_w).unwrap();
     assert_eq!(o.fused.dims(), &[1, 10]);
-    let gate: Vec<Vec<f32>> = o.gate.to_vec2().unwrap();
-    let align: Vec<Vec<f32>> = o.alignment.to_vec2().unwrap();
+    let gate: Vec<Vec<f32>> = o.gate.squeeze(0).unwrap().to_vec2().unwrap();
+    let align: Vec<Vec<f32>> = o.alignment.squeeze(0).unwrap().to_vec2().unwrap();
     for (row, a) in gate.iter().zip(&align) {
         let bound = 1.0 - 0.5 / (1.0 + (-2.0 * a[0]).exp());
         assert!(a[0].abs() <= 1.0 + 1e-5, "α is a cosine");
         assert!(row.iter().all(|&l| l > 0.0 && l <= bound + 1e-6), "λ outside (0, {bound}]");
     }
-    let att: Vec<Vec<f32>> = o.attention.to_vec2().unwrap();
+    let att: Vec<Vec<f32>> = o.attention.squeeze(0).unwrap().to_vec2().unwrap();
     assert!(att.iter().all(|r| r.len() == 4 && (r.iter().sum::<f32>() - 1.0).abs() < 1e-5));
     assert!(att.iter().any(|r| (r[0] - att[0][0]).abs() > 1e-4), "every cell attends alike: attention is not choosing");
     assert!(att.iter().all(|r| r.iter().filter(|&&w| w > 0.05).count() >= 2), "attention collapsed onto one key");
@@ -138,12 +138,105 @@ fn hsge_sees_the_graph_and_the_waypoint() {
     assert_ne!(base, other_wp);
     assert_ne!(base, isolated, "edges carry messages");
     let out = h.forward(&GraphInput::default(), &wp, &dev, false).unwrap();
-    assert_eq!(out.tokens.dims(), &[4, c.hidden], "an empty graph still gives four tokens");
-    let a: Vec<Vec<Vec<f32>>> = adjacency(&graph(&c, 0.0), &dev).unwrap().to_vec3().unwrap();
-    for rel in &a {
-        for row in rel {
-            let s: f32 = row.iter().sum();
+    assert_eq!(out.tokens.dims(), &[1, 4, c.hidden], "an empty graph still gives four tokens");
+    let a: Vec<Vec<f32>> = adjacency(&graph(&c, 0.0), &dev).unwrap().to_vec2().unwrap();
+    assert_eq!((a.len(), a[0].len()), (6, 3 * 6), "(node, relation × node)");
+    for row in &a {
+        for rel in row.chunks(6) {
+            let s: f32 = rel.iter().sum();
             assert!(s == 0.0 || (s - 1.0).abs() < 1e-6, "rows are averages");
+        }
+    }
+}
+
+/// HSGE as the paper writes it, one level and one node set at a time, with the
+/// waypoint attention explicit: `lin` reads the variables by their `vb.pp` names.
+fn hsge_by_the_formulas(vm: &VarMap, g: &GraphInput, w: &WaypointInput, hidden: usize) -> (Vec<f32>, Vec<Vec<f32>>) {
+    let dev = Device::Cpu;
+    let data = vm.data().lock().unwrap();
+    let get = |name: String| data[&name].as_tensor().clone();
+    let lin = |x: &Tensor, p: &str, bias: bool| -> Tensor {
+        let y = x.matmul(&get(format!("{p}.weight")).t().unwrap()).unwrap();
+        if bias { y.broadcast_add(&get(format!("{p}.bias"))).unwrap() } else { y }
+    };
+    let n = g.nodes.len();
+    let x_w = lin(&Tensor::new(w.x.as_slice(), &dev).unwrap().unsqueeze(0).unwrap(), "waypoint", true);
+    let x = Tensor::new(g.nodes.iter().map(|v| v.x.clone()).collect::<Vec<_>>(), &dev).ok();
+    // A_r[i][j] = 1/deg_r(i) for each edge j → i of relation r (self edges dropped).
+    let rel_of = |r: Relation| [Relation::Near, Relation::ChildOf, Relation::ParentOf].iter().position(|&q| q == r).unwrap();
+    let mut a = vec![vec![vec![0f32; n]; n]; 3];
+    for &(from, to, r) in g.edges.iter().filter(|e| e.0 != e.1) {
+        a[rel_of(r)][to][from] = 1.0;
+    }
+    for row in a.iter_mut().flatten() {
+        let d: f32 = row.iter().sum();
+        row.iter_mut().for_each(|v| *v /= d.max(1.0));
+    }
+    let mut pools = Vec::new();
+    for (l, level) in Level::ALL.iter().enumerate() {
+        let p = format!("level{l}");
+        let idx: Vec<u32> = (0..n as u32).filter(|&i| g.nodes[i as usize].level == *level).collect();
+        let Some(x) = x.as_ref().filter(|_| !idx.is_empty()) else {
+            pools.push(Tensor::zeros((1, hidden), DType::F32, &dev).unwrap());
+            continue;
+        };
+        let mut h = lin(x, &format!("{p}.input"), true);
+        for d in 0..3 {
+            let q = format!("{p}.layer{d}");
+            let mut m = lin(&h, &format!("{q}.self"), true);
+            for (r, a_r) in a.iter().enumerate() {
+                m = (m + Tensor::new(a_r.clone(), &dev).unwrap().matmul(&lin(&h, &format!("{q}.rel{r}"), false)).unwrap()).unwrap();
+            }
+            let mean = m.mean_keepdim(1).unwrap();
+            let c = m.broadcast_sub(&mean).unwrap();
+            let var = c.sqr().unwrap().mean_keepdim(1).unwrap();
+            let normed = c.broadcast_div(&(var + 1e-5).unwrap().sqrt().unwrap()).unwrap().broadcast_mul(&get(format!("{q}.norm.weight"))).unwrap().broadcast_add(&get(format!("{q}.norm.bias"))).unwrap();
+            h = normed.relu().unwrap();
+        }
+        let h = (h + lin(x, &format!("{p}.residual"), false)).unwrap();
+        let h = h.index_select(&Tensor::new(idx.as_slice(), &dev).unwrap(), 0).unwrap();
+        let alpha = candle_nn::ops::softmax(&(h.matmul(&x_w.t().unwrap()).unwrap() / (hidden as f64).sqrt()).unwrap(), 0).unwrap();
+        pools.push(h.broadcast_add(&alpha.broadcast_mul(&x_w).unwrap()).unwrap().mean_keepdim(0).unwrap());
+    }
+    let e_w = lin(&lin(&Tensor::cat(&pools, 1).unwrap(), "mlp1", true).relu().unwrap(), "mlp2", true);
+    pools.push(x_w);
+    (e_w.flatten_all().unwrap().to_vec1().unwrap(), pools.iter().map(|t| t.flatten_all().unwrap().to_vec1().unwrap()).collect())
+}
+
+#[test]
+fn the_batched_encoder_computes_the_papers_formulas_for_every_graph_of_a_batch() {
+    let dev = Device::Cpu;
+    let c = small();
+    let vm = VarMap::new();
+    let mut h = Hsge::new(c.node_dim(), c.hidden, 3, c.e_w_dim, 0.0, policy::seeded(&vm, 3, &dev)).unwrap();
+    // Graphs of different sizes (padding), one with a level missing, one empty.
+    let mut no_room = graph(&c, 1.0);
+    no_room.nodes.truncate(5);
+    no_room.edges.retain(|e| e.0 < 5 && e.1 < 5);
+    let mut bigger = graph(&c, 2.0);
+    bigger.nodes.extend(graph(&c, 3.0).nodes);
+    bigger.edges.extend(graph(&c, 0.0).edges.iter().map(|&(a, b, r)| (a + 6, b + 6, r)));
+    bigger.edges.push((7, 7, Relation::Near));
+    let graphs = [graph(&c, 0.0), no_room, GraphInput::default(), bigger];
+    let wps: Vec<WaypointInput> = (0..4).map(|i| WaypointInput { x: pattern(c.node_dim(), 7.0 + i as f32) }).collect();
+    let close = |a: &[f32], b: &[f32], what: &str| {
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(b) {
+            assert!((x - y).abs() < 2e-5, "{what}: {x} vs {y}");
+        }
+    };
+    for frozen in [false, true] {
+        if frozen {
+            h.freeze().unwrap();
+        }
+        let out = h.forward_batch(&graphs.iter().collect::<Vec<_>>(), &wps.iter().collect::<Vec<_>>(), &dev, false).unwrap();
+        assert_eq!(out.tokens.dims(), &[4, 4, c.hidden]);
+        for (s, (g, w)) in graphs.iter().zip(&wps).enumerate() {
+            let (e_w, tokens) = hsge_by_the_formulas(&vm, g, w, c.hidden);
+            close(&out.e_w.get(s).unwrap().to_vec1::<f32>().unwrap(), &e_w, "E_w");
+            for (k, t) in tokens.iter().enumerate() {
+                close(&out.tokens.get(s).unwrap().get(k).unwrap().to_vec1::<f32>().unwrap(), t, "token");
+            }
         }
     }
 }
@@ -289,8 +382,12 @@ fn a_batched_step_equals_the_steps_one_by_one() {
     let dev = Device::Cpu;
     let c = small();
     let (p, _vm) = fresh(c.clone(), &dev, 0).unwrap();
-    let inputs: Vec<(Vec<f32>, GraphInput, WaypointInput)> =
+    let mut inputs: Vec<(Vec<f32>, GraphInput, WaypointInput)> =
         (0..3).map(|i| (pattern(CELLS * c.visual_dim(), i as f32), graph(&c, i as f32 * 0.5), WaypointInput { x: pattern(c.node_dim(), 3.0 + i as f32) })).collect();
+    // Graphs of different sizes are padded in the batch: one smaller, one empty.
+    inputs[1].1.nodes.truncate(4);
+    inputs[1].1.edges.retain(|e| e.0 < 4 && e.1 < 4);
+    inputs[2].1 = GraphInput::default();
     // Distinct, non-zero states: each sample has taken one step already.
     let states: Vec<_> = inputs.iter().map(|(v, g, w)| p.step(v, g, w, &p.initial_state().unwrap(), false).unwrap().state).collect();
     let one: Vec<_> = inputs.iter().zip(&states).map(|((v, g, w), s)| p.step(v, g, w, s, false).unwrap()).collect();
