@@ -331,3 +331,8 @@ fn tspp_bench(a: TsppBenchArgs) -> anyhow::Result<()> {
     }
     Ok(())
 }
+
+/// What a benchmark's figures were measured with: the commit and the build profile.
+pub fn build_info() -> serde_json::Value {
+    serde_json::json!({ "commit": crate::commands::COMMIT, "profile": if cfg!(debug_assertions) { "dev" } else { "release" } })
+}

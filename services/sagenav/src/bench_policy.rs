@@ -102,6 +102,8 @@ pub fn policy_bench(a: PolicyBenchArgs) -> anyhow::Result<()> {
         "fusion": c.fusion_width, "fused": c.fused_dim, "lstm": c.lstm_dim, "variant": c.without.tag(),
         "mean_graph_nodes": (mean_nodes * 10.0).round() / 10.0, "weights": weights,
         "threads": std::env::var("CANDLE_NUM_THREADS").unwrap_or_default(),
+        "matmul_threads": std::env::var("RAYON_NUM_THREADS").unwrap_or_default(),
+        "build": crate::bench::build_info(),
     });
     let mut rows = Vec::new();
     for &b in &a.batches {
