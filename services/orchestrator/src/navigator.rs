@@ -13,7 +13,7 @@ use std::sync::{mpsc, Arc};
 
 use domain::{CellStats, Category, Features, Pose, ServiceError};
 use planner::{Accounting, Plan};
-use policy::{semantic_map, GraphInput, WaypointInput, Without};
+use policy::{semantic_map, target_reach, GraphInput, WaypointInput, Without};
 use scenegraph::{Embedder, GraphConfig, Level, NoiseConfig, Perceiver, SceneGraph, Subgraph, SubgraphConfig};
 
 use crate::planning::{PlanJob, PlanRecord, PlanSource, Ticket, Timing, Trigger};
@@ -35,8 +35,9 @@ fn internal(e: impl std::fmt::Display) -> ServiceError {
 pub struct Inputs {
     /// F_v, `CELLS × (dim + 4)`.
     pub visual: Vec<f32>,
-    /// The observation's cells F_v was built from (kept compact for training).
+    /// The observation's cells and reach F_v was built from (kept compact for training).
     pub cells: Vec<CellStats>,
+    pub reach: Vec<f32>,
     pub graph: GraphInput,
     pub waypoint: WaypointInput,
     /// The plan this step's waypoint came from (`None` before the first arrives).
@@ -162,10 +163,12 @@ impl Navigator {
         };
         self.step += 1;
         let target_seen = sub.nodes.iter().any(|n| n.node.category == Some(self.target));
+        let reach = target_reach(&features.detections, features.resolution, pose, self.encoder.as_ref(), &self.q).map_err(internal)?;
         Ok(Inputs {
             target_seen,
-            visual: semantic_map(&features.cells, self.encoder.as_ref(), &self.q).map_err(internal)?,
+            visual: semantic_map(&features.cells, &reach, self.encoder.as_ref(), &self.q).map_err(internal)?,
             cells: features.cells.clone(),
+            reach,
             graph: GraphInput::from_subgraph(&sub, pose, self.encoder.dim()),
             waypoint,
             plan: self.active,

@@ -32,6 +32,7 @@ use crate::planning::Timing;
 /// into F_v when trained on) and what the expert did.
 pub struct StepRecord {
     pub cells: Vec<CellStats>,
+    pub reach: Vec<f32>,
     pub graph: GraphInput,
     pub waypoint: WaypointInput,
     pub expert: usize,
@@ -102,8 +103,9 @@ pub const SCAN_TURNS: u32 = 8;
 /// What the policy sees at one step.
 pub struct Seen {
     pub visual: Vec<f32>,
-    /// The observation's cells F_v was built from.
+    /// The observation's cells and reach F_v was built from.
     pub cells: Vec<CellStats>,
+    pub reach: Vec<f32>,
     pub graph: GraphInput,
     pub waypoint: WaypointInput,
     /// The teacher's action here (Done in a success state).
@@ -164,7 +166,7 @@ impl<'a> EpisodeEnv<'a> {
         let world = &self.scene.world;
         let (features, _) = self.sim.observe_state(&self.scene, self.s, ObserveOptions { resolution: 64, frame: false })?;
         let pose = world.grid.pose(self.s);
-        let Inputs { visual, cells, graph, waypoint, target_seen, .. } = self.nav.perceive(self.planner, &features, &pose)?;
+        let Inputs { visual, cells, reach, graph, waypoint, target_seen, .. } = self.nav.perceive(self.planner, &features, &pose)?;
         self.seen |= target_seen;
         let oracle = self.field.expert(world, self.s).unwrap_or(Action::Done);
         let expert = match self.teacher {
@@ -172,7 +174,7 @@ impl<'a> EpisodeEnv<'a> {
             Teacher::Scan if oracle == Action::Done || self.seen || self.turns_unseen >= SCAN_TURNS => oracle,
             Teacher::Scan => Action::RotateLeft,
         };
-        Ok(Seen { visual, cells, graph, waypoint, expert, oracle, target_seen: self.seen })
+        Ok(Seen { visual, cells, reach, graph, waypoint, expert, oracle, target_seen: self.seen })
     }
 
     /// Takes an action; returns the reward
@@ -229,7 +231,7 @@ pub fn run_episode(
         }
         let expert = action_index(seen.expert);
         if let Some(r) = record.as_deref_mut() {
-            r.steps.push(StepRecord { cells: seen.cells, graph: seen.graph, waypoint: seen.waypoint, expert });
+            r.steps.push(StepRecord { cells: seen.cells, reach: seen.reach, graph: seen.graph, waypoint: seen.waypoint, expert });
         }
         env.step(action);
     }
@@ -239,7 +241,7 @@ pub fn run_episode(
 /// Summed cross-entropy of the policy against the expert over one episode's steps,
 /// unrolled through the LSTM from its initial state.
 pub fn episode_loss_sum(net: &Policy, encoder: &dyn Embedder, ep: &EpisodeRecord) -> candle::Result<Tensor> {
-    let visuals = ep.steps.iter().map(|r| semantic_map(&r.cells, encoder, &ep.goal).map_err(candle::Error::wrap)).collect::<candle::Result<Vec<_>>>()?;
+    let visuals = ep.steps.iter().map(|r| semantic_map(&r.cells, &r.reach, encoder, &ep.goal).map_err(candle::Error::wrap)).collect::<candle::Result<Vec<_>>>()?;
     // The encoders over every step at once; only the LSTM runs step by step.
     let inputs: Vec<_> = ep.steps.iter().zip(&visuals).map(|(r, v)| (v.as_slice(), &r.graph, &r.waypoint)).collect();
     let x = net.features_batch(&inputs, true)?;

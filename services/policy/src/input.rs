@@ -6,14 +6,18 @@
 //! DESIGN.md §6 asks: absolute room coordinates tell a step nothing about which way to
 //! turn, while "1.2 m ahead, 0.5 m to the left" does.
 
-use domain::{CellStats, Pose, FEATURE_GRID};
+use domain::{CellStats, Detection, Pose, FEATURE_GRID};
 use scenegraph::{Embedder, Level, Relation, Subgraph};
 
 /// Width of ψ(p).
 pub const POS_DIM: usize = 32;
 /// Statistics appended to each visual cell's embedding: mean depth, min depth, the
-/// fraction of the cell covered, and its goal relevance.
-pub const CELL_STATS: usize = 4;
+/// fraction of the cell covered, its goal relevance and the target's reach
+/// ([`target_reach`]). Networks trained before the reach channel read the first four.
+pub const CELL_STATS: usize = 5;
+/// Horizontal distance within which a seen object counts as reached: the success
+/// test's (`sim::world::VISIBILITY_DISTANCE`).
+pub const REACH_M: f32 = 1.5;
 /// Cells of F_v.
 pub const CELLS: usize = FEATURE_GRID * FEATURE_GRID;
 
@@ -99,14 +103,42 @@ impl WaypointInput {
     }
 }
 
+/// Per cell, whether something like the target is seen there within reach: the largest
+/// `max(cos(e_c, q), 0)⁴` over the detections whose image box covers the cell and whose
+/// visible surface is within [`REACH_M`] of the agent on the floor, else 0. Depth and
+/// semantics say it together; the other channels say it only apart (a cell's depth is
+/// every pixel's, its relevance every distance's), and stopping at the right place is
+/// what the policy got wrong most (DESIGN §7; README *Results*).
+pub fn target_reach(detections: &[Detection], resolution: u32, pose: &Pose, embedder: &dyn Embedder, goal: &[f32]) -> scenegraph::Result<Vec<f32>> {
+    let mut out = vec![0.0f32; CELLS];
+    let res = resolution.max(1) as usize;
+    let g = FEATURE_GRID;
+    for d in detections {
+        let (dx, dz) = (d.centroid[0] - pose.x, d.centroid[2] - pose.z);
+        if dx * dx + dz * dz > REACH_M * REACH_M {
+            continue;
+        }
+        let r = scenegraph::cosine(&embedder.embed(d.category.name())?, goal).max(0.0).powi(4);
+        let cell = |px: u16| (px as usize * g / res).min(g - 1);
+        for row in cell(d.bbox[1])..=cell(d.bbox[3]) {
+            for col in cell(d.bbox[0])..=cell(d.bbox[2]) {
+                let v = &mut out[row * g + col];
+                *v = v.max(r);
+            }
+        }
+    }
+    Ok(out)
+}
+
 /// F_v: per cell, the coverage-weighted mean embedding of the categories seen in it
 /// (walls and floor included: they say where free space is), then mean depth / 5 m,
-/// min depth / 5 m, the fraction of the cell covered, and the cell's *goal relevance*
-/// `Σ_c share_c · max(cos(e_c, q), 0)⁴` for the target embedding `q` —
-/// `CELLS × (dim + 4)`, row-major. The frozen analogue of CLIP's 7×7 patch grid plus the
-/// goal-similarity map CLIP-based navigators compute from it; the fourth power keeps a
-/// related category (cosine ≈ 0.5 → 0.06) well below the target itself (1.0).
-pub fn semantic_map(cells: &[CellStats], embedder: &dyn Embedder, goal: &[f32]) -> scenegraph::Result<Vec<f32>> {
+/// min depth / 5 m, the fraction of the cell covered, the cell's *goal relevance*
+/// `Σ_c share_c · max(cos(e_c, q), 0)⁴` for the target embedding `q`, and its `reach`
+/// ([`target_reach`]; missing cells read 0) — `CELLS × (dim + 5)`, row-major. The
+/// frozen analogue of CLIP's 7×7 patch grid plus the goal-similarity map CLIP-based
+/// navigators compute from it; the fourth power keeps a related category (cosine ≈ 0.5
+/// → 0.06) well below the target itself (1.0).
+pub fn semantic_map(cells: &[CellStats], reach: &[f32], embedder: &dyn Embedder, goal: &[f32]) -> scenegraph::Result<Vec<f32>> {
     let dim = embedder.dim();
     let goal_norm = goal.iter().map(|g| g * g).sum::<f32>().sqrt().max(1e-6);
     let mut out = Vec::with_capacity(CELLS * (dim + CELL_STATS));
@@ -132,7 +164,7 @@ pub fn semantic_map(cells: &[CellStats], embedder: &dyn Embedder, goal: &[f32]) 
             depth_min = cell.depth_min / 5.0;
         }
         out.extend_from_slice(&v);
-        out.extend_from_slice(&[depth_mean, depth_min, covered.min(1.0), relevance.min(1.0)]);
+        out.extend_from_slice(&[depth_mean, depth_min, covered.min(1.0), relevance.min(1.0), reach.get(i).copied().unwrap_or(0.0)]);
     }
     Ok(out)
 }

@@ -10,5 +10,5 @@ pub mod input;
 pub mod model;
 
 pub use checkpoint::{Checkpoint, CheckpointError};
-pub use input::{egocentric, position_code, semantic_map, GraphInput, GraphNode, WaypointInput, CELLS, POS_DIM};
+pub use input::{egocentric, position_code, semantic_map, target_reach, GraphInput, GraphNode, WaypointInput, CELLS, POS_DIM};
 pub use model::{argmax, fresh, sample_index, seeded, Policy, PolicyConfig, Recurrent, StepOut, Without, ACTIONS};

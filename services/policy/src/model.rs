@@ -72,11 +72,15 @@ pub struct PolicyConfig {
     pub eta: f64,
     pub kappa: f64,
     pub without: Without,
+    /// Whether the network reads F_v's reach channel (`input::target_reach`). Networks
+    /// trained before it (their config lacks the field) read the first four statistics.
+    #[serde(default)]
+    pub reach: bool,
 }
 
 impl Default for PolicyConfig {
     fn default() -> Self {
-        PolicyConfig { embed_dim: 384, hidden: 128, rgcn_layers: 3, e_w_dim: 64, fusion_width: 128, fused_dim: 64, lstm_dim: 256, dropout: 0.1, eta: 0.5, kappa: 2.0, without: Without::default() }
+        PolicyConfig { embed_dim: 384, hidden: 128, rgcn_layers: 3, e_w_dim: 64, fusion_width: 128, fused_dim: 64, lstm_dim: 256, dropout: 0.1, eta: 0.5, kappa: 2.0, without: Without::default(), reach: true }
     }
 }
 
@@ -86,9 +90,15 @@ impl PolicyConfig {
         self.embed_dim + POS_DIM
     }
 
-    /// Visual cell width: embedding plus the cell statistics.
+    /// Visual cell width as given: the embedding plus every cell statistic.
     pub fn visual_dim(&self) -> usize {
         self.embed_dim + CELL_STATS
+    }
+
+    /// Visual cell width the network reads: without the reach channel, the last
+    /// statistic is dropped.
+    pub fn net_visual_dim(&self) -> usize {
+        self.embed_dim + CELL_STATS - usize::from(!self.reach)
     }
 }
 
@@ -136,9 +146,9 @@ impl Policy {
         // Without HSGE, E_w is the waypoint projection's width.
         let e_w_dim = if c.without.hsge { c.hidden } else { c.e_w_dim };
         let (gafn, concat) = if c.without.gafn {
-            (None, Some((linear(c.visual_dim(), CELL_CODE, vb.pp("concat_visual"))?, linear(CELLS * CELL_CODE + e_w_dim, c.fused_dim, vb.pp("concat_out"))?)))
+            (None, Some((linear(c.net_visual_dim(), CELL_CODE, vb.pp("concat_visual"))?, linear(CELLS * CELL_CODE + e_w_dim, c.fused_dim, vb.pp("concat_out"))?)))
         } else {
-            let g = GafnConfig { visual_dim: c.visual_dim(), cells: CELLS, token_dim: c.hidden, e_w_dim, width: c.fusion_width, out: c.fused_dim, eta: c.eta, kappa: c.kappa };
+            let g = GafnConfig { visual_dim: c.net_visual_dim(), cells: CELLS, token_dim: c.hidden, e_w_dim, width: c.fusion_width, out: c.fused_dim, eta: c.eta, kappa: c.kappa };
             (Some(Gafn::new(&g, vb.pp("gafn"))?), None)
         };
         let lstm_in = c.fused_dim + e_w_dim;
@@ -182,7 +192,10 @@ impl Policy {
             }
         }
         let visual: Vec<f32> = inputs.iter().flat_map(|(v, _, _)| v.iter().copied()).collect();
-        let f_v = Tensor::from_vec(visual, (b, CELLS, c.visual_dim()), &self.dev)?;
+        let mut f_v = Tensor::from_vec(visual, (b, CELLS, c.visual_dim()), &self.dev)?;
+        if c.net_visual_dim() < c.visual_dim() {
+            f_v = f_v.narrow(2, 0, c.net_visual_dim())?.contiguous()?;
+        }
         let waypoints: Vec<&WaypointInput> = inputs.iter().map(|(_, _, w)| *w).collect();
         let (e_w, tokens) = match (&self.hsge, &self.waypoint_only, &self.null_token) {
             (Some(h), _, _) => {

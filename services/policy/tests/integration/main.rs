@@ -444,3 +444,67 @@ fn a_saved_checkpoint_loads_with_its_config_and_digest_and_a_mismatch_names_the_
     assert!(policy::checkpoint::load(&dir, &dev).err().unwrap().to_string().contains("config.json"));
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// Two-dimensional embeddings chosen by hand: Microwave the target, Toaster at cosine 0.5.
+struct Table;
+
+impl scenegraph::Embedder for Table {
+    fn embed(&self, text: &str) -> scenegraph::Result<std::sync::Arc<[f32]>> {
+        Ok(match text {
+            "Microwave" => vec![1.0, 0.0],
+            "Toaster" => vec![0.5, 0.75f32.sqrt()],
+            _ => vec![0.0, 1.0],
+        }
+        .into())
+    }
+    fn dim(&self) -> usize {
+        2
+    }
+}
+
+#[test]
+fn reach_marks_the_cells_where_the_target_is_seen_within_the_success_distance() {
+    use domain::{Category, Detection};
+    let det = |category, bbox, z: f32| Detection { instance: 1, category, pixels: 10, bbox, centroid: [0.0, 1.0, z], depth_mean: z, extent: [0.0; 4] };
+    let pose = Pose { x: 0.0, z: 0.0, yaw: 0, pitch: 0 };
+    let goal = [1.0, 0.0];
+    // At 64 px a cell is 64/7 px: columns 10..30 → cells 1..=3, rows 20..25 → row 2.
+    let near = det(Category::Microwave, [10, 20, 30, 25], 1.0);
+    let far = det(Category::Microwave, [40, 50, 60, 60], 2.0);
+    let related = det(Category::Toaster, [0, 60, 5, 63], 1.4);
+    let r = policy::target_reach(&[near, far, related], 64, &pose, &Table, &goal).unwrap();
+    let mut expected = vec![0.0f32; CELLS];
+    for col in 1..=3 {
+        expected[2 * 7 + col] = 1.0;
+    }
+    expected[6 * 7] = 0.5f32.powi(4);
+    for (i, (a, b)) in r.iter().zip(&expected).enumerate() {
+        assert!((a - b).abs() < 1e-6, "cell {i}: {a} vs {b}");
+    }
+    // F_v's fifth statistic is the reach.
+    let visual = policy::semantic_map(&[], &r, &Table, &goal).unwrap();
+    assert_eq!(visual.len(), CELLS * (2 + 5));
+    assert_eq!(visual[(2 * 7 + 1) * 7 + 6], 1.0);
+    assert_eq!(visual[(2 * 7 + 4) * 7 + 6], 0.0);
+}
+
+#[test]
+fn a_network_reads_the_reach_channel_only_if_its_config_says_so() {
+    let dev = Device::Cpu;
+    // A config written before the channel existed has no `reach`: it reads four statistics.
+    let mut json = serde_json::to_value(small()).unwrap();
+    json.as_object_mut().unwrap().remove("reach");
+    let old: PolicyConfig = serde_json::from_value(json).unwrap();
+    assert!(!old.reach && small().reach);
+    for (c, reads) in [(old, false), (small(), true)] {
+        let (p, _vm) = fresh(c.clone(), &dev, 0).unwrap();
+        let (g, w) = (graph(&c, 0.0), WaypointInput { x: pattern(c.node_dim(), 3.0) });
+        let mut v = pattern(CELLS * c.visual_dim(), 1.0);
+        let a = p.features(&v, &g, &w, false).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        for cell in 0..CELLS {
+            v[cell * c.visual_dim() + c.visual_dim() - 1] += 1.0;
+        }
+        let b = p.features(&v, &g, &w, false).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(a != b, reads, "reach {}: the last statistic {} the features", c.reach, if reads { "must change" } else { "must not change" });
+    }
+}
