@@ -41,7 +41,7 @@ if [[ $build == 1 ]]; then
   log "cargo build --release --bin sagenav"
   CARGO_BUILD_JOBS=${CARGO_BUILD_JOBS:-2} cargo build --release --quiet --bin sagenav
 fi
-BIN=${SAGENAV_BINARY:-target/release/sagenav}
+BIN=${SAGENAV_BINARY:-${CARGO_TARGET_DIR:-target}/release/sagenav}
 [[ -x $BIN ]] || { log "$BIN is missing (run without --no-build)"; exit 1; }
 
 log "models fetch"

@@ -12,5 +12,5 @@ command -v docker-compose >/dev/null || {
 # run has already built: a release build would add about 20 minutes to CI on 2 cores.
 # deploy/build-images.sh alone builds and ships the release binary.
 CARGO_BUILD_JOBS=${CARGO_BUILD_JOBS:-2} cargo build --quiet --bin sagenav
-SAGENAV_BINARY=${SAGENAV_BINARY:-target/debug/sagenav} deploy/build-images.sh --no-build
+SAGENAV_BINARY=${SAGENAV_BINARY:-${CARGO_TARGET_DIR:-target}/debug/sagenav} deploy/build-images.sh --no-build
 exec python3 tests/compose/faults.py
