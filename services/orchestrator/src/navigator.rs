@@ -33,7 +33,7 @@ fn internal(e: impl std::fmt::Display) -> ServiceError {
 
 /// What the policy sees at one step.
 pub struct Inputs {
-    /// F_v, `CELLS × (dim + 4)`.
+    /// F_v, `CELLS × (dim + 5)` (`policy::semantic_map`).
     pub visual: Vec<f32>,
     /// The observation's cells and reach F_v was built from (kept compact for training).
     pub cells: Vec<CellStats>,

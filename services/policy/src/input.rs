@@ -103,6 +103,22 @@ impl WaypointInput {
     }
 }
 
+/// `‖x‖`, at least 1e-6.
+fn norm(x: &[f32]) -> f32 {
+    x.iter().map(|g| g * g).sum::<f32>().sqrt().max(1e-6)
+}
+
+/// A category embedding's relevance to the goal, `max(cos(e, q), 0)⁴`; `goal_norm` is
+/// `norm(goal)`.
+fn goal_relevance(e: &[f32], goal: &[f32], goal_norm: f32) -> f32 {
+    let (mut dot, mut sq) = (0.0f32, 0.0f32);
+    for (b, g) in e.iter().zip(goal.iter().chain(std::iter::repeat(&0.0))) {
+        dot += b * g;
+        sq += b * b;
+    }
+    (dot / (sq.sqrt().max(1e-6) * goal_norm)).max(0.0).powi(4)
+}
+
 /// Per cell, whether something like the target is seen there within reach: the largest
 /// `max(cos(e_c, q), 0)⁴` over the detections whose image box covers the cell and whose
 /// visible surface is within [`REACH_M`] of the agent on the floor, else 0. Depth and
@@ -111,6 +127,7 @@ impl WaypointInput {
 /// what the policy got wrong most (DESIGN §7; README *Results*).
 pub fn target_reach(detections: &[Detection], resolution: u32, pose: &Pose, embedder: &dyn Embedder, goal: &[f32]) -> scenegraph::Result<Vec<f32>> {
     let mut out = vec![0.0f32; CELLS];
+    let goal_norm = norm(goal);
     let res = resolution.max(1) as usize;
     let g = FEATURE_GRID;
     for d in detections {
@@ -118,7 +135,7 @@ pub fn target_reach(detections: &[Detection], resolution: u32, pose: &Pose, embe
         if dx * dx + dz * dz > REACH_M * REACH_M {
             continue;
         }
-        let r = scenegraph::cosine(&embedder.embed(d.category.name())?, goal).max(0.0).powi(4);
+        let r = goal_relevance(&embedder.embed(d.category.name())?, goal, goal_norm);
         let cell = |px: u16| (px as usize * g / res).min(g - 1);
         for row in cell(d.bbox[1])..=cell(d.bbox[3]) {
             for col in cell(d.bbox[0])..=cell(d.bbox[2]) {
@@ -140,7 +157,7 @@ pub fn target_reach(detections: &[Detection], resolution: u32, pose: &Pose, embe
 /// → 0.06) well below the target itself (1.0).
 pub fn semantic_map(cells: &[CellStats], reach: &[f32], embedder: &dyn Embedder, goal: &[f32]) -> scenegraph::Result<Vec<f32>> {
     let dim = embedder.dim();
-    let goal_norm = goal.iter().map(|g| g * g).sum::<f32>().sqrt().max(1e-6);
+    let goal_norm = norm(goal);
     let mut out = Vec::with_capacity(CELLS * (dim + CELL_STATS));
     for i in 0..CELLS {
         let mut v = vec![0.0f32; dim];
@@ -148,13 +165,10 @@ pub fn semantic_map(cells: &[CellStats], reach: &[f32], embedder: &dyn Embedder,
         if let Some(cell) = cells.get(i) {
             for &(cat, share) in &cell.coverage {
                 let e = embedder.embed(cat.name())?;
-                let (mut dot, mut norm) = (0.0f32, 0.0f32);
-                for ((a, b), g) in v.iter_mut().zip(e.iter()).zip(goal.iter().chain(std::iter::repeat(&0.0))) {
+                for (a, b) in v.iter_mut().zip(e.iter()) {
                     *a += share * b;
-                    dot += b * g;
-                    norm += b * b;
                 }
-                relevance += share * (dot / (norm.sqrt().max(1e-6) * goal_norm)).max(0.0).powi(4);
+                relevance += share * goal_relevance(&e, goal, goal_norm);
                 covered += share;
             }
             if covered > 0.0 {
