@@ -127,6 +127,11 @@ impl Navigator {
         }
     }
 
+    /// The active waypoint's position, if a plan is in use and has one left.
+    pub fn waypoint(&self) -> Option<[f32; 3]> {
+        self.waypoints.first().filter(|_| !self.without.hgp).map(|(_, p)| *p)
+    }
+
     /// Every plan asked for so far.
     pub fn history(&self) -> &[PlanRecord] {
         &self.history

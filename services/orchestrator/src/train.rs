@@ -84,6 +84,12 @@ pub enum Teacher {
     /// agent's scene graph, turn in place (one full turn at most); once it is, or once
     /// the turn is done, the shortest path; Done where the task counts success.
     Scan,
+    /// A teacher that follows the plan the agent is given: until the target is in the
+    /// agent's scene graph, the shortest path to the active waypoint (which the policy
+    /// sees, in its own frame), turning in place while there is none; once the target is
+    /// in the graph, the shortest path to it; Done where the task counts success. Its
+    /// labels follow from the agent's inputs everywhere, not only for the first turn.
+    Waypoint,
 }
 
 impl std::str::FromStr for Teacher {
@@ -92,7 +98,8 @@ impl std::str::FromStr for Teacher {
         match s {
             "oracle" => Ok(Teacher::Oracle),
             "scan" => Ok(Teacher::Scan),
-            other => Err(format!("--teacher takes scan or oracle, got {other:?}")),
+            "waypoint" => Ok(Teacher::Waypoint),
+            other => Err(format!("--teacher takes oracle, scan or waypoint, got {other:?}")),
         }
     }
 }
@@ -131,6 +138,8 @@ pub struct EpisodeEnv<'a> {
     /// The target has been in the graph; turns taken while it had not.
     seen: bool,
     turns_unseen: u32,
+    /// The waypoint teacher's distances to the active waypoint, kept while it stays.
+    toward: Option<([f32; 3], sim::oracle::DistanceField)>,
     pub t: u32,
     pub done: bool,
     pub success: bool,
@@ -140,6 +149,20 @@ impl EpisodeEnv<'_> {
     /// The target's embedding.
     pub fn goal(&self) -> Arc<[f32]> {
         self.nav.goal()
+    }
+
+    /// The agent's state in the simulator.
+    pub fn state(&self) -> sim::State {
+        self.s
+    }
+
+    pub fn scene(&self) -> &Arc<sim::Scene> {
+        &self.scene
+    }
+
+    /// The navigator's active waypoint (what the waypoint teacher heads for).
+    pub fn waypoint(&self) -> Option<[f32; 3]> {
+        self.nav.waypoint()
     }
 }
 
@@ -152,7 +175,7 @@ impl<'a> EpisodeEnv<'a> {
         let field = scene.field(ep.target);
         let s = scene.state(&ep.start)?;
         let nav = Navigator::new(h.encoder.clone(), ep.target, NoiseConfig::default_level(), sim::fnv1a(ep.id.as_bytes()), h.without, Timing::default())?;
-        Ok(EpisodeEnv { sim: h.sim, planner: h.planner, ep, scene, field, s, nav, teacher: Teacher::Oracle, seen: false, turns_unseen: 0, t: 0, done: false, success: false })
+        Ok(EpisodeEnv { sim: h.sim, planner: h.planner, ep, scene, field, s, nav, teacher: Teacher::Oracle, seen: false, turns_unseen: 0, toward: None, t: 0, done: false, success: false })
     }
 
     /// Labels with `teacher` (the oracle by default).
@@ -173,8 +196,25 @@ impl<'a> EpisodeEnv<'a> {
             Teacher::Oracle => oracle,
             Teacher::Scan if oracle == Action::Done || self.seen || self.turns_unseen >= SCAN_TURNS => oracle,
             Teacher::Scan => Action::RotateLeft,
+            Teacher::Waypoint if oracle == Action::Done || self.seen => oracle,
+            Teacher::Waypoint => self.toward_waypoint(),
         };
         Ok(Seen { visual, cells, reach, graph, waypoint, expert, oracle, target_seen: self.seen })
+    }
+
+    /// The shortest path's next action to the navigator's active waypoint; a left turn
+    /// while there is none or it cannot be reached.
+    fn toward_waypoint(&mut self) -> Action {
+        let Some(p) = self.nav.waypoint() else { return Action::RotateLeft };
+        if self.toward.as_ref().is_none_or(|(q, _)| *q != p) {
+            let field = sim::oracle::DistanceField::to_point(&self.scene.world, p[0], p[2], crate::navigator::WAYPOINT_REACHED_M);
+            self.toward = Some((p, field));
+        }
+        let (_, field) = self.toward.as_ref().expect("set above");
+        match field.expert(&self.scene.world, self.s) {
+            Some(Action::Done) | None => Action::RotateLeft,
+            Some(a) => a,
+        }
     }
 
     /// Takes an action; returns the reward

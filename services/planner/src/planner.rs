@@ -140,6 +140,9 @@ impl Planner {
     pub fn compatibility(&self, target: Category, places: &[Place], acct: &mut Accounting) -> Option<Vec<f32>> {
         let b = self.backend.as_ref()?;
         let t = words(target.name());
+        if b.scores_places_independently() {
+            return self.compatibility_by_place(b, &t, places, acct);
+        }
         let content: Vec<String> = places.iter().map(|p| format!("{}|{}|{}", p.id, p.summary, p.members.join(","))).collect();
         let k = key(&["compatibility", &b.model_id(), &t, &content.join("\u{1}")]);
         if let Some(Cached::Scores(s)) = self.cache.get(&k)
@@ -160,6 +163,41 @@ impl Planner {
                 None
             }
         }
+    }
+
+    /// φ for a backend that scores each place on its own: every place is cached under its
+    /// own content (target, summary, members; not its id, which differs between episodes),
+    /// and one call scores only the places the cache does not hold. A plan whose places
+    /// are all known asks nothing, however the set of places around them changed.
+    fn compatibility_by_place(&self, b: &SharedBackend, target: &str, places: &[Place], acct: &mut Accounting) -> Option<Vec<f32>> {
+        let keys: Vec<String> = places.iter().map(|p| key(&["place-compatibility", &b.model_id(), target, &p.summary, &p.members.join("\u{1}")])).collect();
+        let mut scores: Vec<Option<f32>> = keys
+            .iter()
+            .map(|k| match self.cache.get(k) {
+                Some(Cached::Scores(s)) if s.len() == 1 => Some(s[0]),
+                _ => None,
+            })
+            .collect();
+        let missing: Vec<usize> = (0..places.len()).filter(|&i| scores[i].is_none()).collect();
+        if missing.is_empty() {
+            acct.cache_hits += 1;
+        } else {
+            let asked: Vec<Place> = missing.iter().map(|&i| places[i].clone()).collect();
+            match self.call(acct, || b.compatibility(target, &asked)) {
+                Ok(fresh) => {
+                    for (&i, v) in missing.iter().zip(fresh) {
+                        self.cache.put(keys[i].clone(), Cached::Scores(vec![v]));
+                        scores[i] = Some(v);
+                    }
+                }
+                Err(e) => {
+                    Self::note_fallback(acct, "unseen-target prior", &e);
+                    return None;
+                }
+            }
+        }
+        acct.llm_answers += 1;
+        scores.into_iter().collect()
     }
 
     /// Plans: summaries for the unvisited groups, φ if the target is unseen, then TSPP.

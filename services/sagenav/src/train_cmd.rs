@@ -38,8 +38,9 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 2.0)]
     pub replay: f64,
     /// Who labels the visited states: `oracle` (the shortest path everywhere; the
-    /// committed checkpoints' teacher) or `scan` (turn until the target is in the
-    /// graph, then the shortest path).
+    /// committed checkpoints' teacher), `scan` (turn until the target is in the
+    /// graph, then the shortest path) or `waypoint` (the shortest path to the active
+    /// waypoint until the target is in the graph, then to the target).
     #[arg(long, default_value = "oracle")]
     pub teacher: orchestrator::train::Teacher,
     /// Learner threads.

@@ -73,13 +73,30 @@ impl Ord for Entry {
 impl DistanceField {
     /// BFS backwards from every state that sees an instance of `category`.
     pub fn compute(world: &World, vis: &VisibilityTable, category: Category) -> DistanceField {
+        DistanceField::to_states(world, |s| vis.visible(s).iter().any(|&id| world.spec.object(id).is_some_and(|o| o.category == category)))
+    }
+
+    /// Distances to every state within `radius` metres (straight line, on the floor) of
+    /// the point `(x, z)`, at any heading and pitch: a waypoint counts as reached there.
+    pub fn to_point(world: &World, x: f32, z: f32, radius: f32) -> DistanceField {
+        let near: Vec<bool> = (0..world.grid.cells.len() as u32)
+            .map(|c| {
+                let (cx, cz) = world.grid.position(c);
+                (cx - x).hypot(cz - z) <= radius
+            })
+            .collect();
+        DistanceField::to_states(world, |s| near[s / 32])
+    }
+
+    /// BFS backwards from every state where `success(state index)` holds.
+    pub fn to_states(world: &World, success: impl Fn(usize) -> bool) -> DistanceField {
         let grid = &world.grid;
         let n = grid.state_count();
         let mut actions = vec![UNREACHABLE; n];
         let mut queue = VecDeque::new();
         let mut success_cell = vec![false; grid.cells.len()];
         for (s, a) in actions.iter_mut().enumerate() {
-            if vis.visible(s).iter().any(|&id| world.spec.object(id).is_some_and(|o| o.category == category)) {
+            if success(s) {
                 *a = 0;
                 queue.push_back(s);
                 success_cell[s / 32] = true;

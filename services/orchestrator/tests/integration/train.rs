@@ -77,6 +77,52 @@ fn the_scan_teacher_turns_until_the_target_is_in_the_graph_then_takes_the_shorte
     assert!(found_mid_scan > 0, "some target was found before a full turn");
 }
 
+/// The waypoint teacher follows the plan the agent is given: before the target is in
+/// the graph, each label is a step along a shortest path to within reach of the active
+/// waypoint (a turn while there is none); after, the shortest-path expert's action.
+#[test]
+fn the_waypoint_teacher_heads_for_the_active_waypoint_until_the_target_is_in_the_graph() {
+    use domain::Action;
+    use orchestrator::navigator::WAYPOINT_REACHED_M;
+    use orchestrator::train::Teacher;
+    use sim::oracle::{transition, DistanceField};
+    let sim = SimulatorService::default();
+    let enc: Arc<dyn Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
+    let planner = Planner::new(None, enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
+    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default() };
+    let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
+    let (mut toward, mut waiting, mut after, mut successes, mut episodes) = (0, 0, 0, 0, 0);
+    for ep in eps.iter().filter(|e| e.optimal_actions >= 6).take(12) {
+        let mut env = EpisodeEnv::new(h, ep).unwrap().with_teacher(Teacher::Waypoint);
+        while !env.done {
+            let seen = env.observe().unwrap();
+            if seen.target_seen || seen.oracle == Action::Done {
+                assert_eq!(seen.expert, seen.oracle, "{}: once the target is in the graph, the shortest path", ep.id);
+                after += 1;
+            } else if let Some(p) = env.waypoint() {
+                let world = &env.scene().world;
+                let s = env.state();
+                let (x, z) = world.grid.position(s.cell);
+                assert!((x - p[0]).hypot(z - p[2]) > WAYPOINT_REACHED_M, "{}: a reached waypoint is no longer active", ep.id);
+                let field = DistanceField::to_point(world, p[0], p[2], WAYPOINT_REACHED_M);
+                match field.distance(s) {
+                    Some(d) => assert_eq!(field.distance(transition(world, s, seen.expert).0), Some(d - 1), "{}: {:?} heads for the waypoint", ep.id, seen.expert),
+                    None => assert_eq!(seen.expert, Action::RotateLeft),
+                }
+                toward += 1;
+            } else {
+                assert_eq!(seen.expert, Action::RotateLeft, "{}: no waypoint yet, a turn", ep.id);
+                waiting += 1;
+            }
+            env.step(seen.expert);
+        }
+        successes += usize::from(env.success);
+        episodes += 1;
+    }
+    assert!(toward > 0 && waiting > 0 && after > 0, "every rule was exercised: {toward} toward, {waiting} waiting, {after} after");
+    assert!(successes * 4 >= episodes * 3, "the teacher succeeds on most episodes: {successes} of {episodes}");
+}
+
 #[test]
 fn the_reward_pays_for_progress_and_success_and_charges_for_time() {
     let sim = SimulatorService::default();

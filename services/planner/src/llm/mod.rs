@@ -61,6 +61,11 @@ pub trait LlmBackend: Send + Sync {
     fn summarize(&self, members: &[String]) -> Result<String, LlmError>;
     /// Log-compatibility of `target` with each place, one finite number per place, in order.
     fn compatibility(&self, target: &str, places: &[Place]) -> Result<Vec<f32>, LlmError>;
+    /// Whether a place's score depends on that place's summary and members alone (not
+    /// on its id or on the other places offered), so it may be cached place by place.
+    fn scores_places_independently(&self) -> bool {
+        false
+    }
 }
 
 pub type SharedBackend = Arc<dyn LlmBackend>;

@@ -92,3 +92,60 @@ fn a_second_identical_plan_is_answered_from_the_cache() {
     let best = plan.prior.iter().max_by(|a, b| a.1.total_cmp(b.1)).map(|(&id, _)| id);
     assert_eq!(best, Some(20), "{:?} {:?}", plan.summaries, plan.prior);
 }
+
+/// The embedded model, recording the places each prior call is asked about.
+struct Recording {
+    inner: Arc<EmbeddedBackend>,
+    asked: std::sync::Mutex<Vec<Vec<String>>>,
+}
+
+impl LlmBackend for Recording {
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+    fn model_id(&self) -> String {
+        self.inner.model_id()
+    }
+    fn summarize(&self, members: &[String]) -> Result<String, planner::llm::LlmError> {
+        self.inner.summarize(members)
+    }
+    fn compatibility(&self, target: &str, places: &[Place]) -> Result<Vec<f32>, planner::llm::LlmError> {
+        self.asked.lock().unwrap().push(places.iter().map(|p| p.summary.clone()).collect());
+        self.inner.compatibility(target, places)
+    }
+    fn scores_places_independently(&self) -> bool {
+        self.inner.scores_places_independently()
+    }
+}
+
+/// φ is cached place by place: a plan asks the model only about the places it has not
+/// scored before, whatever their ids or the other places beside them, and the scores are
+/// exactly those of asking about every place at once.
+#[test]
+fn the_prior_asks_only_about_places_it_has_not_scored() {
+    let enc: Arc<dyn Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
+    let inner = Arc::new(EmbeddedBackend::load_default().unwrap());
+    let rec = Arc::new(Recording { inner: inner.clone(), asked: Default::default() });
+    let planner = Planner::new(Some(rec.clone()), enc, Arc::new(LlmCache::memory()), PlannerConfig::default());
+    let first = [place(1, "bedroom"), place(2, "kitchen")];
+    let mut acct = planner::Accounting::default();
+    let s1 = planner.compatibility(Category::AlarmClock, &first, &mut acct).unwrap();
+    assert_eq!((acct.llm_invocations, acct.cache_hits), (1, 0));
+    // The same two places under other ids, and a new one: one call, about the new one.
+    let second = [place(7, "kitchen"), place(8, "bathroom"), place(9, "bedroom")];
+    let mut acct = planner::Accounting::default();
+    let s2 = planner.compatibility(Category::AlarmClock, &second, &mut acct).unwrap();
+    assert_eq!(acct.llm_invocations, 1);
+    assert_eq!(rec.asked.lock().unwrap().last().unwrap(), &vec!["bathroom".to_string()]);
+    assert_eq!((s2[0], s2[2]), (s1[1], s1[0]));
+    assert_eq!(s2, inner.compatibility("alarm clock", &second).unwrap(), "as if asked about all at once");
+    // Every place known: no call at all.
+    let mut acct = planner::Accounting::default();
+    let s3 = planner.compatibility(Category::AlarmClock, &second[1..], &mut acct).unwrap();
+    assert_eq!((acct.llm_invocations, acct.cache_hits, s3), (0, 1, s2[1..].to_vec()));
+    assert_eq!(rec.asked.lock().unwrap().len(), 2);
+    // The same place for another target is another question.
+    let mut acct = planner::Accounting::default();
+    planner.compatibility(Category::Pan, &first[..1], &mut acct).unwrap();
+    assert_eq!(acct.llm_invocations, 1);
+}

@@ -59,3 +59,30 @@ fn geodesic_metres_are_zero_only_at_success_positions_and_grow_by_legal_moves() 
         }
     }
 }
+
+/// A field to a point: its goal states are every heading and pitch of exactly the cells
+/// within the radius, and its expert walks there from anywhere it can reach.
+#[test]
+fn the_field_to_a_point_ends_within_its_radius_at_any_heading() {
+    let scene = Scene::load("FloorPlan27", 0).unwrap();
+    let world = &scene.world;
+    let (x, z) = world.grid.position(world.grid.cells.len() as u32 / 3);
+    let field = DistanceField::to_point(world, x + 0.1, z - 0.2, 1.0);
+    for s in 0..world.grid.state_count() {
+        let (cx, cz) = world.grid.position(State::from_index(s).cell);
+        assert_eq!(field.actions[s] == 0, (cx - x - 0.1).hypot(cz - z + 0.2) <= 1.0, "state {s}");
+    }
+    let mut walked = 0;
+    for s in (0..world.grid.state_count()).step_by(97) {
+        let mut st = State::from_index(s);
+        let Some(d) = field.distance(st) else { continue };
+        for _ in 0..d {
+            let a = field.expert(world, st).unwrap();
+            assert!(!matches!(a, Action::Done | Action::LookUp | Action::LookDown), "{a:?}: pitch never matters");
+            st = transition(world, st, a).0;
+        }
+        assert_eq!(field.distance(st), Some(0));
+        walked += usize::from(d > 0);
+    }
+    assert!(walked > 20, "only {walked} walks");
+}
