@@ -227,7 +227,16 @@ impl Navigator {
         let nodes = subgraph.nodes.iter().map(|n| (n.node.id, n.node.embedding.clone())).collect();
         let job = PlanJob { target: self.target, target_embedding: self.q.clone(), subgraph, agent, visited: BTreeSet::new() };
         self.pending = Some(match &self.timing {
-            Timing::Steps(k) => Pending::Ready { id, ready_at: self.step + k, reply: job.run(planner), nodes },
+            Timing::Steps(k) => {
+                let reply = job.run(planner);
+                // The calls are made now; they count even if the episode ends before the
+                // plan would have arrived.
+                if let Ok((_, acct)) = &reply {
+                    let rec = &mut self.history[id as usize - 1];
+                    (rec.llm_invocations, rec.cache_hits, rec.latency_ms) = (acct.llm_invocations, acct.cache_hits, acct.latency_ms);
+                }
+                Pending::Ready { id, ready_at: self.step + k, reply, nodes }
+            }
             Timing::Async(worker) => Pending::Waiting { id, ticket: worker.submit(job), nodes },
         });
     }

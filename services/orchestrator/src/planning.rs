@@ -247,6 +247,8 @@ pub struct PlanRecord {
     /// variant drops them.
     #[serde(default)]
     pub planned: Vec<(String, [f32; 3])>,
+    /// LLM calls the plan made. In evaluation they are counted when it is computed,
+    /// used or not; a live plan still computing when its episode ends is not counted.
     pub llm_invocations: u32,
     pub cache_hits: u32,
     pub latency_ms: f64,

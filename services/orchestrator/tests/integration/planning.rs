@@ -220,3 +220,38 @@ async fn a_failed_planner_service_is_stood_in_for_by_the_fallback_and_held_off()
     assert!(plans[1..].iter().all(|p| p.backend == "remote"), "the service's plans resume: {:?}", plans.iter().map(|p| &p.backend).collect::<Vec<_>>());
     assert_eq!(calls, plans.len(), "asked once per plan");
 }
+
+/// A planner whose every plan makes one (reported) LLM call; it counts them.
+struct Billed {
+    inner: Arc<planner::Planner>,
+    calls: std::sync::atomic::AtomicU32,
+}
+
+impl PlanSource for Billed {
+    fn plan(&self, req: &planner::PlanRequest<'_>) -> Result<(planner::Plan, planner::Accounting), domain::ServiceError> {
+        self.calls.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        let (p, mut a) = PlanSource::plan(self.inner.as_ref(), req)?;
+        a.llm_invocations = 1;
+        Ok((p, a))
+    }
+}
+
+/// In evaluation a plan's calls are made when it is asked for, so they are counted
+/// then: a plan the episode ends before using still has its calls on record.
+#[tokio::test]
+async fn every_call_a_plan_made_is_counted_even_if_the_plan_is_never_used() {
+    let s = setup();
+    let eps = stratified_subset(&load_episodes(s.sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), 3);
+    for k in [2, 10_000] {
+        let billed = Arc::new(Billed { inner: s.planner.clone(), calls: Default::default() });
+        let mut agent = SageNavAgent::new(s.net.clone(), s.enc.clone(), billed.clone(), Timing::Steps(k), Default::default(), scenegraph::NoiseConfig::default_level(), false, DEFAULT_SEED);
+        let r = evaluate(&s.sim, &mut agent, &eps, options(Benchmark::Ithor), |_, _| {}).await.unwrap();
+        let plans: Vec<_> = r.traces.iter().flatten().flat_map(|t| &t.plans).collect();
+        let recorded: u32 = plans.iter().map(|p| p.llm_invocations).sum();
+        assert_eq!(recorded, billed.calls.load(std::sync::atomic::Ordering::SeqCst), "k = {k}");
+        if k == 10_000 {
+            assert!(!plans.is_empty() && plans.iter().all(|p| p.applied_at.is_none()), "no plan arrives");
+            assert!(recorded > 0);
+        }
+    }
+}

@@ -102,12 +102,12 @@ fn the_waypoint_teacher_heads_for_the_active_waypoint_until_the_target_is_in_the
             } else if let Some(p) = env.waypoint() {
                 let world = &env.scene().world;
                 let s = env.state();
-                let (x, z) = world.grid.position(s.cell);
-                assert!((x - p[0]).hypot(z - p[2]) > WAYPOINT_REACHED_M, "{}: a reached waypoint is no longer active", ep.id);
                 let field = DistanceField::to_point(world, p[0], p[2], WAYPOINT_REACHED_M);
                 match field.distance(s) {
-                    Some(d) => assert_eq!(field.distance(transition(world, s, seen.expert).0), Some(d - 1), "{}: {:?} heads for the waypoint", ep.id, seen.expert),
-                    None => assert_eq!(seen.expert, Action::RotateLeft),
+                    Some(d) if d > 0 => assert_eq!(field.distance(transition(world, s, seen.expert).0), Some(d - 1), "{}: {:?} heads for the waypoint", ep.id, seen.expert),
+                    // Unreachable, or a plan that arrived this step starts within reach
+                    // (the navigator drops it on the next step): a turn.
+                    _ => assert_eq!(seen.expert, Action::RotateLeft),
                 }
                 toward += 1;
             } else {
