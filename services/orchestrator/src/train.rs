@@ -156,6 +156,7 @@ impl EpisodeEnv<'_> {
         self.s
     }
 
+    /// The episode's scene (its world and grid).
     pub fn scene(&self) -> &Arc<sim::Scene> {
         &self.scene
     }

@@ -203,15 +203,15 @@ impl super::LlmBackend for EmbeddedBackend {
         super::validate_summary(&self.lm.complete_line(&p, SUMMARY_TOKENS)?)
     }
 
-    /// A place's log-compatibility with the target: the calibrated score of its summary
-    /// after "a {q} is most likely found in the", plus the log-sum-exp of its members'
-    /// calibrated scores after "a {q} is usually found next to the". The summary carries
-    /// the room-level guess, the members the object co-occurrence the LLM knows.
     /// Each place is scored on its own: its summary and members against the target.
     fn scores_places_independently(&self) -> bool {
         true
     }
 
+    /// A place's log-compatibility with the target: the calibrated score of its summary
+    /// after "a {q} is most likely found in the", plus the log-sum-exp of its members'
+    /// calibrated scores after "a {q} is usually found next to the". The summary carries
+    /// the room-level guess, the members the object co-occurrence the LLM knows.
     fn compatibility(&self, target: &str, places: &[super::Place]) -> Result<Vec<f32>, LlmError> {
         let mut out = Vec::with_capacity(places.len());
         for p in places {
