@@ -7,7 +7,8 @@ use std::time::Instant;
 
 use async_trait::async_trait;
 use domain::{Action, Episode, ObserveOptions, Result, ServiceError, SessionId, Simulator};
-use policy::{Policy, Recurrent, Without};
+use policy::stop::DONE;
+use policy::{Policy, Recurrent, StopGate, Without};
 use scenegraph::{Embedder, NoiseConfig};
 
 use crate::navigator::Navigator;
@@ -112,6 +113,10 @@ pub struct SageNavAgent {
     without: Without,
     noise: NoiseConfig,
     sample: bool,
+    /// When the policy's Done is taken ([`StopGate::Off`] unless [`SageNavAgent::with_stop_gate`]).
+    stop_gate: StopGate,
+    /// Done choices the gate turned into another action, over the agent's life.
+    vetoed: u64,
     seed: u64,
     rng: ChaCha8Rng,
     /// The episode's navigator and, for a local network, its recurrent state.
@@ -142,13 +147,24 @@ impl SageNavAgent {
 
     #[allow(clippy::too_many_arguments)]
     pub fn with_policy(net: PolicyHandle, encoder: Arc<dyn Embedder>, planner: Arc<dyn PlanSource>, timing: Timing, without: Without, noise: NoiseConfig, sample: bool, seed: u64) -> Self {
-        SageNavAgent { net, encoder, planner, timing, without, noise, sample, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), graph_server: None, stages: None }
+        SageNavAgent { net, encoder, planner, timing, without, noise, sample, stop_gate: StopGate::Off, vetoed: 0, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), graph_server: None, stages: None }
     }
 
     /// Keeps every step's [`StageTimes`], across episodes (for benchmarks).
     pub fn with_stage_times(mut self) -> Self {
         self.stages = Some(Vec::new());
         self
+    }
+
+    /// Takes the policy's Done only when `gate` says the agent's perception backs it.
+    pub fn with_stop_gate(mut self, gate: StopGate) -> Self {
+        self.stop_gate = gate;
+        self
+    }
+
+    /// How many times the stop gate has turned a Done into another action.
+    pub fn vetoed_dones(&self) -> u64 {
+        self.vetoed
     }
 
     /// The stage times kept so far (empty unless [`SageNavAgent::with_stage_times`]).
@@ -205,18 +221,29 @@ impl Agent for SageNavAgent {
         };
         self.step_plans.push(inputs.plan);
         let t2 = Instant::now();
+        let u = self.sample.then(|| self.rng.random::<f32>());
         let i = match (&mut self.net, state) {
             (PolicyHandle::Local(net), Some(state)) => {
                 let out = net.step(&inputs.visual, &inputs.graph, &inputs.waypoint, state, false).map_err(internal)?;
                 *state = out.state;
-                if self.sample {
-                    let probs: Vec<f32> = candle_nn::ops::softmax(&out.logits, 1).and_then(|p| p.flatten_all()?.to_vec1()).map_err(internal)?;
-                    policy::sample_index(&probs, self.rng.random())
+                let probs: Vec<f32> = candle_nn::ops::softmax(&out.logits, 1).and_then(|p| p.flatten_all()?.to_vec1()).map_err(internal)?;
+                let choice = self.stop_gate.choose(&probs, &inputs.reach, u);
+                self.vetoed += choice.vetoed as u64;
+                choice.action
+            }
+            (PolicyHandle::Remote(r), _) => {
+                // The server chose with its own draw; a Done the gate refuses is chosen again here.
+                let (i, probs) = r.act(policy::grpc::input_to_wire(&inputs.visual, &inputs.graph, &inputs.waypoint), self.sample).await?;
+                if probs.len() != Action::ALL.len() {
+                    return Err(ServiceError::invalid("probabilities", format!("the policy server sent {} probabilities for {} actions", probs.len(), Action::ALL.len())));
+                }
+                if i == DONE && !self.stop_gate.allows_done(&inputs.reach) {
+                    self.vetoed += 1;
+                    policy::stop::without_done(&probs, u)
                 } else {
-                    policy::argmax(&out.logits).map_err(internal)?
+                    i
                 }
             }
-            (PolicyHandle::Remote(r), _) => r.act(policy::grpc::input_to_wire(&inputs.visual, &inputs.graph, &inputs.waypoint), self.sample).await?,
             (PolicyHandle::Local(_), None) => return Err(internal("a local policy without its state")),
         };
         if let Some(stages) = &mut self.stages {

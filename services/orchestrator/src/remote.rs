@@ -142,7 +142,8 @@ impl RemotePolicy {
     }
 
     /// One step: opens the episode's session on its first call; returns the action index.
-    pub async fn act(&mut self, input: ppb::PolicyInput, sample: bool) -> Result<usize, ServiceError> {
+    /// The server's action for this session's next step and its probabilities.
+    pub async fn act(&mut self, input: ppb::PolicyInput, sample: bool) -> Result<(usize, Vec<f32>), ServiceError> {
         let mut c = self.client().await?;
         let id = match self.session {
             Some(id) => id,
@@ -153,7 +154,7 @@ impl RemotePolicy {
             }
         };
         let r = c.act(self.req(ppb::ActRequest { session_id: id, input: Some(input), sample })).await.map_err(|s| self.err(s))?.into_inner();
-        Ok(r.action as usize)
+        Ok((r.action as usize, r.probabilities))
     }
 }
 

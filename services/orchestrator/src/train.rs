@@ -17,7 +17,7 @@ use candle::{Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use domain::{Action, CellStats, Episode, ObserveOptions, ServiceError};
 use planner::Planner;
-use policy::{semantic_map, GraphInput, Policy, Recurrent, WaypointInput, Without};
+use policy::{semantic_map, GraphInput, Policy, Recurrent, StopGate, WaypointInput, Without};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use scenegraph::{Embedder, NoiseConfig};
@@ -244,13 +244,16 @@ impl<'a> EpisodeEnv<'a> {
 }
 
 /// Runs the control loop for one episode. With `beta = 1` the expert drives (and the
-/// policy still sees every step); with `beta = 0` the policy's greedy action does.
+/// policy still sees every step); with `beta = 0` the policy's greedy action does,
+/// through `gate` as the evaluation's agent takes it.
+#[allow(clippy::too_many_arguments)]
 pub fn run_episode(
     h: Harness<'_>,
     net: &Policy,
     ep: &Episode,
     teacher: Teacher,
     beta: f32,
+    gate: StopGate,
     rng: &mut ChaCha8Rng,
     mut record: Option<&mut EpisodeRecord>,
 ) -> Result<Outcome, ServiceError> {
@@ -263,7 +266,12 @@ pub fn run_episode(
         let seen = env.observe()?;
         let out = net.step(&seen.visual, &seen.graph, &seen.waypoint, &state, false).map_err(internal)?;
         state = out.state;
-        let mut action = if rng.random::<f32>() < beta { seen.expert } else { Action::ALL[policy::argmax(&out.logits).map_err(internal)?] };
+        let mut action = if rng.random::<f32>() < beta {
+            seen.expert
+        } else {
+            let probs: Vec<f32> = candle_nn::ops::softmax(&out.logits, 1).and_then(|p| p.flatten_all()?.to_vec1()).map_err(internal)?;
+            Action::ALL[gate.choose(&probs, &seen.reach, None).action]
+        };
         // While recording, a premature Done is labelled and overridden by the expert's
         // action instead of ending the episode: otherwise the data would hold few states
         // past the expert's typical episode length, and the policy learns to stop by the clock.
@@ -313,12 +321,14 @@ pub struct DaggerConfig {
     /// them to the shared weights under the optimizer's lock.
     pub learners: usize,
     pub teacher: Teacher,
+    /// How validation takes the policy's Done (as `eval --stop-gate`).
+    pub stop_gate: StopGate,
     pub seed: u64,
 }
 
 impl Default for DaggerConfig {
     fn default() -> Self {
-        DaggerConfig { max_episodes: 2000, seconds: 3600.0, beta_half_life: 150.0, lr: 1e-3, batch_episodes: 4, buffer_steps: 60_000, validate_every: 200, replay: 2.0, learners: 2, teacher: Teacher::Oracle, seed: 1 }
+        DaggerConfig { max_episodes: 2000, seconds: 3600.0, beta_half_life: 150.0, lr: 1e-3, batch_episodes: 4, buffer_steps: 60_000, validate_every: 200, replay: 2.0, learners: 2, teacher: Teacher::Oracle, stop_gate: StopGate::Off, seed: 1 }
     }
 }
 
@@ -432,7 +442,7 @@ pub fn dagger(
             let _updates_paused = opt.lock().expect("optimizer lock");
             frozen_copy(net, vars).map_err(internal)?
         };
-        let outcomes = evaluate_policy(h, &copy, val, cfg.seed)?;
+        let outcomes = evaluate_policy(h, &copy, val, cfg.stop_gate, cfg.seed)?;
         let sr = outcomes.iter().filter(|o| o.success).count() as f32 / outcomes.len().max(1) as f32;
         let mut b = best.lock().expect("best lock");
         if b.as_ref().is_none_or(|(s, _)| sr > *s) {
@@ -454,7 +464,7 @@ pub fn dagger(
             let ep = &episodes[n % episodes.len()];
             let mut rec = EpisodeRecord { goal: Arc::from(Vec::new()), steps: Vec::new() };
             let t = Instant::now();
-            let o = run_episode(h, net, ep, cfg.teacher, beta(n), &mut rng, Some(&mut rec))?;
+            let o = run_episode(h, net, ep, cfg.teacher, beta(n), cfg.stop_gate, &mut rng, Some(&mut rec))?;
             {
                 let mut w = window.lock().expect("window lock");
                 w.rollout_s += t.elapsed().as_secs_f64();
@@ -546,10 +556,10 @@ pub fn dagger(
     Ok(reports.into_inner().expect("reports lock"))
 }
 
-/// Success rate of the policy alone (β = 0) over `episodes`.
-pub fn evaluate_policy(h: Harness<'_>, net: &Policy, episodes: &[Episode], seed: u64) -> Result<Vec<Outcome>, ServiceError> {
+/// Success rate of the policy alone (β = 0, greedy, through `gate`) over `episodes`.
+pub fn evaluate_policy(h: Harness<'_>, net: &Policy, episodes: &[Episode], gate: StopGate, seed: u64) -> Result<Vec<Outcome>, ServiceError> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    episodes.iter().map(|ep| run_episode(h, net, ep, Teacher::Oracle, 0.0, &mut rng, None)).collect()
+    episodes.iter().map(|ep| run_episode(h, net, ep, Teacher::Oracle, 0.0, gate, &mut rng, None)).collect()
 }
 
 /// Settings of the A3C stage (DESIGN.md §7).

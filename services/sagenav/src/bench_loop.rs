@@ -48,7 +48,7 @@ pub fn loop_bench(a: LoopBenchArgs) -> anyhow::Result<()> {
         ("down", Arc::new(Down) as Arc<dyn PlanSource>),
     ] {
         eprintln!("bench loop: inproc, planner {name}, {} episodes", eps.len());
-        let agent = SageNavAgent::new(net.clone(), enc.clone(), planner.clone(), Timing::Async(PlanWorker::spawn(source)), net.config.without, NoiseConfig::default_level(), false, orchestrator::DEFAULT_SEED).with_stage_times();
+        let agent = SageNavAgent::new(net.clone(), enc.clone(), planner.clone(), Timing::Async(PlanWorker::spawn(source)), net.config.without, NoiseConfig::default_level(), false, orchestrator::DEFAULT_SEED).with_stop_gate(policy::StopGate::REACH).with_stage_times();
         rows.push(run(&rt, &sim, agent, &eps, "inproc", name)?);
     }
     // Over loopback gRPC: the simulator, the scene graph (with perception), the planner
@@ -81,12 +81,13 @@ pub fn loop_bench(a: LoopBenchArgs) -> anyhow::Result<()> {
         let remote = RemotePlanner::connect(if name == "down" { format!("http://{dead}") } else { planner_addr.clone() }.as_str(), deadline)?;
         let source: Arc<dyn PlanSource> = if name == "slow" { Arc::new(Slow(remote, Duration::from_millis(a.slow_ms))) } else { Arc::new(remote) };
         let agent = SageNavAgent::with_policy(PolicyHandle::Remote(RemotePolicy::new(&policy_addr, deadline)), enc.clone(), planner.clone(), Timing::Async(PlanWorker::spawn(source)), net.config.without, NoiseConfig::default_level(), false, orchestrator::DEFAULT_SEED)
+            .with_stop_gate(policy::StopGate::REACH)
             .with_graph_server(GraphServer::new(&graph_addr, deadline))
             .with_stage_times();
         rows.push(run(&rt, &remote_sim, agent, &eps, "grpc", name)?);
     }
     let _ = stop.send(true);
-    let setup = json!({ "weights": weights, "backend": a.planner.backend, "episodes": eps.len(), "slow_ms": a.slow_ms, "llm_threads": std::env::var("CANDLE_NUM_THREADS").unwrap_or_default(), "matmul_threads": std::env::var("RAYON_NUM_THREADS").unwrap_or_default(), "build": crate::bench::build_info() });
+    let setup = json!({ "weights": weights, "backend": a.planner.backend, "episodes": eps.len(), "stop_gate": policy::StopGate::REACH.tag(), "slow_ms": a.slow_ms, "llm_threads": std::env::var("CANDLE_NUM_THREADS").unwrap_or_default(), "matmul_threads": std::env::var("RAYON_NUM_THREADS").unwrap_or_default(), "build": crate::bench::build_info() });
     if a.json {
         println!("{}", serde_json::to_string(&json!({ "setup": setup, "results": rows }))?);
     } else {

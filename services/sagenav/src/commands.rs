@@ -136,6 +136,11 @@ pub struct EvalArgs {
     /// sage-nav: detector noise, `off` or `default`.
     #[arg(long, default_value = "default")]
     pub noise: String,
+    /// sage-nav: when the policy's Done is taken: `reach[:v]` (only when the agent sees a
+    /// target-like detection within the success distance, reach ≥ v, default 0.5;
+    /// otherwise the best other action) or `off` (every Done, the paper's bare policy).
+    #[arg(long, default_value = "reach", value_parser = policy::StopGate::parse)]
+    pub stop_gate: policy::StopGate,
     #[command(flatten)]
     pub planner: crate::plan_cmd::BackendArgs,
     #[command(flatten)]
@@ -251,9 +256,10 @@ pub fn run_eval(a: &EvalArgs, progress: bool) -> anyhow::Result<orchestrator::Ev
                 "llm_cache": if a.planner.no_llm_cache { "off" } else if a.planner.llm_cache.is_some() { "file" } else { "memory" },
                 "greedy": !a.sample,
                 "plan_latency_steps": a.plan_latency_steps,
+                "stop_gate": a.stop_gate.tag(),
             });
             let timing = orchestrator::Timing::Steps(a.plan_latency_steps);
-            let mut agent = SageNavAgent::with_policy(net, enc, planner, timing, without, noise_cfg, a.sample, seed);
+            let mut agent = SageNavAgent::with_policy(net, enc, planner, timing, without, noise_cfg, a.sample, seed).with_stop_gate(a.stop_gate);
             if let Some(addr) = &a.remote.scene_graph_addr {
                 agent = agent.with_graph_server(orchestrator::remote::GraphServer::new(addr, deadline));
             }

@@ -65,6 +65,11 @@ pub struct TrainArgs {
     pub init: Option<PathBuf>,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// How the policy's own rollouts and validation take its Done, as `eval --stop-gate`:
+    /// `reach` (the default) or `off` (every Done; the committed iTHOR checkpoint was
+    /// trained so, before the gate existed).
+    #[arg(long, default_value = "reach", value_parser = policy::StopGate::parse)]
+    pub stop_gate: policy::StopGate,
     /// Train on the zero-shot split: the six unseen categories are never targets.
     #[arg(long)]
     pub zero_shot: bool,
@@ -110,6 +115,7 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
         replay: a.replay,
         learners: a.learners,
         teacher: a.teacher,
+        stop_gate: a.stop_gate,
         seed: a.seed,
         ..DaggerConfig::default()
     };
@@ -133,7 +139,7 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     };
     let train_s = t0.elapsed().as_secs_f64();
     let t1 = Instant::now();
-    let outcomes = evaluate_policy(h, &net, &val_eps, a.seed)?;
+    let outcomes = evaluate_policy(h, &net, &val_eps, a.stop_gate, a.seed)?;
     let val_s = t1.elapsed().as_secs_f64();
     let sr = outcomes.iter().filter(|o| o.success).count() as f64 / outcomes.len().max(1) as f64;
     let out = json!({

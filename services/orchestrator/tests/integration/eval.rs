@@ -58,7 +58,7 @@ async fn two_runs_agree_outside_timing() {
 
 /// The learned agent, evaluated through the task like the reference agents, sees exactly
 /// what training's control loop sees: on the same weights its episodes end as
-/// `train::evaluate_policy`'s do, step for step.
+/// `train::evaluate_policy`'s do, step for step, with the stop gate off and on.
 #[tokio::test]
 async fn the_sage_nav_agent_acts_as_the_training_loop_does() {
     use std::sync::Arc;
@@ -66,16 +66,28 @@ async fn the_sage_nav_agent_acts_as_the_training_loop_does() {
     let enc: Arc<dyn scenegraph::Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
     let planner = Arc::new(planner::Planner::new(None, enc.clone(), Arc::new(planner::LlmCache::memory()), planner::PlannerConfig::default()));
     let cfg = policy::PolicyConfig { embed_dim: enc.dim(), hidden: 32, e_w_dim: 16, fusion_width: 32, fused_dim: 16, lstm_dim: 32, dropout: 0.0, ..Default::default() };
-    let (net, _vm) = policy::fresh(cfg, &candle::Device::Cpu, 0).unwrap();
+    let (net, vm) = policy::fresh(cfg, &candle::Device::Cpu, 0).unwrap();
+    // A network that wants to stop everywhere: Done's logit raised well above the rest.
+    let bias = candle::Tensor::new(&[0.0f32, 0.0, 0.0, 0.0, 0.0, 20.0], &candle::Device::Cpu).unwrap();
+    vm.data().lock().unwrap()["pi.bias"].set(&bias).unwrap();
     let net = Arc::new(net);
     let eps = stratified_subset(&load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), 4);
     let h = orchestrator::train::Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default() };
-    let trained = orchestrator::train::evaluate_policy(h, &net, &eps, DEFAULT_SEED).unwrap();
-    let mut agent = orchestrator::SageNavAgent::new(net.clone(), enc.clone(), planner.clone(), orchestrator::Timing::default(), Default::default(), scenegraph::NoiseConfig::default_level(), false, DEFAULT_SEED);
-    let r = evaluate(&sim, &mut agent, &eps, options(Benchmark::Ithor), |_, _| {}).await.unwrap();
-    assert_eq!(r.agent, "sage-nav");
-    let got: Vec<(u32, bool)> = r.metrics.iter().map(|m| (m.steps, m.success)).collect();
-    let want: Vec<(u32, bool)> = trained.iter().map(|o| (o.steps, o.success)).collect();
-    assert_eq!(got, want);
+    let mut runs = Vec::new();
+    for gate in [policy::StopGate::Off, policy::StopGate::REACH] {
+        let trained = orchestrator::train::evaluate_policy(h, &net, &eps, gate, DEFAULT_SEED).unwrap();
+        let mut agent = orchestrator::SageNavAgent::new(net.clone(), enc.clone(), planner.clone(), orchestrator::Timing::default(), Default::default(), scenegraph::NoiseConfig::default_level(), false, DEFAULT_SEED).with_stop_gate(gate);
+        let r = evaluate(&sim, &mut agent, &eps, options(Benchmark::Ithor), |_, _| {}).await.unwrap();
+        assert_eq!(r.agent, "sage-nav");
+        let got: Vec<(u32, bool)> = r.metrics.iter().map(|m| (m.steps, m.success)).collect();
+        let want: Vec<(u32, bool)> = trained.iter().map(|o| (o.steps, o.success)).collect();
+        assert_eq!(got, want, "{gate:?}");
+        runs.push((got, agent.vetoed_dones()));
+    }
+    let ((off, off_vetoed), (gated, gated_vetoed)) = (&runs[0], &runs[1]);
+    assert_eq!(*off_vetoed, 0, "the gate off refuses nothing");
+    assert!(off.iter().all(|&(steps, _)| steps == 1), "ungated, this network stops at once: {off:?}");
+    assert!(*gated_vetoed > 0, "the gate refused its unbacked Done");
+    let got = gated;
     assert!(got.iter().any(|&(steps, _)| steps > 1), "the agent took more than one step somewhere");
 }

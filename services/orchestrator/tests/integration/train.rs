@@ -25,7 +25,7 @@ fn imitation_lowers_the_loss_against_the_expert() {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let mut rec = EpisodeRecord { goal: Arc::from(Vec::new()), steps: Vec::new() };
     let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default() };
-    let o = run_episode(h, &net, &ep, orchestrator::train::Teacher::Oracle, 1.0, &mut rng, Some(&mut rec)).unwrap();
+    let o = run_episode(h, &net, &ep, orchestrator::train::Teacher::Oracle, 1.0, policy::StopGate::Off, &mut rng, Some(&mut rec)).unwrap();
     assert!(o.success, "the expert succeeds");
     assert_eq!(rec.steps.len() as u32, o.steps);
     assert_eq!(rec.goal.len(), enc.dim(), "the record keeps the target's embedding");
