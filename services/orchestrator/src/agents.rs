@@ -226,7 +226,7 @@ impl Agent for SageNavAgent {
             (PolicyHandle::Local(net), Some(state)) => {
                 let out = net.step(&inputs.visual, &inputs.graph, &inputs.waypoint, state, false).map_err(internal)?;
                 *state = out.state;
-                let probs: Vec<f32> = candle_nn::ops::softmax(&out.logits, 1).and_then(|p| p.flatten_all()?.to_vec1()).map_err(internal)?;
+                let probs = policy::probabilities(&out.logits).map_err(internal)?;
                 let choice = self.stop_gate.choose(&probs, &inputs.reach, u);
                 self.vetoed += choice.vetoed as u64;
                 choice.action

@@ -269,7 +269,7 @@ pub fn run_episode(
         let mut action = if rng.random::<f32>() < beta {
             seen.expert
         } else {
-            let probs: Vec<f32> = candle_nn::ops::softmax(&out.logits, 1).and_then(|p| p.flatten_all()?.to_vec1()).map_err(internal)?;
+            let probs = policy::probabilities(&out.logits).map_err(internal)?;
             Action::ALL[gate.choose(&probs, &seen.reach, None).action]
         };
         // While recording, a premature Done is labelled and overridden by the expert's
@@ -321,7 +321,7 @@ pub struct DaggerConfig {
     /// them to the shared weights under the optimizer's lock.
     pub learners: usize,
     pub teacher: Teacher,
-    /// How validation takes the policy's Done (as `eval --stop-gate`).
+    /// How the policy's own rollouts and validation take its Done (as `eval --stop-gate`).
     pub stop_gate: StopGate,
     pub seed: u64,
 }
@@ -652,7 +652,7 @@ pub fn a3c(
                             while !env.done && rewards.len() < cfg.rollout {
                                 let seen = env.observe()?;
                                 let out = net.step(&seen.visual, &seen.graph, &seen.waypoint, &state, true).map_err(internal)?;
-                                let probs: Vec<f32> = candle_nn::ops::softmax(&out.logits, 1).and_then(|p| p.flatten_all()?.to_vec1()).map_err(internal)?;
+                                let probs = policy::probabilities(&out.logits).map_err(internal)?;
                                 let a = policy::sample_index(&probs, rng.random());
                                 let r = env.step(Action::ALL[a]);
                                 ret += r;

@@ -167,13 +167,9 @@ fn act_batch(
     };
     let mut responses = Vec::with_capacity(outs.len());
     for ((id, mut sess), (out, (_, sample, _))) in taken.into_iter().zip(outs.into_iter().zip(reqs.iter())) {
-        let probs: Vec<f32> = candle_nn::ops::softmax(&out.logits, 1).and_then(|p| p.flatten_all()?.to_vec1()).map_err(internal)?;
+        let probs = crate::model::probabilities(&out.logits).map_err(internal)?;
         let value = out.value.flatten_all().and_then(|v| v.to_vec1::<f32>()).map_err(internal)?[0];
-        let action = if *sample {
-            crate::model::sample_index(&probs, sess.rng.random())
-        } else {
-            probs.iter().enumerate().fold(0, |best, (i, p)| if *p > probs[best] { i } else { best })
-        };
+        let action = crate::stop::pick(&probs, sample.then(|| sess.rng.random()));
         sess.state = out.state;
         sess.last_used = Instant::now();
         s.insert(id, sess);

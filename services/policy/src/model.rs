@@ -310,6 +310,11 @@ pub fn sample_index(probs: &[f32], u: f32) -> usize {
         .unwrap_or(probs.len().saturating_sub(1))
 }
 
+/// The action probabilities from a step's `[1, ACTIONS]` logits.
+pub fn probabilities(logits: &Tensor) -> Result<Vec<f32>> {
+    candle_nn::ops::softmax(logits, 1)?.flatten_all()?.to_vec1()
+}
+
 /// Greedy action index from logits.
 pub fn argmax(logits: &Tensor) -> Result<usize> {
     Ok(logits.flatten_all()?.argmax(0)?.to_scalar::<u32>()? as usize)

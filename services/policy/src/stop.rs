@@ -68,10 +68,7 @@ impl StopGate {
     /// next most probable, or a draw from the rest in proportion (the part of `u` that
     /// fell on Done, rescaled). `vetoed` says so.
     pub fn choose(&self, probs: &[f32], reach: &[f32], u: Option<f32>) -> Choice {
-        let action = match u {
-            None => greedy(probs),
-            Some(u) => crate::model::sample_index(probs, u),
-        };
+        let action = pick(probs, u);
         if action != DONE || self.allows_done(reach) {
             return Choice { action, vetoed: false };
         }
@@ -87,18 +84,18 @@ impl StopGate {
 pub fn without_done(probs: &[f32], u: Option<f32>) -> usize {
     let mut rest = probs.to_vec();
     rest[DONE] = 0.0;
-    match u {
-        None => greedy(&rest),
-        Some(u) => {
-            let a = crate::model::sample_index(&rest, u * rest.iter().sum::<f32>());
-            // A draw past the last non-zero probability (rounding) lands on the last one that is not Done.
-            if a == DONE { (0..DONE).rev().find(|&i| rest[i] > 0.0).unwrap_or(0) } else { a }
-        }
-    }
+    let a = pick(&rest, u.map(|u| u * rest.iter().sum::<f32>()));
+    // A draw past the last non-zero probability (rounding) lands on the last one that is not Done.
+    if a == DONE { (0..DONE).rev().find(|&i| rest[i] > 0.0).unwrap_or(0) } else { a }
 }
 
-fn greedy(p: &[f32]) -> usize {
-    (0..p.len()).fold(0, |best, i| if p[i] > p[best] { i } else { best })
+/// The most probable action (ties to the lowest index), or, with a draw `u`, the one
+/// [`crate::sample_index`] selects.
+pub fn pick(probs: &[f32], u: Option<f32>) -> usize {
+    match u {
+        None => (0..probs.len()).fold(0, |best, i| if probs[i] > probs[best] { i } else { best }),
+        Some(u) => crate::model::sample_index(probs, u),
+    }
 }
 
 /// What [`StopGate::choose`] chose.
