@@ -67,6 +67,7 @@ impl EvalReport {
         let n = self.metrics.len().max(1) as f64;
         let plans = self.traces.iter().flatten().map(|t| t.plans.len()).sum::<usize>() as f64;
         let llm = self.traces.iter().flatten().flat_map(|t| &t.plans).map(|p| p.llm_invocations as u64).sum::<u64>() as f64;
+        let summary_llm = self.traces.iter().flatten().flat_map(|t| &t.plans).map(|p| p.summary_invocations as u64).sum::<u64>() as f64;
         let failed = self.traces.iter().flatten().flat_map(|t| &t.plans).filter(|p| p.error.is_some()).count();
         let round = |v: f64| (v * 1000.0).round() / 1000.0;
         let mut per_category = serde_json::Map::new();
@@ -91,6 +92,7 @@ impl EvalReport {
             "failure_modes": crate::failure::FailureMode::ALL.iter().map(|f| (f.name().to_string(), json!(self.metrics.iter().filter(|m| m.failure == Some(*f)).count()))).collect::<serde_json::Map<_, _>>(),
             "planner_requests_per_episode": round(plans / n),
             "llm_invocations_per_episode": round(llm / n),
+            "summary_invocations_per_episode": round(summary_llm / n),
             "failed_plans": failed,
             "run": self.run,
             "provenance": {

@@ -220,6 +220,7 @@ impl Navigator {
             waypoints: 0,
             planned: Vec::new(),
             llm_invocations: 0,
+            summary_invocations: 0,
             cache_hits: 0,
             latency_ms: 0.0,
             error: None,
@@ -233,7 +234,7 @@ impl Navigator {
                 // plan would have arrived.
                 if let Ok((_, acct)) = &reply {
                     let rec = &mut self.history[id as usize - 1];
-                    (rec.llm_invocations, rec.cache_hits, rec.latency_ms) = (acct.llm_invocations, acct.cache_hits, acct.latency_ms);
+                    (rec.llm_invocations, rec.summary_invocations, rec.cache_hits, rec.latency_ms) = (acct.llm_invocations, acct.summary_invocations, acct.cache_hits, acct.latency_ms);
                 }
                 Pending::Ready { id, ready_at: self.step + k, reply, nodes }
             }
@@ -265,6 +266,7 @@ impl Navigator {
                 rec.applied_at = Some(self.step);
                 rec.backend = plan.backend.clone();
                 rec.llm_invocations = acct.llm_invocations;
+                rec.summary_invocations = acct.summary_invocations;
                 rec.cache_hits = acct.cache_hits;
                 rec.latency_ms = acct.latency_ms;
                 // The LLM's summaries go back into the graph, which then says when they go stale.

@@ -250,6 +250,9 @@ pub struct PlanRecord {
     /// LLM calls the plan made. In evaluation they are counted when it is computed,
     /// used or not; a live plan still computing when its episode ends is not counted.
     pub llm_invocations: u32,
+    /// Of those, the calls that wrote summaries (the rest scored the prior).
+    #[serde(default)]
+    pub summary_invocations: u32,
     pub cache_hits: u32,
     pub latency_ms: f64,
     pub error: Option<String>,

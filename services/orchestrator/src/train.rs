@@ -290,14 +290,69 @@ pub fn run_episode(
 /// Summed cross-entropy of the policy against the expert over one episode's steps,
 /// unrolled through the LSTM from its initial state.
 pub fn episode_loss_sum(net: &Policy, encoder: &dyn Embedder, ep: &EpisodeRecord) -> candle::Result<Tensor> {
-    let visuals = ep.steps.iter().map(|r| semantic_map(&r.cells, &r.reach, encoder, &ep.goal).map_err(candle::Error::wrap)).collect::<candle::Result<Vec<_>>>()?;
-    // The encoders over every step at once; only the LSTM runs step by step.
-    let inputs: Vec<_> = ep.steps.iter().zip(&visuals).map(|(r, v)| (v.as_slice(), &r.graph, &r.waypoint)).collect();
-    let x = net.features_batch(&inputs, true)?;
-    let (logits, _, _) = net.unroll(&x, &net.initial_state()?)?;
-    let targets: Vec<u32> = ep.steps.iter().map(|r| r.expert as u32).collect();
-    candle_nn::loss::cross_entropy(&logits, &Tensor::new(targets.as_slice(), &Device::Cpu)?)? * ep.steps.len() as f64
+    Ok(window_loss_sum(net, encoder, ep, 0..ep.steps.len(), &net.initial_state()?)?.0)
 }
+
+/// Summed cross-entropy over the steps `range` of an episode, unrolled from `state`, and
+/// the state after them.
+pub fn window_loss_sum(net: &Policy, encoder: &dyn Embedder, ep: &EpisodeRecord, range: std::ops::Range<usize>, state: &Recurrent) -> candle::Result<(Tensor, Recurrent)> {
+    let steps = &ep.steps[range];
+    let visuals = steps.iter().map(|r| semantic_map(&r.cells, &r.reach, encoder, &ep.goal).map_err(candle::Error::wrap)).collect::<candle::Result<Vec<_>>>()?;
+    // The encoders over every step at once; only the LSTM runs step by step.
+    let inputs: Vec<_> = steps.iter().zip(&visuals).map(|(r, v)| (v.as_slice(), &r.graph, &r.waypoint)).collect();
+    let x = net.features_batch(&inputs, true)?;
+    let (logits, _, end) = net.unroll(&x, state)?;
+    let targets: Vec<u32> = steps.iter().map(|r| r.expert as u32).collect();
+    let loss = (candle_nn::loss::cross_entropy(&logits, &Tensor::new(targets.as_slice(), &Device::Cpu)?)? * steps.len() as f64)?;
+    Ok((loss, end))
+}
+
+/// Adds `more` into `acc`, variable by variable.
+fn add_grads(acc: &mut candle::backprop::GradStore, more: &candle::backprop::GradStore, vars: &[candle::Var]) -> candle::Result<()> {
+    for v in vars {
+        if let Some(g) = more.get(v.as_tensor()) {
+            let sum = match acc.get(v.as_tensor()) {
+                Some(a) => (a + g)?,
+                None => g.clone(),
+            };
+            acc.insert(v.as_tensor(), sum);
+        }
+    }
+    Ok(())
+}
+
+/// The gradient of the mean per-step cross-entropy over `batch`, by truncated
+/// backpropagation through time: each episode is cut into windows of at most `unroll`
+/// steps, each window starts from the exact state the previous one ended in (detached)
+/// and is backpropagated on its own, so memory holds one window's graph, not a whole
+/// batch of 500-step episodes (several GB on RoboTHOR). Returns the gradients and the
+/// summed loss.
+pub fn batch_gradients(net: &Policy, encoder: &dyn Embedder, batch: &[Arc<EpisodeRecord>], unroll: usize, vars: &[candle::Var]) -> candle::Result<Option<(candle::backprop::GradStore, f64)>> {
+    let n: usize = batch.iter().map(|e| e.steps.len()).sum();
+    let (mut grads, mut loss_sum) = (None::<candle::backprop::GradStore>, 0.0f64);
+    for e in batch {
+        let mut state = net.initial_state()?;
+        let mut start = 0;
+        while start < e.steps.len() {
+            let end = (start + unroll.max(1)).min(e.steps.len());
+            let (l, next) = window_loss_sum(net, encoder, e, start..end, &state)?;
+            state = next.detach();
+            loss_sum += l.to_scalar::<f32>()? as f64;
+            let g = (l / n as f64)?.backward()?;
+            match grads.as_mut() {
+                Some(acc) => add_grads(acc, &g, vars)?,
+                None => grads = Some(g),
+            }
+            start = end;
+        }
+    }
+    Ok(grads.map(|g| (g, loss_sum)))
+}
+
+/// Window of truncated backpropagation through time: every iTHOR episode (at most 200
+/// steps, in living rooms) fits in one, so iTHOR trains on whole episodes as before;
+/// RoboTHOR's 500 take three.
+pub const DEFAULT_UNROLL: usize = 200;
 
 /// Settings of the imitation stage.
 #[derive(Debug, Clone, Serialize)]
@@ -313,6 +368,9 @@ pub struct DaggerConfig {
     pub batch_episodes: usize,
     /// The dataset keeps at most this many steps (oldest episodes dropped first).
     pub buffer_steps: usize,
+    /// Truncated backpropagation through time: episodes are trained in windows of at
+    /// most this many steps (see [`batch_gradients`]).
+    pub unroll_steps: usize,
     /// Validate the policy alone on the validation episodes every this many collected episodes.
     pub validate_every: usize,
     /// Steps trained on per step collected: the collector waits when it runs ahead.
@@ -328,7 +386,7 @@ pub struct DaggerConfig {
 
 impl Default for DaggerConfig {
     fn default() -> Self {
-        DaggerConfig { max_episodes: 2000, seconds: 3600.0, beta_half_life: 150.0, lr: 1e-3, batch_episodes: 4, buffer_steps: 60_000, validate_every: 200, replay: 2.0, learners: 2, teacher: Teacher::Oracle, stop_gate: StopGate::Off, seed: 1 }
+        DaggerConfig { max_episodes: 2000, seconds: 3600.0, beta_half_life: 150.0, lr: 1e-3, batch_episodes: 4, buffer_steps: 60_000, unroll_steps: DEFAULT_UNROLL, validate_every: 200, replay: 2.0, learners: 2, teacher: Teacher::Oracle, stop_gate: StopGate::Off, seed: 1 }
     }
 }
 
@@ -492,6 +550,7 @@ pub fn dagger(
         report(n, steps, beta(n), sr);
         Ok(())
     };
+    let all_vars = vars.all_vars();
     let learner = |id: u64| -> Result<(), ServiceError> {
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5eed ^ id.wrapping_mul(7919));
         while !stop.load(Ordering::Relaxed) {
@@ -509,22 +568,12 @@ pub fn dagger(
             }
             let t = Instant::now();
             let n: usize = batch.iter().map(|e| e.steps.len()).sum();
-            let mut total: Option<Tensor> = None;
-            for e in batch.iter().filter(|e| !e.steps.is_empty()) {
-                let l = episode_loss_sum(net, h.encoder.as_ref(), e).map_err(internal)?;
-                total = Some(match total {
-                    Some(t) => (t + l).map_err(internal)?,
-                    None => l,
-                });
-            }
-            let Some(total) = total else { continue };
-            let loss = (total / n.max(1) as f64).map_err(internal)?;
-            let grads = loss.backward().map_err(internal)?;
+            let Some((grads, loss_sum)) = batch_gradients(net, h.encoder.as_ref(), &batch, cfg.unroll_steps, &all_vars).map_err(internal)? else { continue };
             opt.lock().expect("optimizer lock").step(&grads).map_err(internal)?;
             updates.fetch_add(1, Ordering::Relaxed);
             trained.fetch_add(n, Ordering::Relaxed);
             let mut w = window.lock().expect("window lock");
-            w.loss_sum += loss.to_scalar::<f32>().map_err(internal)? as f64 * n as f64;
+            w.loss_sum += loss_sum;
             w.loss_steps += n;
             w.train_s += t.elapsed().as_secs_f64();
         }

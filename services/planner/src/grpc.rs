@@ -122,6 +122,7 @@ pub fn plan_to_wire(plan: &crate::Plan, acct: &Accounting) -> pb::PlanResponse {
         prior: plan.prior.iter().map(|(k, v)| (*k, *v)).collect(),
         regions: plan.regions.iter().map(|r| r.unwrap_or(0)).collect(),
         invalid_replies: acct.invalid_replies,
+        summary_invocations: acct.summary_invocations,
     }
 }
 
@@ -154,6 +155,7 @@ pub fn plan_from_wire(r: pb::PlanResponse) -> Result<(crate::Plan, Accounting), 
     }
     let acct = Accounting {
         llm_invocations: r.llm_invocations,
+        summary_invocations: r.summary_invocations.min(r.llm_invocations),
         cache_hits: r.cache_hits,
         invalid_replies: r.invalid_replies,
         fallback: (!r.fallback.is_empty()).then_some(r.fallback),

@@ -4,7 +4,7 @@
 //! An LLM answer that fails validation is retried once; a second failure, or a backend
 //! that is down, makes the heuristic answer that part, and the plan records why.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -13,7 +13,7 @@ use scenegraph::{Embedder, Level, Node};
 use serde::{Deserialize, Serialize};
 
 use crate::cache::{key, Cached, LlmCache};
-use crate::llm::{sanitize_label, words, LlmError, Place, SharedBackend, MAX_MEMBERS};
+use crate::llm::{place_phrases, place_score, sanitize_label, validate_scores, words, LlmError, Phrase, Place, SharedBackend, MAX_MEMBERS};
 use crate::plan::{plan_with, Plan, PlanRequest, PlannerConfig, Priors};
 
 /// What one plan cost.
@@ -21,6 +21,9 @@ use crate::plan::{plan_with, Plan, PlanRequest, PlannerConfig, Priors};
 pub struct Accounting {
     /// Backend calls made (one per summary or scoring pass; cache hits excluded).
     pub llm_invocations: u32,
+    /// Of those, the calls for summaries (the rest scored the unseen-target prior).
+    #[serde(default)]
+    pub summary_invocations: u32,
     pub cache_hits: u32,
     /// Calls whose reply failed validation (each retried once).
     pub invalid_replies: u32,
@@ -123,7 +126,10 @@ impl Planner {
             acct.llm_answers += 1;
             return s;
         }
-        match self.call(acct, || b.summarize(m)) {
+        let before = acct.llm_invocations;
+        let reply = self.call(acct, || b.summarize(m));
+        acct.summary_invocations += acct.llm_invocations - before;
+        match reply {
             Ok(s) => {
                 acct.llm_answers += 1;
                 self.cache.put(k, Cached::Summary(s.clone()));
@@ -140,8 +146,8 @@ impl Planner {
     pub fn compatibility(&self, target: Category, places: &[Place], acct: &mut Accounting) -> Option<Vec<f32>> {
         let b = self.backend.as_ref()?;
         let t = words(target.name());
-        if b.scores_places_independently() {
-            return self.compatibility_by_place(b, &t, places, acct);
+        if b.scores_phrases() {
+            return self.compatibility_by_phrase(b, &t, places, acct);
         }
         let content: Vec<String> = places.iter().map(|p| format!("{}|{}|{}", p.id, p.summary, p.members.join(","))).collect();
         let k = key(&["compatibility", &b.model_id(), &t, &content.join("\u{1}")]);
@@ -165,29 +171,36 @@ impl Planner {
         }
     }
 
-    /// φ for a backend that scores each place on its own: every place is cached under its
-    /// own content (target, summary, members; not its id, which differs between episodes),
-    /// and one call scores only the places the cache does not hold. A plan whose places
-    /// are all known asks nothing, however the set of places around them changed.
-    fn compatibility_by_place(&self, b: &SharedBackend, target: &str, places: &[Place], acct: &mut Accounting) -> Option<Vec<f32>> {
-        let keys: Vec<String> = places.iter().map(|p| key(&["place-compatibility", &b.model_id(), target, &p.summary, &p.members.join("\u{1}")])).collect();
-        let mut scores: Vec<Option<f32>> = keys
-            .iter()
-            .map(|k| match self.cache.get(k) {
-                Some(Cached::Scores(s)) if s.len() == 1 => Some(s[0]),
-                _ => None,
-            })
-            .collect();
-        let missing: Vec<usize> = (0..places.len()).filter(|&i| scores[i].is_none()).collect();
+    /// φ for a backend that scores places by their phrases ([`crate::llm::place_phrases`]):
+    /// every phrase is cached under its own content (target, relation, text), and one call
+    /// scores only the phrases the cache does not hold. A place whose summary and members
+    /// were each scored before — in any place, under any id, beside any other places —
+    /// asks nothing, and the scores are exactly those of asking about everything at once.
+    fn compatibility_by_phrase(&self, b: &SharedBackend, target: &str, places: &[Place], acct: &mut Accounting) -> Option<Vec<f32>> {
+        let model = b.model_id();
+        let key_of = |(rel, text): &Phrase| key(&["phrase-compatibility", &model, target, rel.tag(), text]);
+        let per_place: Vec<Vec<Phrase>> = places.iter().map(place_phrases).collect();
+        let mut known: HashMap<Phrase, f32> = HashMap::new();
+        let mut missing: Vec<Phrase> = Vec::new();
+        for ph in per_place.iter().flatten() {
+            if known.contains_key(ph) || missing.contains(ph) {
+                continue;
+            }
+            match self.cache.get(&key_of(ph)) {
+                Some(Cached::Scores(s)) if s.len() == 1 => {
+                    known.insert(ph.clone(), s[0]);
+                }
+                _ => missing.push(ph.clone()),
+            }
+        }
         if missing.is_empty() {
             acct.cache_hits += 1;
         } else {
-            let asked: Vec<Place> = missing.iter().map(|&i| places[i].clone()).collect();
-            match self.call(acct, || b.compatibility(target, &asked)) {
+            match self.call(acct, || b.phrase_scores(target, &missing).and_then(|s| validate_scores(s, missing.len()))) {
                 Ok(fresh) => {
-                    for (&i, v) in missing.iter().zip(fresh) {
-                        self.cache.put(keys[i].clone(), Cached::Scores(vec![v]));
-                        scores[i] = Some(v);
+                    for (ph, v) in missing.into_iter().zip(fresh) {
+                        self.cache.put(key_of(&ph), Cached::Scores(vec![v]));
+                        known.insert(ph, v);
                     }
                 }
                 Err(e) => {
@@ -197,7 +210,7 @@ impl Planner {
             }
         }
         acct.llm_answers += 1;
-        scores.into_iter().collect()
+        Some(per_place.iter().map(|ps| place_score(known[&ps[0]], &ps[1..].iter().map(|p| known[p]).collect::<Vec<_>>())).collect())
     }
 
     /// Plans: summaries for the unvisited groups, φ if the target is unseen, then TSPP.

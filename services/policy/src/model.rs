@@ -108,6 +108,14 @@ pub struct Recurrent {
     pub layers: [LSTMState; 2],
 }
 
+impl Recurrent {
+    /// The same state cut from the graph that computed it: truncated backpropagation
+    /// through time starts the next window from it.
+    pub fn detach(&self) -> Recurrent {
+        Recurrent { layers: self.layers.clone().map(|l| LSTMState { h: l.h.detach(), c: l.c.detach() }) }
+    }
+}
+
 /// One step's outputs.
 pub struct StepOut {
     /// Action logits, `(1, 6)`.

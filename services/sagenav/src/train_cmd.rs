@@ -37,6 +37,10 @@ pub struct TrainArgs {
     /// Steps trained on per step collected.
     #[arg(long, default_value_t = 2.0)]
     pub replay: f64,
+    /// Truncated backpropagation through time: steps per window (memory holds one
+    /// window's graph). The default holds a whole iTHOR episode.
+    #[arg(long, default_value_t = orchestrator::train::DEFAULT_UNROLL)]
+    pub unroll: usize,
     /// Who labels the visited states: `oracle` (the shortest path everywhere; the
     /// committed checkpoints' teacher), `scan` (turn until the target is in the
     /// graph, then the shortest path) or `waypoint` (the shortest path to the active
@@ -83,6 +87,7 @@ pub struct TrainArgs {
 
 pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     let without = Without::parse(&a.without).map_err(anyhow::Error::msg)?;
+    anyhow::ensure!(a.unroll > 0, "--unroll must be at least 1 step");
     let sim = SimulatorService::default();
     let enc: Arc<dyn Embedder> = Arc::new(TextEncoder::load_default().context("loading MiniLM (run `sagenav models fetch`)")?);
     let planner = Planner::new(None, enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
@@ -113,6 +118,7 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
         batch_episodes: a.batch,
         validate_every: a.validate_every,
         replay: a.replay,
+        unroll_steps: a.unroll,
         learners: a.learners,
         teacher: a.teacher,
         stop_gate: a.stop_gate,

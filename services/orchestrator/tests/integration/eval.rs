@@ -65,7 +65,7 @@ async fn the_sage_nav_agent_acts_as_the_training_loop_does() {
     let sim = SimulatorService::default();
     let enc: Arc<dyn scenegraph::Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
     let planner = Arc::new(planner::Planner::new(None, enc.clone(), Arc::new(planner::LlmCache::memory()), planner::PlannerConfig::default()));
-    let cfg = policy::PolicyConfig { embed_dim: enc.dim(), hidden: 32, e_w_dim: 16, fusion_width: 32, fused_dim: 16, lstm_dim: 32, dropout: 0.0, ..Default::default() };
+    let cfg = crate::small_policy(enc.dim());
     let (net, vm) = policy::fresh(cfg, &candle::Device::Cpu, 0).unwrap();
     // A network that wants to stop everywhere: Done's logit raised well above the rest.
     let bias = candle::Tensor::new(&[0.0f32, 0.0, 0.0, 0.0, 0.0, 20.0], &candle::Device::Cpu).unwrap();

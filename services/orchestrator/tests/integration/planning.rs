@@ -22,7 +22,7 @@ struct Setup {
 fn setup() -> Setup {
     let enc: Arc<dyn scenegraph::Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
     let planner = Arc::new(planner::Planner::new(None, enc.clone(), Arc::new(planner::LlmCache::memory()), planner::PlannerConfig::default()));
-    let cfg = policy::PolicyConfig { embed_dim: enc.dim(), hidden: 32, e_w_dim: 16, fusion_width: 32, fused_dim: 16, lstm_dim: 32, dropout: 0.0, ..Default::default() };
+    let cfg = crate::small_policy(enc.dim());
     let net = Arc::new(policy::fresh(cfg, &candle::Device::Cpu, 0).unwrap().0);
     Setup { sim: SimulatorService::default(), enc, planner, net }
 }

@@ -6,9 +6,8 @@ use std::sync::Arc;
 
 use candle::Device;
 use domain::{Benchmark, Split};
-use orchestrator::train::{dagger, episode_loss_sum, run_episode, DaggerConfig, EpisodeEnv, EpisodeRecord, Harness};
+use orchestrator::train::{batch_gradients, dagger, episode_loss_sum, run_episode, DaggerConfig, EpisodeEnv, EpisodeRecord, Harness};
 use planner::{LlmCache, Planner, PlannerConfig};
-use policy::PolicyConfig;
 use rand::SeedableRng;
 use scenegraph::Embedder;
 use sim::SimulatorService;
@@ -18,7 +17,7 @@ fn imitation_lowers_the_loss_against_the_expert() {
     let sim = SimulatorService::default();
     let enc: Arc<dyn Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
     let planner = Planner::new(None, enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
-    let cfg = PolicyConfig { embed_dim: enc.dim(), hidden: 32, e_w_dim: 16, fusion_width: 32, fused_dim: 16, lstm_dim: 32, dropout: 0.0, ..PolicyConfig::default() };
+    let cfg = crate::small_policy(enc.dim());
     let (net, vars) = policy::fresh(cfg, &Device::Cpu, 0).unwrap();
     let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
     let ep = eps.iter().find(|e| e.optimal_actions >= 4 && e.optimal_actions <= 10).unwrap().clone();
@@ -155,7 +154,7 @@ fn a3c_workers_update_the_shared_network() {
     let sim = SimulatorService::default();
     let enc: Arc<dyn Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
     let planner = Planner::new(None, enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
-    let cfg = PolicyConfig { embed_dim: enc.dim(), hidden: 32, e_w_dim: 16, fusion_width: 32, fused_dim: 16, lstm_dim: 32, dropout: 0.0, ..PolicyConfig::default() };
+    let cfg = crate::small_policy(enc.dim());
     let (net, vars) = policy::fresh(cfg, &Device::Cpu, 0).unwrap();
     let before: Vec<f32> = vars.data().lock().unwrap()["pi.weight"].as_tensor().flatten_all().unwrap().to_vec1().unwrap();
     let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
@@ -164,4 +163,40 @@ fn a3c_workers_update_the_shared_network() {
     assert!(r.updates >= 2 && r.steps >= r.updates, "{r:?}");
     let after: Vec<f32> = vars.data().lock().unwrap()["pi.weight"].as_tensor().flatten_all().unwrap().to_vec1().unwrap();
     assert_ne!(before, after, "the shared weights moved");
+}
+
+/// Truncated backpropagation through time: windows that hold the whole episode give
+/// exactly the full unroll's gradient; shorter windows carry the exact state forward
+/// (the same loss) but cut the gradient at their borders (a different one).
+#[test]
+fn windows_carry_the_state_and_cut_only_the_gradient() {
+    let sim = SimulatorService::default();
+    let enc: Arc<dyn Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
+    let planner = Planner::new(None, enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
+    let cfg = crate::small_policy(enc.dim());
+    let (net, vars) = policy::fresh(cfg, &Device::Cpu, 3).unwrap();
+    let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
+    let ep = eps.iter().find(|e| e.optimal_actions >= 8 && e.optimal_actions <= 14).unwrap().clone();
+    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default() };
+    let mut rec = EpisodeRecord { goal: Arc::from(Vec::new()), steps: Vec::new() };
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    run_episode(h, &net, &ep, orchestrator::train::Teacher::Oracle, 1.0, policy::StopGate::Off, &mut rng, Some(&mut rec)).unwrap();
+    let len = rec.steps.len();
+    assert!(len >= 8, "{len} steps");
+    let batch = vec![Arc::new(rec)];
+    let all = vars.all_vars();
+    let full_loss = episode_loss_sum(&net, enc.as_ref(), &batch[0]).unwrap();
+    let full = (full_loss.clone() / len as f64).unwrap().backward().unwrap();
+    let grad = |g: &candle::backprop::GradStore| -> Vec<f32> { all.iter().flat_map(|v| g.get(v.as_tensor()).map(|t| t.flatten_all().unwrap().to_vec1::<f32>().unwrap()).unwrap_or_default()).collect() };
+    let max_diff = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+    let want = grad(&full);
+    let (whole, whole_loss) = batch_gradients(&net, enc.as_ref(), &batch, len, &all).unwrap().unwrap();
+    assert!((whole_loss - full_loss.to_scalar::<f32>().unwrap() as f64).abs() < 1e-4);
+    assert_eq!(grad(&whole).len(), want.len());
+    assert!(max_diff(&grad(&whole), &want) < 1e-6, "one window is the full unroll");
+    let (cut, cut_loss) = batch_gradients(&net, enc.as_ref(), &batch, 3, &all).unwrap().unwrap();
+    assert!((cut_loss - whole_loss).abs() < 1e-3 * whole_loss.abs().max(1.0), "the state is carried exactly: {cut_loss} vs {whole_loss}");
+    let d = max_diff(&grad(&cut), &want);
+    assert!(d > 1e-6, "windows of 3 cut the gradient through the LSTM ({d})");
+    assert!(grad(&cut).iter().all(|g| g.is_finite()));
 }

@@ -179,16 +179,6 @@ impl EmbeddedBackend {
     }
 }
 
-/// Combines member evidence: log-sum-exp, so one strongly associated member counts and
-/// several count more.
-fn log_sum_exp(v: &[f32]) -> f32 {
-    let m = v.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    if !m.is_finite() {
-        return 0.0;
-    }
-    m + v.iter().map(|x| (x - m).exp()).sum::<f32>().ln()
-}
-
 impl super::LlmBackend for EmbeddedBackend {
     fn name(&self) -> &str {
         "embedded"
@@ -203,21 +193,26 @@ impl super::LlmBackend for EmbeddedBackend {
         super::validate_summary(&self.lm.complete_line(&p, SUMMARY_TOKENS)?)
     }
 
-    /// Each place is scored on its own: its summary and members against the target.
-    fn scores_places_independently(&self) -> bool {
+    /// Each place is scored by its phrases, each phrase on its own.
+    fn scores_phrases(&self) -> bool {
         true
     }
 
-    /// A place's log-compatibility with the target: the calibrated score of its summary
-    /// after "a {q} is most likely found in the", plus the log-sum-exp of its members'
-    /// calibrated scores after "a {q} is usually found next to the". The summary carries
-    /// the room-level guess, the members the object co-occurrence the LLM knows.
+    /// Each phrase's calibrated score: a summary's after "a {q} is most likely found in
+    /// the", a member's after "a {q} is usually found next to the".
+    fn phrase_scores(&self, target: &str, phrases: &[super::Phrase]) -> Result<Vec<f32>, LlmError> {
+        let out = phrases.iter().map(|(rel, text)| self.calibrated(*rel, target, &format!(" {text}"))).collect::<Result<Vec<f32>, _>>()?;
+        super::validate_scores(out, phrases.len())
+    }
+
+    /// A place's log-compatibility with the target: [`super::place_score`] of its
+    /// summary's and members' phrase scores. The summary carries the room-level guess,
+    /// the members the object co-occurrence the LLM knows.
     fn compatibility(&self, target: &str, places: &[super::Place]) -> Result<Vec<f32>, LlmError> {
         let mut out = Vec::with_capacity(places.len());
         for p in places {
-            let room = self.calibrated(Relation::FoundIn, target, &format!(" {}", p.summary))?;
-            let near = p.members.iter().map(|m| self.calibrated(Relation::NextTo, target, &format!(" {m}"))).collect::<Result<Vec<f32>, _>>()?;
-            out.push(room + log_sum_exp(&near));
+            let s = self.phrase_scores(target, &super::place_phrases(p))?;
+            out.push(super::place_score(s[0], &s[1..]));
         }
         super::validate_scores(out, places.len())
     }

@@ -61,11 +61,38 @@ pub trait LlmBackend: Send + Sync {
     fn summarize(&self, members: &[String]) -> Result<String, LlmError>;
     /// Log-compatibility of `target` with each place, one finite number per place, in order.
     fn compatibility(&self, target: &str, places: &[Place]) -> Result<Vec<f32>, LlmError>;
-    /// Whether a place's score depends on that place's summary and members alone (not
-    /// on its id or on the other places offered), so it may be cached place by place.
-    fn scores_places_independently(&self) -> bool {
+    /// Whether a place's score is [`place_score`] of [`place_phrases`] scored one by one
+    /// (the embedded model's), so that the planner may cache phrase by phrase: a place
+    /// whose summary and members were all scored before, in any place, asks nothing.
+    fn scores_phrases(&self) -> bool {
         false
     }
+    /// Each phrase's score for `target`, in order (only where [`Self::scores_phrases`]).
+    fn phrase_scores(&self, _target: &str, _phrases: &[Phrase]) -> Result<Vec<f32>, LlmError> {
+        Err(LlmError::Backend(format!("the {} backend scores places whole, not phrase by phrase", self.name())))
+    }
+}
+
+/// One phrase a place is scored by: its summary continuing "… is most likely found in
+/// the", or one of its members continuing "… is usually found next to the".
+pub type Phrase = (prompts::Relation, String);
+
+/// A place's phrases: its summary first, then its members.
+pub fn place_phrases(p: &Place) -> Vec<Phrase> {
+    let mut out = vec![(prompts::Relation::FoundIn, p.summary.clone())];
+    out.extend(p.members.iter().map(|m| (prompts::Relation::NextTo, m.clone())));
+    out
+}
+
+/// A place's log-compatibility from its phrases' scores: the summary's plus the
+/// log-sum-exp of the members', so one strongly associated member counts and several
+/// count more (no members add nothing).
+pub fn place_score(summary: f32, members: &[f32]) -> f32 {
+    let m = members.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    if !m.is_finite() {
+        return summary;
+    }
+    summary + m + members.iter().map(|x| (x - m).exp()).sum::<f32>().ln()
 }
 
 pub type SharedBackend = Arc<dyn LlmBackend>;

@@ -42,6 +42,16 @@ pub enum Relation {
     NextTo,
 }
 
+impl Relation {
+    /// The relation's name in cache keys.
+    pub fn tag(self) -> &'static str {
+        match self {
+            Relation::FoundIn => "found-in",
+            Relation::NextTo => "next-to",
+        }
+    }
+}
+
 /// The compatibility prompt for `target` under `rel`.
 pub fn compatibility_prompt(rel: Relation, target: &str) -> String {
     match rel {

@@ -9,7 +9,7 @@ use candle::IndexOp;
 use domain::Category;
 use planner::llm::embedded::{EmbeddedBackend, EmbeddedLm};
 use planner::llm::gemma::Gemma;
-use planner::llm::{LlmBackend, Place};
+use planner::llm::{LlmBackend, Phrase, Place};
 use planner::{LlmCache, PlanRequest, Planner, PlannerConfig};
 use scenegraph::Embedder;
 
@@ -93,7 +93,7 @@ fn a_second_identical_plan_is_answered_from_the_cache() {
     assert_eq!(best, Some(20), "{:?} {:?}", plan.summaries, plan.prior);
 }
 
-/// The embedded model, recording the places each prior call is asked about.
+/// The embedded model, recording the phrases each prior call is asked about.
 struct Recording {
     inner: Arc<EmbeddedBackend>,
     asked: std::sync::Mutex<Vec<Vec<String>>>,
@@ -110,42 +110,60 @@ impl LlmBackend for Recording {
         self.inner.summarize(members)
     }
     fn compatibility(&self, target: &str, places: &[Place]) -> Result<Vec<f32>, planner::llm::LlmError> {
-        self.asked.lock().unwrap().push(places.iter().map(|p| p.summary.clone()).collect());
         self.inner.compatibility(target, places)
     }
-    fn scores_places_independently(&self) -> bool {
-        self.inner.scores_places_independently()
+    fn scores_phrases(&self) -> bool {
+        self.inner.scores_phrases()
+    }
+    fn phrase_scores(&self, target: &str, phrases: &[Phrase]) -> Result<Vec<f32>, planner::llm::LlmError> {
+        self.asked.lock().unwrap().push(phrases.iter().map(|(_, t)| t.clone()).collect());
+        self.inner.phrase_scores(target, phrases)
     }
 }
 
-/// φ is cached place by place: a plan asks the model only about the places it has not
-/// scored before, whatever their ids or the other places beside them, and the scores are
-/// exactly those of asking about every place at once.
+fn with_members(id: u64, summary: &str, members: &[&str]) -> Place {
+    Place { id, summary: summary.into(), members: members.iter().map(|m| m.to_string()).collect() }
+}
+
+/// φ is cached phrase by phrase: a plan asks the model only about the summaries and
+/// members it has not scored before, whatever the places they come in, and the scores
+/// are exactly those of asking about every place at once.
 #[test]
-fn the_prior_asks_only_about_places_it_has_not_scored() {
+fn the_prior_asks_only_about_phrases_it_has_not_scored() {
     let enc: Arc<dyn Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
     let inner = Arc::new(EmbeddedBackend::load_default().unwrap());
     let rec = Arc::new(Recording { inner: inner.clone(), asked: Default::default() });
     let planner = Planner::new(Some(rec.clone()), enc, Arc::new(LlmCache::memory()), PlannerConfig::default());
-    let first = [place(1, "bedroom"), place(2, "kitchen")];
+    let first = [with_members(1, "bedroom", &["bed", "pillow"]), with_members(2, "kitchen", &["toaster"])];
     let mut acct = planner::Accounting::default();
     let s1 = planner.compatibility(Category::AlarmClock, &first, &mut acct).unwrap();
     assert_eq!((acct.llm_invocations, acct.cache_hits), (1, 0));
-    // The same two places under other ids, and a new one: one call, about the new one.
-    let second = [place(7, "kitchen"), place(8, "bathroom"), place(9, "bedroom")];
+    assert_eq!(rec.asked.lock().unwrap()[0], ["bedroom", "bed", "pillow", "kitchen", "toaster"]);
+    // The same places under other ids, and a new one whose only new phrase is its
+    // summary: one call, about that summary.
+    let second = [with_members(7, "kitchen", &["toaster"]), with_members(8, "bathroom", &["bed"]), with_members(9, "bedroom", &["bed", "pillow"])];
     let mut acct = planner::Accounting::default();
     let s2 = planner.compatibility(Category::AlarmClock, &second, &mut acct).unwrap();
     assert_eq!(acct.llm_invocations, 1);
     assert_eq!(rec.asked.lock().unwrap().last().unwrap(), &vec!["bathroom".to_string()]);
     assert_eq!((s2[0], s2[2]), (s1[1], s1[0]));
     assert_eq!(s2, inner.compatibility("alarm clock", &second).unwrap(), "as if asked about all at once");
-    // Every place known: no call at all.
+    // A member set never seen together, of phrases all scored: no call at all, and the
+    // score of asking.
+    let mixed = [with_members(10, "kitchen", &["pillow", "toaster"])];
     let mut acct = planner::Accounting::default();
-    let s3 = planner.compatibility(Category::AlarmClock, &second[1..], &mut acct).unwrap();
-    assert_eq!((acct.llm_invocations, acct.cache_hits, s3), (0, 1, s2[1..].to_vec()));
+    let s3 = planner.compatibility(Category::AlarmClock, &mixed, &mut acct).unwrap();
+    assert_eq!((acct.llm_invocations, acct.cache_hits), (0, 1));
+    assert_eq!(s3, inner.compatibility("alarm clock", &mixed).unwrap());
     assert_eq!(rec.asked.lock().unwrap().len(), 2);
     // The same place for another target is another question.
     let mut acct = planner::Accounting::default();
     planner.compatibility(Category::Pan, &first[..1], &mut acct).unwrap();
     assert_eq!(acct.llm_invocations, 1);
+    // With the cache disabled every phrase is asked again, with the same scores.
+    let uncached = Planner::new(Some(rec.clone()), Arc::new(scenegraph::TextEncoder::load_default().unwrap()), Arc::new(LlmCache::disabled()), PlannerConfig::default());
+    let mut acct = planner::Accounting::default();
+    assert_eq!(uncached.compatibility(Category::AlarmClock, &second, &mut acct).unwrap(), s2);
+    assert_eq!(acct.llm_invocations, 1);
+    assert_eq!(rec.asked.lock().unwrap().last().unwrap().len(), 6, "every distinct phrase of the three places");
 }
