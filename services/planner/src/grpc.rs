@@ -153,9 +153,12 @@ pub fn plan_from_wire(r: pb::PlanResponse) -> Result<(crate::Plan, Accounting), 
         }
         waypoints.push(crate::Waypoint { node: (!w.is_virtual && w.node_id != 0).then_some(w.node_id), position, label: w.label, is_virtual: w.is_virtual });
     }
+    if r.summary_invocations > r.llm_invocations {
+        return Err(ServiceError::invalid("summary_invocations", format!("{} summary calls among {} calls in all", r.summary_invocations, r.llm_invocations)));
+    }
     let acct = Accounting {
         llm_invocations: r.llm_invocations,
-        summary_invocations: r.summary_invocations.min(r.llm_invocations),
+        summary_invocations: r.summary_invocations,
         cache_hits: r.cache_hits,
         invalid_replies: r.invalid_replies,
         fallback: (!r.fallback.is_empty()).then_some(r.fallback),
@@ -171,4 +174,19 @@ pub fn plan_from_wire(r: pb::PlanResponse) -> Result<(crate::Plan, Accounting), 
         summaries: r.summaries.into_iter().collect(),
     };
     Ok((plan, acct))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_reply_off_the_wire_keeps_its_call_counts_and_refuses_impossible_ones() {
+        let ok = pb::PlanResponse { backend: "embedded".into(), llm_invocations: 3, summary_invocations: 2, ..Default::default() };
+        let (_, acct) = plan_from_wire(ok.clone()).unwrap();
+        assert_eq!((acct.llm_invocations, acct.summary_invocations), (3, 2));
+        let bad = pb::PlanResponse { summary_invocations: 4, ..ok };
+        let e = plan_from_wire(bad).unwrap_err().to_string();
+        assert!(e.contains("summary_invocations"), "{e}");
+    }
 }

@@ -13,4 +13,4 @@ pub mod stop;
 pub use checkpoint::{Checkpoint, CheckpointError};
 pub use input::{egocentric, position_code, semantic_map, target_reach, GraphInput, GraphNode, WaypointInput, CELLS, POS_DIM};
 pub use stop::StopGate;
-pub use model::{argmax, fresh, probabilities, sample_index, seeded, Policy, PolicyConfig, Recurrent, StepOut, Without, ACTIONS};
+pub use model::{fresh, probabilities, sample_index, seeded, Policy, PolicyConfig, Recurrent, StepOut, Without, ACTIONS};

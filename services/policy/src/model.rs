@@ -323,10 +323,6 @@ pub fn probabilities(logits: &Tensor) -> Result<Vec<f32>> {
     candle_nn::ops::softmax(logits, 1)?.flatten_all()?.to_vec1()
 }
 
-/// Greedy action index from logits.
-pub fn argmax(logits: &Tensor) -> Result<usize> {
-    Ok(logits.flatten_all()?.argmax(0)?.to_scalar::<u32>()? as usize)
-}
 
 /// A freshly initialized policy and its variables (for training or tests). The same
 /// seed gives the same weights: see [`seeded`].

@@ -12,11 +12,16 @@ use rand::SeedableRng;
 use scenegraph::Embedder;
 use sim::SimulatorService;
 
-#[test]
-fn imitation_lowers_the_loss_against_the_expert() {
-    let sim = SimulatorService::default();
+/// The simulator, MiniLM and the heuristic planner every test here drives episodes with.
+fn parts() -> (SimulatorService, Arc<dyn Embedder>, Planner) {
     let enc: Arc<dyn Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
     let planner = Planner::new(None, enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
+    (SimulatorService::default(), enc, planner)
+}
+
+#[test]
+fn imitation_lowers_the_loss_against_the_expert() {
+    let (sim, enc, planner) = parts();
     let cfg = crate::small_policy(enc.dim());
     let (net, vars) = policy::fresh(cfg, &Device::Cpu, 0).unwrap();
     let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
@@ -49,9 +54,7 @@ fn imitation_lowers_the_loss_against_the_expert() {
 fn the_scan_teacher_turns_until_the_target_is_in_the_graph_then_takes_the_shortest_path() {
     use domain::Action;
     use orchestrator::train::{Teacher, SCAN_TURNS};
-    let sim = SimulatorService::default();
-    let enc: Arc<dyn Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
-    let planner = Planner::new(None, enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
+    let (sim, enc, planner) = parts();
     let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default() };
     let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
     let mut found_mid_scan = 0;
@@ -85,9 +88,7 @@ fn the_waypoint_teacher_heads_for_the_active_waypoint_until_the_target_is_in_the
     use orchestrator::navigator::WAYPOINT_REACHED_M;
     use orchestrator::train::Teacher;
     use sim::oracle::{transition, DistanceField};
-    let sim = SimulatorService::default();
-    let enc: Arc<dyn Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
-    let planner = Planner::new(None, enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
+    let (sim, enc, planner) = parts();
     let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default() };
     let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
     let (mut toward, mut waiting, mut after, mut successes, mut episodes) = (0, 0, 0, 0, 0);
@@ -124,9 +125,7 @@ fn the_waypoint_teacher_heads_for_the_active_waypoint_until_the_target_is_in_the
 
 #[test]
 fn the_reward_pays_for_progress_and_success_and_charges_for_time() {
-    let sim = SimulatorService::default();
-    let enc: Arc<dyn Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
-    let planner = Planner::new(None, enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
+    let (sim, enc, planner) = parts();
     let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
     let ep = eps.iter().find(|e| e.optimal_actions >= 4).unwrap();
     // The expert: every step pays at least the time penalty back; Done pays 5.
@@ -151,9 +150,7 @@ fn the_reward_pays_for_progress_and_success_and_charges_for_time() {
 
 #[test]
 fn a3c_workers_update_the_shared_network() {
-    let sim = SimulatorService::default();
-    let enc: Arc<dyn Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
-    let planner = Planner::new(None, enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
+    let (sim, enc, planner) = parts();
     let cfg = crate::small_policy(enc.dim());
     let (net, vars) = policy::fresh(cfg, &Device::Cpu, 0).unwrap();
     let before: Vec<f32> = vars.data().lock().unwrap()["pi.weight"].as_tensor().flatten_all().unwrap().to_vec1().unwrap();
@@ -170,9 +167,7 @@ fn a3c_workers_update_the_shared_network() {
 /// (the same loss) but cut the gradient at their borders (a different one).
 #[test]
 fn windows_carry_the_state_and_cut_only_the_gradient() {
-    let sim = SimulatorService::default();
-    let enc: Arc<dyn Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
-    let planner = Planner::new(None, enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
+    let (sim, enc, planner) = parts();
     let cfg = crate::small_policy(enc.dim());
     let (net, vars) = policy::fresh(cfg, &Device::Cpu, 3).unwrap();
     let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();

@@ -201,8 +201,7 @@ impl super::LlmBackend for EmbeddedBackend {
     /// Each phrase's calibrated score: a summary's after "a {q} is most likely found in
     /// the", a member's after "a {q} is usually found next to the".
     fn phrase_scores(&self, target: &str, phrases: &[super::Phrase]) -> Result<Vec<f32>, LlmError> {
-        let out = phrases.iter().map(|(rel, text)| self.calibrated(*rel, target, &format!(" {text}"))).collect::<Result<Vec<f32>, _>>()?;
-        super::validate_scores(out, phrases.len())
+        phrases.iter().map(|(rel, text)| self.calibrated(*rel, target, &format!(" {text}"))).collect()
     }
 
     /// A place's log-compatibility with the target: [`super::place_score`] of its
