@@ -11,9 +11,9 @@
 use std::collections::{BTreeSet, HashMap};
 use std::sync::{mpsc, Arc};
 
-use domain::{CellStats, Category, Features, Pose, ServiceError};
+use domain::{Action, CellStats, Category, Features, Pose, ServiceError};
 use planner::{Accounting, Plan};
-use policy::{semantic_map, target_reach, GraphInput, WaypointInput, Without};
+use policy::{semantic_map, target_reach, GraphInput, LastAction, WaypointInput, Without};
 use scenegraph::{Embedder, GraphConfig, Level, NoiseConfig, Perceiver, SceneGraph, Subgraph, SubgraphConfig};
 
 use crate::planning::{PlanJob, PlanRecord, PlanSource, Ticket, Timing, Trigger};
@@ -40,6 +40,8 @@ pub struct Inputs {
     pub reach: Vec<f32>,
     pub graph: GraphInput,
     pub waypoint: WaypointInput,
+    /// The previous step's action and whether it moved the agent.
+    pub last: LastAction,
     /// The plan this step's waypoint came from (`None` before the first arrives).
     pub plan: Option<u32>,
     /// Whether the subgraph holds an object of the target's category (a teacher's cue;
@@ -81,6 +83,10 @@ pub struct Navigator {
     best: f32,
     stalled: u32,
     history: Vec<PlanRecord>,
+    /// The action taken after the last [`Self::inputs`] ([`Self::took`]) and the pose it
+    /// was taken from: the next step's [`LastAction`].
+    took: Option<(usize, Pose)>,
+    last_pose: Option<Pose>,
 }
 
 impl Navigator {
@@ -101,6 +107,8 @@ impl Navigator {
             best: f32::INFINITY,
             stalled: 0,
             history: Vec::new(),
+            took: None,
+            last_pose: None,
         })
     }
 
@@ -167,6 +175,8 @@ impl Navigator {
             _ => WaypointInput::target_only(&self.q),
         };
         self.step += 1;
+        let last = self.last_action(pose);
+        self.last_pose = Some(*pose);
         let target_seen = sub.nodes.iter().any(|n| n.node.category == Some(self.target));
         let reach = target_reach(&features.detections, features.resolution, pose, self.encoder.as_ref(), &self.q).map_err(internal)?;
         Ok(Inputs {
@@ -176,8 +186,26 @@ impl Navigator {
             reach,
             graph: GraphInput::from_subgraph(&sub, pose, self.encoder.dim()),
             waypoint,
+            last,
             plan: self.active,
         })
+    }
+
+    /// Records the action chosen from this step's inputs: the next step's inputs say
+    /// what it was and whether it changed the pose.
+    pub fn took(&mut self, action: Action) {
+        if let (Some(pose), Some(i)) = (self.last_pose, Action::ALL.iter().position(|&a| a == action)) {
+            self.took = Some((i, pose));
+        }
+    }
+
+    /// The last action, seen from `pose`: it had no effect if the pose is the one it was
+    /// taken from (poses lie on the simulator's grid, so equality is exact).
+    fn last_action(&self, pose: &Pose) -> LastAction {
+        match self.took {
+            Some((a, from)) => LastAction { action: Some(a), no_effect: from == *pose },
+            None => LastAction::default(),
+        }
     }
 
     /// Drops reached waypoints and tracks progress; says whether to ask for a plan.

@@ -17,8 +17,8 @@ use rand_chacha::ChaCha8Rng;
 use scenegraph::{Level, Relation};
 use tonic::{Request, Response, Status};
 
-use crate::input::{GraphInput, GraphNode, WaypointInput, CELLS};
-use crate::model::{Policy, Recurrent};
+use crate::input::{GraphInput, GraphNode, LastAction, WaypointInput, CELLS};
+use crate::model::{Policy, Recurrent, StepInput};
 
 /// A batch of 64 requests with 32-node graphs is about 5 MB.
 pub const MAX_REQUEST_BYTES: usize = 16 * 1024 * 1024;
@@ -92,7 +92,7 @@ fn finite(field: &str, xs: &[f32], len: usize) -> Result<(), Status> {
 }
 
 /// One request's inputs, validated; errors name the field (`prefix` locates the request).
-pub fn input_from_wire(prefix: &str, w: Option<pb::PolicyInput>, net: &Policy) -> Result<(Vec<f32>, GraphInput, WaypointInput), Status> {
+pub fn input_from_wire(prefix: &str, w: Option<pb::PolicyInput>, net: &Policy) -> Result<WireInput, Status> {
     let c = &net.config;
     let w = w.ok_or_else(|| invalid(format!("{prefix}input"), "missing"))?;
     finite(&format!("{prefix}input.visual"), &w.visual, CELLS * c.visual_dim())?;
@@ -116,8 +116,18 @@ pub fn input_from_wire(prefix: &str, w: Option<pb::PolicyInput>, net: &Policy) -
         }
         edges.push((e.from as usize, e.to as usize, relation_from_wire(&format!("{f}.relation"), e.relation)?));
     }
-    Ok((w.visual, GraphInput { nodes, edges }, WaypointInput { x: w.waypoint }))
+    let last = match w.last {
+        None => LastAction::default(),
+        Some(l) if l.action as usize >= Action::ALL.len() => {
+            return Err(invalid(format!("{prefix}input.last.action"), format!("action index {} out of range (have {})", l.action, Action::ALL.len())));
+        }
+        Some(l) => LastAction { action: Some(l.action as usize), no_effect: l.no_effect },
+    };
+    Ok((w.visual, GraphInput { nodes, edges }, WaypointInput { x: w.waypoint }, last))
 }
+
+/// One request's validated inputs, owned: F_v, the graph, the waypoint, the last action.
+pub type WireInput = (Vec<f32>, GraphInput, WaypointInput, LastAction);
 
 fn internal(e: impl std::fmt::Display) -> Status {
     Status::internal(format!("policy step failed: {e}"))
@@ -128,7 +138,7 @@ fn internal(e: impl std::fmt::Display) -> Status {
 fn act_batch(
     net: &Policy,
     sessions: &Mutex<HashMap<u64, Session>>,
-    reqs: Vec<(u64, bool, (Vec<f32>, GraphInput, WaypointInput))>,
+    reqs: Vec<(u64, bool, WireInput)>,
 ) -> Result<Vec<pb::ActResponse>, Status> {
     let mut taken = Vec::with_capacity(reqs.len());
     {
@@ -152,7 +162,7 @@ fn act_batch(
             }
         }
     }
-    let inputs: Vec<(&[f32], &GraphInput, &WaypointInput)> = reqs.iter().map(|(_, _, (v, g, w))| (v.as_slice(), g, w)).collect();
+    let inputs: Vec<StepInput<'_>> = reqs.iter().map(|(_, _, (v, g, w, l))| (v.as_slice(), g, w, *l)).collect();
     let states: Vec<&Recurrent> = taken.iter().map(|(_, s)| &s.state).collect();
     let outs = net.step_batch(&inputs, &states);
     let mut s = sessions.lock().expect("sessions lock");
@@ -196,6 +206,7 @@ impl PolicyRpc for PolicyGrpc {
             open_sessions: open as u32,
             idle_timeout_s: self.idle.as_secs() as u32,
             actions: Action::ALL.iter().map(|a| a.name().to_string()).collect(),
+            last_action: self.net.config.last_action,
         }))
     }
 
@@ -283,11 +294,12 @@ fn relation_to_wire(r: Relation) -> i32 {
 }
 
 /// The policy's inputs as the wire carries them.
-pub fn input_to_wire(visual: &[f32], graph: &GraphInput, waypoint: &WaypointInput) -> pb::PolicyInput {
+pub fn input_to_wire(visual: &[f32], graph: &GraphInput, waypoint: &WaypointInput, last: LastAction) -> pb::PolicyInput {
     pb::PolicyInput {
         visual: visual.to_vec(),
         nodes: graph.nodes.iter().map(|n| pb::GraphNode { level: level_to_wire(n.level), x: n.x.clone() }).collect(),
         edges: graph.edges.iter().map(|&(f, t, r)| pb::GraphEdge { from: f as u32, to: t as u32, relation: relation_to_wire(r) }).collect(),
         waypoint: waypoint.x.clone(),
+        last: last.action.map(|a| pb::LastAction { action: a as u32, no_effect: last.no_effect }),
     }
 }

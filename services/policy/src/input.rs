@@ -103,6 +103,32 @@ impl WaypointInput {
     }
 }
 
+/// Width of [`LastAction::features`]: a one-hot of the six actions and the no-effect bit.
+pub const LAST_ACTION_DIM: usize = 7;
+
+/// What the agent did at the previous step and whether it changed anything (a blocked
+/// MoveAhead, a look past the pitch range leaves the pose as it was). The paper's
+/// observation does not have it; without it a blocked move looks exactly like the step
+/// before, and a greedy policy pushes into the obstacle until time runs out.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct LastAction {
+    /// Index into `domain::Action::ALL`; `None` at an episode's first step.
+    pub action: Option<usize>,
+    pub no_effect: bool,
+}
+
+impl LastAction {
+    /// `[one-hot(action); no_effect]`, all zero at the first step.
+    pub fn features(&self) -> [f32; LAST_ACTION_DIM] {
+        let mut f = [0.0; LAST_ACTION_DIM];
+        if let Some(a) = self.action.filter(|&a| a < LAST_ACTION_DIM - 1) {
+            f[a] = 1.0;
+        }
+        f[LAST_ACTION_DIM - 1] = f32::from(u8::from(self.no_effect));
+        f
+    }
+}
+
 /// `‖x‖`, at least 1e-6.
 fn norm(x: &[f32]) -> f32 {
     x.iter().map(|g| g * g).sum::<f32>().sqrt().max(1e-6)

@@ -11,6 +11,6 @@ pub mod model;
 pub mod stop;
 
 pub use checkpoint::{Checkpoint, CheckpointError};
-pub use input::{egocentric, position_code, semantic_map, target_reach, GraphInput, GraphNode, WaypointInput, CELLS, POS_DIM};
+pub use input::{egocentric, position_code, semantic_map, target_reach, GraphInput, GraphNode, LastAction, WaypointInput, CELLS, LAST_ACTION_DIM, POS_DIM};
 pub use stop::StopGate;
-pub use model::{fresh, probabilities, sample_index, seeded, Policy, PolicyConfig, Recurrent, StepOut, Without, ACTIONS};
+pub use model::{fresh, probabilities, sample_index, seeded, Policy, PolicyConfig, Recurrent, StepInput, StepOut, Without, ACTIONS};

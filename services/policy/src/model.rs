@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::gafn::{Gafn, GafnConfig, CELL_CODE};
 use crate::hsge::Hsge;
-use crate::input::{GraphInput, WaypointInput, CELLS, CELL_STATS, POS_DIM};
+use crate::input::{GraphInput, LastAction, WaypointInput, CELLS, CELL_STATS, LAST_ACTION_DIM, POS_DIM};
 
 /// The modules a variant goes without (Table IV; combinable).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -76,11 +76,16 @@ pub struct PolicyConfig {
     /// trained before it (their config lacks the field) read the first four statistics.
     #[serde(default)]
     pub reach: bool,
+    /// Whether the LSTM also reads the previous action and whether it had an effect
+    /// ([`LastAction`]; `train --last-action`). Off by default: the committed checkpoint
+    /// does not read it, and a network trained with it did not beat it (README).
+    #[serde(default)]
+    pub last_action: bool,
 }
 
 impl Default for PolicyConfig {
     fn default() -> Self {
-        PolicyConfig { embed_dim: 384, hidden: 128, rgcn_layers: 3, e_w_dim: 64, fusion_width: 128, fused_dim: 64, lstm_dim: 256, dropout: 0.1, eta: 0.5, kappa: 2.0, without: Without::default(), reach: true }
+        PolicyConfig { embed_dim: 384, hidden: 128, rgcn_layers: 3, e_w_dim: 64, fusion_width: 128, fused_dim: 64, lstm_dim: 256, dropout: 0.1, eta: 0.5, kappa: 2.0, without: Without::default(), reach: true, last_action: false }
     }
 }
 
@@ -99,6 +104,12 @@ impl PolicyConfig {
     /// statistic is dropped.
     pub fn net_visual_dim(&self) -> usize {
         self.embed_dim + CELL_STATS - usize::from(!self.reach)
+    }
+
+    /// The LSTM's input width: fused features, E_w and, when read, the last action.
+    pub fn lstm_input_dim(&self) -> usize {
+        let e_w_dim = if self.without.hsge { self.hidden } else { self.e_w_dim };
+        self.fused_dim + e_w_dim + if self.last_action { LAST_ACTION_DIM } else { 0 }
     }
 }
 
@@ -138,6 +149,10 @@ pub struct Policy {
     dev: Device,
 }
 
+/// One sample's inputs: F_v (`CELLS × visual_dim`, row-major), the graph, the waypoint
+/// and the last action (read only by networks with [`PolicyConfig::last_action`]).
+pub type StepInput<'a> = (&'a [f32], &'a GraphInput, &'a WaypointInput, LastAction);
+
 /// The six actions in logit order (`domain::Action::ALL`).
 pub const ACTIONS: usize = 6;
 
@@ -159,8 +174,7 @@ impl Policy {
             let g = GafnConfig { visual_dim: c.net_visual_dim(), cells: CELLS, token_dim: c.hidden, e_w_dim, width: c.fusion_width, out: c.fused_dim, eta: c.eta, kappa: c.kappa };
             (Some(Gafn::new(&g, vb.pp("gafn"))?), None)
         };
-        let lstm_in = c.fused_dim + e_w_dim;
-        let l0 = candle_nn::rnn::lstm(lstm_in, c.lstm_dim, LSTMConfig::default(), vb.pp("lstm0"))?;
+        let l0 = candle_nn::rnn::lstm(c.lstm_input_dim(), c.lstm_dim, LSTMConfig::default(), vb.pp("lstm0"))?;
         let l1 = candle_nn::rnn::lstm(c.lstm_dim, c.lstm_dim, LSTMConfig::default(), vb.pp("lstm1"))?;
         Ok(Policy { hsge, waypoint_only, null_token, gafn, concat, lstm: [l0, l1], pi: linear(c.lstm_dim, ACTIONS, vb.pp("pi"))?, v: linear(c.lstm_dim, 1, vb.pp("v"))?, config, dev })
     }
@@ -174,21 +188,21 @@ impl Policy {
         Ok(Recurrent { layers: [self.lstm[0].zero_state(1)?, self.lstm[1].zero_state(1)?] })
     }
 
-    /// The LSTM's input for one step, `(1, fused + e_w)`: HSGE and GAFN (or their
-    /// ablation stand-ins) over one sample. `visual` is F_v, `CELLS × visual_dim`, row-major.
-    pub fn features(&self, visual: &[f32], graph: &GraphInput, waypoint: &WaypointInput, train: bool) -> Result<Tensor> {
-        self.features_batch(&[(visual, graph, waypoint)], train)
+    /// The LSTM's input for one step, `(1, lstm_input_dim)`: HSGE and GAFN (or their
+    /// ablation stand-ins) over one sample, and the last action if the network reads it.
+    pub fn features(&self, input: StepInput<'_>, train: bool) -> Result<Tensor> {
+        self.features_batch(&[input], train)
     }
 
-    /// The LSTM's inputs for many samples at once, `(B, fused + e_w)`: the encoders run
-    /// once over the whole batch (graphs padded to the largest).
-    pub fn features_batch(&self, inputs: &[(&[f32], &GraphInput, &WaypointInput)], train: bool) -> Result<Tensor> {
+    /// The LSTM's inputs for many samples at once, `(B, lstm_input_dim)`: the encoders
+    /// run once over the whole batch (graphs padded to the largest).
+    pub fn features_batch(&self, inputs: &[StepInput<'_>], train: bool) -> Result<Tensor> {
         let c = &self.config;
         let b = inputs.len();
         if b == 0 {
             candle::bail!("features of an empty batch");
         }
-        for (visual, graph, waypoint) in inputs {
+        for (visual, graph, waypoint, _) in inputs {
             if visual.len() != CELLS * c.visual_dim() {
                 candle::bail!("visual has {} values, expected {} × {}", visual.len(), CELLS, c.visual_dim());
             }
@@ -199,15 +213,15 @@ impl Policy {
                 candle::bail!("a graph node has width {}, expected {}", n.x.len(), c.node_dim());
             }
         }
-        let visual: Vec<f32> = inputs.iter().flat_map(|(v, _, _)| v.iter().copied()).collect();
+        let visual: Vec<f32> = inputs.iter().flat_map(|(v, _, _, _)| v.iter().copied()).collect();
         let mut f_v = Tensor::from_vec(visual, (b, CELLS, c.visual_dim()), &self.dev)?;
         if c.net_visual_dim() < c.visual_dim() {
             f_v = f_v.narrow(2, 0, c.net_visual_dim())?.contiguous()?;
         }
-        let waypoints: Vec<&WaypointInput> = inputs.iter().map(|(_, _, w)| *w).collect();
+        let waypoints: Vec<&WaypointInput> = inputs.iter().map(|(_, _, w, _)| *w).collect();
         let (e_w, tokens) = match (&self.hsge, &self.waypoint_only, &self.null_token) {
             (Some(h), _, _) => {
-                let graphs: Vec<&GraphInput> = inputs.iter().map(|(_, g, _)| *g).collect();
+                let graphs: Vec<&GraphInput> = inputs.iter().map(|(_, g, _, _)| *g).collect();
                 let o = h.forward_batch(&graphs, &waypoints, &self.dev, train)?;
                 (o.e_w, o.tokens)
             }
@@ -227,7 +241,12 @@ impl Policy {
             }
             _ => candle::bail!("policy built without a fusion"),
         };
-        Tensor::cat(&[&fused, &e_w], D::Minus1)
+        if !c.last_action {
+            return Tensor::cat(&[&fused, &e_w], D::Minus1);
+        }
+        let last: Vec<f32> = inputs.iter().flat_map(|(_, _, _, l)| l.features()).collect();
+        let last = Tensor::from_vec(last, (b, LAST_ACTION_DIM), &self.dev)?;
+        Tensor::cat(&[&fused, &e_w, &last], D::Minus1)
     }
 
     /// Stacks the encoder's weights once: for a network that will only be run (a loaded
@@ -284,13 +303,13 @@ impl Policy {
     }
 
     /// One control step of one episode.
-    pub fn step(&self, visual: &[f32], graph: &GraphInput, waypoint: &WaypointInput, state: &Recurrent, train: bool) -> Result<StepOut> {
-        let x = self.features(visual, graph, waypoint, train)?;
+    pub fn step(&self, input: StepInput<'_>, state: &Recurrent, train: bool) -> Result<StepOut> {
+        let x = self.features(input, train)?;
         Ok(self.core(&x, &[state], train)?.remove(0))
     }
 
     /// One step of many episodes, everything batched (inference; dropout off).
-    pub fn step_batch(&self, inputs: &[(&[f32], &GraphInput, &WaypointInput)], states: &[&Recurrent]) -> Result<Vec<StepOut>> {
+    pub fn step_batch(&self, inputs: &[StepInput<'_>], states: &[&Recurrent]) -> Result<Vec<StepOut>> {
         if inputs.len() != states.len() {
             candle::bail!("{} inputs but {} states", inputs.len(), states.len());
         }

@@ -89,7 +89,7 @@ pub fn policy_bench(a: PolicyBenchArgs) -> anyhow::Result<()> {
         while !env.done && inputs.len() < 64 {
             let s = env.observe()?;
             env.step(s.expert);
-            inputs.push((s.visual, s.graph, s.waypoint));
+            inputs.push((s.visual, s.graph, s.waypoint, s.last));
         }
         if inputs.len() >= 64 {
             break;
@@ -107,9 +107,9 @@ pub fn policy_bench(a: PolicyBenchArgs) -> anyhow::Result<()> {
     });
     let mut rows = Vec::new();
     for &b in &a.batches {
-        let batch: Vec<(&[f32], &policy::GraphInput, &policy::WaypointInput)> = (0..b).map(|i| {
+        let batch: Vec<policy::StepInput<'_>> = (0..b).map(|i| {
             let x = &inputs[i % inputs.len()];
-            (x.0.as_slice(), &x.1, &x.2)
+            (x.0.as_slice(), &x.1, &x.2, x.3)
         }).collect();
         let mut states: Vec<policy::Recurrent> = (0..b).map(|_| net.initial_state()).collect::<candle::Result<_>>()?;
         let lat = measure(a.seconds, || {
@@ -136,7 +136,7 @@ pub fn policy_bench(a: PolicyBenchArgs) -> anyhow::Result<()> {
             }
             let reqs: Vec<pb::ActRequest> = ids.iter().enumerate().map(|(i, &id)| {
                 let x = &inputs[i % inputs.len()];
-                pb::ActRequest { session_id: id, input: Some(policy::grpc::input_to_wire(&x.0, &x.1, &x.2)), sample: false }
+                pb::ActRequest { session_id: id, input: Some(policy::grpc::input_to_wire(&x.0, &x.1, &x.2, x.3)), sample: false }
             }).collect();
             // Measure on the runtime's own clock: each call awaited in turn.
             reqs.first().context("empty batch")?;

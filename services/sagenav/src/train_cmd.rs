@@ -67,6 +67,11 @@ pub struct TrainArgs {
     /// Start from this checkpoint directory instead of fresh weights.
     #[arg(long)]
     pub init: Option<PathBuf>,
+    /// The LSTM also reads the previous action and whether it moved the agent
+    /// (`policy::LastAction`). With --init from a network without it, the new inputs'
+    /// weights start at zero, so training starts from exactly the old network.
+    #[arg(long)]
+    pub last_action: bool,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// How the policy's own rollouts and validation take its Done, as `eval --stop-gate`:
@@ -91,7 +96,7 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     let sim = SimulatorService::default();
     let enc: Arc<dyn Embedder> = Arc::new(TextEncoder::load_default().context("loading MiniLM (run `sagenav models fetch`)")?);
     let planner = Planner::new(None, enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
-    let config = PolicyConfig { embed_dim: enc.dim(), without, ..PolicyConfig::default() };
+    let config = PolicyConfig { embed_dim: enc.dim(), without, last_action: a.last_action, ..PolicyConfig::default() };
     let dev = candle::Device::Cpu;
     let (net, vars) = policy::fresh(config.clone(), &dev, a.seed)?;
     if let Some(dir) = &a.init {

@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 use crate::embed::{cosine, Embedder};
 use crate::error::{GraphError, Result};
 use crate::perception::ObjectDetection;
-use crate::rooms::{RoomConfig, RoomMap};
+use crate::rooms::{RoomConfig, RoomMap, Segmentation};
 
 pub type NodeId = u64;
 
@@ -175,6 +175,10 @@ pub struct SceneGraph {
     sums: HashMap<NodeId, ([f64; 3], Vec<f32>)>,
     map: RoomMap,
     rooms_dirty: bool,
+    /// The map's last segmentation, and whether the map has changed since. Segmenting
+    /// is most of a room refresh, and most scans only see cells already known.
+    segmentation: Arc<Segmentation>,
+    map_changed: bool,
     revision: u64,
 }
 
@@ -220,6 +224,8 @@ impl SceneGraph {
             sums: HashMap::new(),
             map,
             rooms_dirty: false,
+            segmentation: Arc::new(Segmentation::default()),
+            map_changed: true,
             revision: 0,
         }
     }
@@ -320,7 +326,7 @@ impl SceneGraph {
             }
         }
         if !scan.floor.is_empty() || !scan.walls.is_empty() {
-            self.map.integrate(pose.x, pose.z, scan);
+            self.map_changed |= self.map.integrate(pose.x, pose.z, scan);
             self.rooms_dirty = true;
         }
         if report.created + report.updated > 0 || self.rooms_dirty {
@@ -581,7 +587,10 @@ impl SceneGraph {
             return;
         }
         self.rooms_dirty = false;
-        let seg = self.map.segment(&self.config.rooms);
+        if std::mem::take(&mut self.map_changed) {
+            self.segmentation = Arc::new(self.map.segment(&self.config.rooms));
+        }
+        let seg = self.segmentation.clone();
         // Each object's room: walk from just in front of it, on the side it was seen from.
         let mut room_of: HashMap<NodeId, u32> = HashMap::new();
         for n in self.nodes.values().filter(|n| n.level == Level::Object) {

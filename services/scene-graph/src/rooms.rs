@@ -61,8 +61,11 @@ impl RoomMap {
     }
 
     /// Marks free space from the agent at `(x, z)` to each floor point, and wall cells.
-    pub fn integrate(&mut self, x: f32, z: f32, scan: &FloorScan) {
+    /// Returns whether any cell changed (a new one, or free space turned wall): the
+    /// segmentation is a function of the cells alone, so only then can it change.
+    pub fn integrate(&mut self, x: f32, z: f32, scan: &FloorScan) -> bool {
         let step = self.cell * 0.5;
+        let mut changed = false;
         for p in &scan.floor {
             let (dx, dz) = (p[0] - x, p[1] - z);
             let len = (dx * dx + dz * dz).sqrt();
@@ -70,13 +73,17 @@ impl RoomMap {
             for k in 0..=n {
                 let t = if n == 0 { 0.0 } else { k as f32 / n as f32 };
                 let key = self.key(x + dx * t, z + dz * t);
-                self.cells.entry(key).or_insert(FREE);
+                if let std::collections::hash_map::Entry::Vacant(e) = self.cells.entry(key) {
+                    e.insert(FREE);
+                    changed = true;
+                }
             }
         }
         for w in &scan.walls {
             let key = self.key(w[0], w[1]);
-            self.cells.insert(key, WALL);
+            changed |= self.cells.insert(key, WALL) != Some(WALL);
         }
+        changed
     }
 
     pub fn cell_count(&self) -> usize {
@@ -243,5 +250,18 @@ mod tests {
         }).collect();
         m.integrate(3.0, 1.5, &FloorScan { floor, walls: vec![] });
         assert_eq!(m.segment(&RoomConfig::default()).rooms, 1);
+    }
+
+    #[test]
+    fn integrate_says_when_a_cell_changed() {
+        let mut m = RoomMap::new(0.1);
+        let scan = FloorScan { floor: vec![[2.0, 1.0], [1.0, 2.0]], walls: vec![[2.5, 1.0]] };
+        assert!(m.integrate(1.0, 1.0, &scan), "new cells");
+        let cells = m.cell_count();
+        assert!(!m.integrate(1.0, 1.0, &scan), "the same scan again changes nothing");
+        assert!(!m.integrate(1.0, 1.0, &FloorScan { floor: vec![[1.5, 1.0]], walls: vec![] }), "a shorter ray over known floor");
+        assert!(m.integrate(1.0, 1.0, &FloorScan { floor: vec![], walls: vec![[1.5, 1.0]] }), "free space turned wall");
+        assert!(!m.integrate(1.0, 1.0, &FloorScan { floor: vec![], walls: vec![[1.5, 1.0]] }), "a wall seen again");
+        assert_eq!(m.cell_count(), cells, "no cell was added after the first scan");
     }
 }

@@ -195,3 +195,34 @@ fn windows_carry_the_state_and_cut_only_the_gradient() {
     assert!(d > 1e-6, "windows of 3 cut the gradient through the LSTM ({d})");
     assert!(grad(&cut).iter().all(|g| g.is_finite()));
 }
+
+#[test]
+fn each_step_sees_the_last_action_and_whether_it_moved_the_agent() {
+    use domain::Action;
+    use policy::LastAction;
+    let (sim, enc, planner) = parts();
+    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default() };
+    let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
+    let mut blocked = 0;
+    for ep in eps.iter().take(6) {
+        let mut env = EpisodeEnv::new(h, ep).unwrap();
+        assert_eq!(env.observe().unwrap().last, LastAction::default(), "{}: nothing before the first step", ep.id);
+        env.step(Action::RotateLeft);
+        assert_eq!(env.observe().unwrap().last, LastAction { action: Some(1), no_effect: false }, "{}: a turn changes the pose", ep.id);
+        // Walk ahead until a wall stops the agent: that MoveAhead had no effect.
+        for _ in 0..40 {
+            let before = env.state();
+            env.step(Action::MoveAhead);
+            if env.done {
+                break;
+            }
+            let seen = env.observe().unwrap();
+            assert_eq!(seen.last, LastAction { action: Some(0), no_effect: env.state() == before }, "{}", ep.id);
+            if env.state() == before {
+                blocked += 1;
+                break;
+            }
+        }
+    }
+    assert!(blocked > 0, "some walk ended against an obstacle");
+}

@@ -20,6 +20,7 @@ fn input(c: &policy::PolicyConfig, seed: f32) -> pb::PolicyInput {
         nodes: g.nodes.iter().map(|n| pb::GraphNode { level: n.level as i32 + 1, x: n.x.clone() }).collect(),
         edges: g.edges.iter().map(|&(f, t, r)| pb::GraphEdge { from: f as u32, to: t as u32, relation: r.index() as i32 + 1 }).collect(),
         waypoint: pattern(c.node_dim(), seed + 3.0),
+        last: Some(pb::LastAction { action: (seed as u32) % 6, no_effect: seed as u32 % 2 == 0 }),
     }
 }
 
@@ -44,6 +45,7 @@ async fn sessions_carry_state_and_a_batch_equals_single_acts() {
     let (mut client, c, _stop) = start(Duration::from_secs(300)).await;
     let info = client.info(pb::InfoRequest {}).await.unwrap().into_inner();
     assert_eq!((info.variant.as_str(), info.visual_dim as usize, info.node_dim as usize, info.actions.len()), ("full", c.visual_dim(), c.node_dim(), 6));
+    assert_eq!(info.last_action, c.last_action);
     let mut ids = Vec::new();
     for _ in 0..4 {
         ids.push(client.open_session(pb::OpenSessionRequest {}).await.unwrap().into_inner().session_id);
@@ -91,6 +93,7 @@ async fn bad_input_names_the_field_and_loses_no_session() {
         (with(&|i| i.nodes[1].level = 0), "input.nodes[1].level"),
         (with(&|i| i.edges[0].to = 99), "input.edges[0].to"),
         (with(&|i| i.edges[3].relation = 9), "input.edges[3].relation"),
+        (with(&|i| i.last = Some(pb::LastAction { action: 6, no_effect: false })), "input.last.action"),
         (pb::ActRequest { session_id: id, input: None, sample: false }, "input"),
     ];
     for (req, field) in cases {
