@@ -163,7 +163,10 @@ pub fn stratum(e: &Episode) -> String {
 }
 
 /// A deterministic subset of `n` episodes with an equal share per stratum (the first
-/// strata take one more when `n` does not divide evenly), each stratum's in list order.
+/// strata take one more when `n` does not divide evenly). Within a stratum the share is
+/// spread over its scenes, a scene's episodes in list order: taking a room type's first
+/// episodes would take them all from its first scene (the lists run scene by scene), and
+/// a validation set of four rooms says little about the other sixteen.
 pub fn stratified_subset(episodes: &[Episode], n: usize) -> Vec<Episode> {
     if n >= episodes.len() {
         return episodes.to_vec();
@@ -179,11 +182,25 @@ pub fn stratified_subset(episodes: &[Episode], n: usize) -> Vec<Episode> {
     let mut out = Vec::with_capacity(n);
     for (k, s) in strata.iter().enumerate() {
         let quota = n / g + usize::from(k < n % g);
-        out.extend(episodes.iter().filter(|e| &stratum(e) == s).take(quota).cloned());
+        out.extend(spread_over_scenes(episodes.iter().filter(|e| &stratum(e) == s)).into_iter().take(quota).cloned());
     }
     // Keep the list's own order.
     let ids: HashSet<&str> = out.iter().map(|e| e.id.as_str()).collect();
     episodes.iter().filter(|e| ids.contains(e.id.as_str())).cloned().collect()
+}
+
+/// Round-robin over the scenes (in order of first appearance): each scene's first
+/// episode, then each one's second, and so on.
+fn spread_over_scenes<'a>(episodes: impl Iterator<Item = &'a Episode>) -> Vec<&'a Episode> {
+    let mut by_scene: Vec<(&str, Vec<&'a Episode>)> = Vec::new();
+    for e in episodes {
+        match by_scene.iter_mut().find(|(s, _)| *s == e.scene) {
+            Some((_, v)) => v.push(e),
+            None => by_scene.push((e.scene.as_str(), vec![e])),
+        }
+    }
+    let longest = by_scene.iter().map(|(_, v)| v.len()).max().unwrap_or(0);
+    (0..longest).flat_map(|k| by_scene.iter().filter_map(move |(_, v)| v.get(k).copied())).collect()
 }
 
 /// One episode outside the fixed lists (`POST /api/episodes`): from `start`, or from a

@@ -39,18 +39,38 @@ struct Session {
     last_used: Instant,
 }
 
-/// The service: the network, what it was loaded from, and the sessions.
+/// The service: the network, what it was loaded from, the sessions, and the thread
+/// that runs every inference.
 pub struct PolicyGrpc {
     net: Arc<Policy>,
     sha256: String,
     idle: Duration,
     sessions: Arc<Mutex<HashMap<u64, Session>>>,
     next_id: AtomicU64,
+    jobs: std::sync::mpsc::Sender<Job>,
+}
+
+/// One call's validated requests and where its responses go.
+struct Job {
+    reqs: Vec<(u64, bool, WireInput)>,
+    reply: tokio::sync::oneshot::Sender<Result<Vec<pb::ActResponse>, Status>>,
 }
 
 impl PolicyGrpc {
+    /// Starts the inference thread; it ends when the service is dropped.
     pub fn new(net: Arc<Policy>, sha256: String, idle: Duration) -> Self {
-        PolicyGrpc { net, sha256, idle, sessions: Arc::new(Mutex::new(HashMap::new())), next_id: AtomicU64::new(1) }
+        let sessions = Arc::new(Mutex::new(HashMap::new()));
+        let (jobs, queue) = std::sync::mpsc::channel();
+        let (n, s) = (net.clone(), sessions.clone());
+        std::thread::Builder::new().name("policy-infer".into()).spawn(move || infer(&n, &s, &queue)).expect("spawning the policy's inference thread");
+        PolicyGrpc { net, sha256, idle, sessions, next_id: AtomicU64::new(1), jobs }
+    }
+
+    /// Runs `reqs` on the inference thread.
+    async fn run(&self, reqs: Vec<(u64, bool, WireInput)>) -> Result<Vec<pb::ActResponse>, Status> {
+        let (reply, answer) = tokio::sync::oneshot::channel();
+        self.jobs.send(Job { reqs, reply }).map_err(|_| Status::unavailable("the policy's inference thread has stopped"))?;
+        answer.await.map_err(|_| Status::internal("the policy's inference thread dropped a request"))?
     }
 
     fn evict_idle(&self, sessions: &mut HashMap<u64, Session>) {
@@ -138,7 +158,7 @@ fn internal(e: impl std::fmt::Display) -> Status {
 fn act_batch(
     net: &Policy,
     sessions: &Mutex<HashMap<u64, Session>>,
-    reqs: Vec<(u64, bool, WireInput)>,
+    reqs: &[(u64, bool, WireInput)],
 ) -> Result<Vec<pb::ActResponse>, Status> {
     let mut taken = Vec::with_capacity(reqs.len());
     {
@@ -188,6 +208,66 @@ fn act_batch(
     Ok(responses)
 }
 
+/// The inference thread (SEED-RL's central inference): the network stays hot on one
+/// thread, and calls that arrive while it computes are run together as one batch.
+/// Calls are merged only while their sessions are disjoint and the batch stays within
+/// [`MAX_BATCH`]; a merged batch that fails is run again call by call, so one client's
+/// bad session cannot fail another's step.
+fn infer(net: &Policy, sessions: &Mutex<HashMap<u64, Session>>, queue: &std::sync::mpsc::Receiver<Job>) {
+    let mut held: Option<Job> = None;
+    loop {
+        let Some(first) = held.take().or_else(|| queue.recv().ok()) else { return };
+        let (group, next) = gather(first, queue);
+        held = next;
+        run_group(net, sessions, group);
+    }
+}
+
+/// `first` and the calls queued behind it that may join its batch; the call that may
+/// not (it starts the next batch).
+fn gather(first: Job, queue: &std::sync::mpsc::Receiver<Job>) -> (Vec<Job>, Option<Job>) {
+    let mut size = first.reqs.len();
+    let mut group = vec![first];
+    while let Ok(j) = queue.try_recv() {
+        let clash = j.reqs.iter().any(|(id, ..)| group.iter().any(|g| g.reqs.iter().any(|(other, ..)| other == id)));
+        if clash || size + j.reqs.len() > MAX_BATCH {
+            return (group, Some(j));
+        }
+        size += j.reqs.len();
+        group.push(j);
+    }
+    (group, None)
+}
+
+/// Runs a group of calls as one batch and answers each with its own responses.
+fn run_group(net: &Policy, sessions: &Mutex<HashMap<u64, Session>>, group: Vec<Job>) {
+    let counts: Vec<usize> = group.iter().map(|j| j.reqs.len()).collect();
+    let mut merged = Vec::with_capacity(counts.iter().sum());
+    let mut replies = Vec::with_capacity(group.len());
+    for j in group {
+        merged.extend(j.reqs);
+        replies.push(j.reply);
+    }
+    match act_batch(net, sessions, &merged) {
+        Ok(mut all) => {
+            for (reply, n) in replies.into_iter().zip(counts) {
+                let rest = all.split_off(n);
+                let _ = reply.send(Ok(std::mem::replace(&mut all, rest)));
+            }
+        }
+        Err(e) if replies.len() == 1 => {
+            let _ = replies.pop().expect("one call").send(Err(e));
+        }
+        Err(_) => {
+            let mut at = 0;
+            for (reply, n) in replies.into_iter().zip(counts) {
+                let _ = reply.send(act_batch(net, sessions, &merged[at..at + n]));
+                at += n;
+            }
+        }
+    }
+}
+
 #[tonic::async_trait]
 impl PolicyRpc for PolicyGrpc {
     async fn info(&self, _r: Request<pb::InfoRequest>) -> Result<Response<pb::InfoResponse>, Status> {
@@ -226,10 +306,7 @@ impl PolicyRpc for PolicyGrpc {
     async fn act(&self, r: Request<pb::ActRequest>) -> Result<Response<pb::ActResponse>, Status> {
         let r = r.into_inner();
         let input = input_from_wire("", r.input, &self.net)?;
-        let (net, sessions) = (self.net.clone(), self.sessions.clone());
-        let mut out = tokio::task::spawn_blocking(move || act_batch(&net, &sessions, vec![(r.session_id, r.sample, input)]))
-            .await
-            .map_err(|e| Status::internal(format!("policy task failed: {e}")))??;
+        let mut out = self.run(vec![(r.session_id, r.sample, input)]).await?;
         Ok(Response::new(out.remove(0)))
     }
 
@@ -242,10 +319,7 @@ impl PolicyRpc for PolicyGrpc {
         for (i, q) in r.requests.into_iter().enumerate() {
             reqs.push((q.session_id, q.sample, input_from_wire(&format!("requests[{i}]."), q.input, &self.net)?));
         }
-        let (net, sessions) = (self.net.clone(), self.sessions.clone());
-        let responses = tokio::task::spawn_blocking(move || act_batch(&net, &sessions, reqs))
-            .await
-            .map_err(|e| Status::internal(format!("policy task failed: {e}")))??;
+        let responses = self.run(reqs).await?;
         Ok(Response::new(pb::ActBatchResponse { responses }))
     }
 
@@ -301,5 +375,77 @@ pub fn input_to_wire(visual: &[f32], graph: &GraphInput, waypoint: &WaypointInpu
         edges: graph.edges.iter().map(|&(f, t, r)| pb::GraphEdge { from: f as u32, to: t as u32, relation: relation_to_wire(r) }).collect(),
         waypoint: waypoint.x.clone(),
         last: last.action.map(|a| pb::LastAction { action: a as u32, no_effect: last.no_effect }),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{fresh, PolicyConfig};
+    use candle::Device;
+
+    fn wave(n: usize, seed: f32) -> Vec<f32> {
+        (0..n).map(|i| ((i as f32 * 0.37 + seed) * 1.7).sin()).collect()
+    }
+
+    /// An input whose graph has `nodes` nodes (different sizes exercise the padding).
+    fn input(c: &PolicyConfig, seed: f32, nodes: usize) -> WireInput {
+        let levels = [Level::Object, Level::Group, Level::Room];
+        let graph = GraphInput {
+            nodes: (0..nodes).map(|i| GraphNode { level: levels[i % 3], x: wave(c.node_dim(), seed + i as f32) }).collect(),
+            edges: (1..nodes).map(|i| (i, i - 1, Relation::Near)).collect(),
+        };
+        (wave(CELLS * c.visual_dim(), seed), graph, WaypointInput { x: wave(c.node_dim(), seed + 0.5) }, LastAction { action: Some(seed as usize % 6), no_effect: false })
+    }
+
+    fn sessions(net: &Policy, ids: &[u64]) -> Mutex<HashMap<u64, Session>> {
+        Mutex::new(ids.iter().map(|&id| (id, Session { state: net.initial_state().unwrap(), rng: ChaCha8Rng::seed_from_u64(id), last_used: Instant::now() })).collect())
+    }
+
+    type Answer = tokio::sync::oneshot::Receiver<Result<Vec<pb::ActResponse>, Status>>;
+
+    fn job(reqs: Vec<(u64, bool, WireInput)>) -> (Job, Answer) {
+        let (reply, answer) = tokio::sync::oneshot::channel();
+        (Job { reqs, reply }, answer)
+    }
+
+    #[test]
+    fn calls_queued_together_run_as_one_batch_and_get_the_answers_they_would_alone() {
+        let c = PolicyConfig { embed_dim: 16, hidden: 24, e_w_dim: 12, fusion_width: 20, fused_dim: 10, lstm_dim: 18, dropout: 0.0, last_action: true, ..PolicyConfig::default() };
+        let (net, _vm) = fresh(c.clone(), &Device::Cpu, 0).unwrap();
+        let steps = [(1, input(&c, 0.0, 3)), (2, input(&c, 1.0, 5)), (3, input(&c, 2.0, 8)), (1, input(&c, 3.0, 4))];
+        // Alone: each call on its own, in order.
+        let alone_sessions = sessions(&net, &[1, 2, 3]);
+        let alone: Vec<pb::ActResponse> = steps.iter().map(|(id, x)| act_batch(&net, &alone_sessions, &[(*id, false, x.clone())]).unwrap().remove(0)).collect();
+        // Queued: the same calls, and one for a session that does not exist, all waiting
+        // before the inference thread looks.
+        let queued = sessions(&net, &[1, 2, 3]);
+        let (tx, rx) = std::sync::mpsc::channel();
+        let mut answers = Vec::new();
+        for (id, x) in steps.iter().cloned() {
+            let (j, a) = job(vec![(id, false, x)]);
+            tx.send(j).unwrap();
+            answers.push(a);
+        }
+        let (j, bad) = job(vec![(99, false, input(&c, 4.0, 2))]);
+        tx.send(j).unwrap();
+        let (first, next) = gather(rx.recv().unwrap(), &rx);
+        // Session 1's second step may not join the batch that holds its first.
+        assert_eq!(first.iter().map(|j| j.reqs[0].0).collect::<Vec<_>>(), vec![1, 2, 3]);
+        run_group(&net, &queued, first);
+        let (second, rest) = gather(next.expect("session 1's second step was held back"), &rx);
+        assert!(rest.is_none());
+        assert_eq!(second.iter().map(|j| j.reqs[0].0).collect::<Vec<_>>(), vec![1, 99]);
+        // The group with the unknown session fails as a batch and is run call by call.
+        run_group(&net, &queued, second);
+        for (k, (a, want)) in answers.into_iter().zip(&alone).enumerate() {
+            let got = a.blocking_recv().unwrap().unwrap_or_else(|e| panic!("call {k}: {e}")).remove(0);
+            assert_eq!(got.action, want.action, "call {k}");
+            for (x, y) in got.probabilities.iter().zip(&want.probabilities) {
+                assert!((x - y).abs() < 1e-5, "call {k}: {x} vs {y}");
+            }
+        }
+        assert_eq!(bad.blocking_recv().unwrap().unwrap_err().code(), tonic::Code::NotFound);
+        assert_eq!(queued.lock().unwrap().len(), 3, "a session was lost");
     }
 }

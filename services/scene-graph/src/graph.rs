@@ -179,6 +179,9 @@ pub struct SceneGraph {
     /// is most of a room refresh, and most scans only see cells already known.
     segmentation: Arc<Segmentation>,
     map_changed: bool,
+    /// Each object's probe point and the room found from it under `segmentation`: a
+    /// walk is a function of the two, so it is walked again only when one changes.
+    room_memo: HashMap<NodeId, ([f32; 2], Option<u32>)>,
     revision: u64,
 }
 
@@ -226,6 +229,7 @@ impl SceneGraph {
             rooms_dirty: false,
             segmentation: Arc::new(Segmentation::default()),
             map_changed: true,
+            room_memo: HashMap::new(),
             revision: 0,
         }
     }
@@ -589,6 +593,7 @@ impl SceneGraph {
         self.rooms_dirty = false;
         if std::mem::take(&mut self.map_changed) {
             self.segmentation = Arc::new(self.map.segment(&self.config.rooms));
+            self.room_memo.clear();
         }
         let seg = self.segmentation.clone();
         // Each object's room: walk from just in front of it, on the side it was seen from.
@@ -596,8 +601,16 @@ impl SceneGraph {
         for n in self.nodes.values().filter(|n| n.level == Level::Object) {
             let (dx, dz) = (n.seen_from[0] - n.position[0], n.seen_from[1] - n.position[2]);
             let len = (dx * dx + dz * dz).sqrt().max(1e-6);
-            let probe = (n.position[0] + 0.2 * dx / len, n.position[2] + 0.2 * dz / len);
-            if let Some(r) = seg.room_of(probe.0, probe.1, 3.0) {
+            let probe = [n.position[0] + 0.2 * dx / len, n.position[2] + 0.2 * dz / len];
+            let room = match self.room_memo.get(&n.id) {
+                Some(&(p, r)) if p == probe => r,
+                _ => {
+                    let r = seg.room_of(probe[0], probe[1], 3.0);
+                    self.room_memo.insert(n.id, (probe, r));
+                    r
+                }
+            };
+            if let Some(r) = room {
                 room_of.insert(n.id, r);
             }
         }

@@ -9,7 +9,9 @@
 //! in front of the object (on the side it was seen from), so a wall-mounted switch joins
 //! the room it faces.
 
-use std::collections::{HashMap, VecDeque};
+use std::collections::VecDeque;
+
+use rustc_hash::{FxHashMap as HashMap, FxHashSet as HashSet};
 
 use domain::FloorScan;
 
@@ -48,12 +50,12 @@ pub struct Segmentation {
     /// Number of rooms.
     pub rooms: u32,
     cell: f32,
-    walls: HashMap<(i32, i32), u8>,
+    walls: HashSet<(i32, i32)>,
 }
 
 impl RoomMap {
     pub fn new(cell: f32) -> Self {
-        RoomMap { cells: HashMap::new(), cell }
+        RoomMap { cells: HashMap::default(), cell }
     }
 
     fn key(&self, x: f32, z: f32) -> (i32, i32) {
@@ -96,19 +98,19 @@ impl RoomMap {
         let r2 = (cfg.door_clearance / self.cell).powi(2);
         let walls: Vec<(i32, i32)> = self.cells.iter().filter(|(_, v)| **v == WALL).map(|(k, _)| *k).collect();
         // Cells within the clearance of a wall (a disc stamped around every wall cell).
-        let mut near_wall: HashMap<(i32, i32), ()> = HashMap::with_capacity(walls.len() * 8);
+        let mut near_wall: HashSet<(i32, i32)> = HashSet::with_capacity_and_hasher(walls.len() * 8, Default::default());
         for &(i, j) in &walls {
             for di in -r..=r {
                 for dj in -r..=r {
                     if (di * di + dj * dj) as f32 <= r2 {
-                        near_wall.insert((i + di, j + dj), ());
+                        near_wall.insert((i + di, j + dj));
                     }
                 }
             }
         }
         // Core candidates: observed free cells, plus unobserved cells next to observed ones
         // (under furniture), all clear of walls.
-        let mut core: HashMap<(i32, i32), ()> = HashMap::new();
+        let mut core: HashSet<(i32, i32)> = HashSet::default();
         for (&(i, j), &v) in &self.cells {
             if v != FREE {
                 continue;
@@ -116,31 +118,30 @@ impl RoomMap {
             for di in -2..=2 {
                 for dj in -2..=2 {
                     let k = (i + di, j + dj);
-                    if !near_wall.contains_key(&k) && self.cells.get(&k) != Some(&WALL) {
-                        core.insert(k, ());
+                    if !near_wall.contains(&k) && self.cells.get(&k) != Some(&WALL) {
+                        core.insert(k);
                     }
                 }
             }
         }
         // Connected cores, largest first for stable numbering.
         let mut comps: Vec<Vec<(i32, i32)>> = Vec::new();
-        let mut seen: HashMap<(i32, i32), ()> = HashMap::new();
-        let mut keys: Vec<(i32, i32)> = core.keys().copied().collect();
+        let mut seen: HashSet<(i32, i32)> = HashSet::default();
+        let mut keys: Vec<(i32, i32)> = core.iter().copied().collect();
         keys.sort_unstable();
         for start in keys {
-            if seen.contains_key(&start) {
+            if seen.contains(&start) {
                 continue;
             }
             let mut comp = vec![start];
-            seen.insert(start, ());
+            seen.insert(start);
             let mut k = 0;
             while k < comp.len() {
                 let (i, j) = comp[k];
                 k += 1;
                 for (di, dj) in [(1, 0), (-1, 0), (0, 1), (0, -1)] {
                     let n = (i + di, j + dj);
-                    if core.contains_key(&n) && !seen.contains_key(&n) {
-                        seen.insert(n, ());
+                    if core.contains(&n) && seen.insert(n) {
                         comp.push(n);
                     }
                 }
@@ -150,13 +151,13 @@ impl RoomMap {
             }
         }
         comps.sort_by(|a, b| b.len().cmp(&a.len()).then(a[0].cmp(&b[0])));
-        let mut labels = HashMap::new();
+        let mut labels = HashMap::default();
         for (l, comp) in comps.iter().enumerate() {
             for &c in comp {
                 labels.insert(c, l as u32);
             }
         }
-        let walls = walls.into_iter().map(|k| (k, WALL)).collect();
+        let walls = walls.into_iter().collect();
         Segmentation { labels, rooms: comps.len() as u32, cell: self.cell, walls }
     }
 }
@@ -167,7 +168,7 @@ impl Segmentation {
         let start = ((x / self.cell).floor() as i32, (z / self.cell).floor() as i32);
         let limit = (max_m / self.cell).ceil() as i32;
         let mut queue = VecDeque::from([(start, 0)]);
-        let mut seen: HashMap<(i32, i32), ()> = HashMap::from([(start, ())]);
+        let mut seen: HashSet<(i32, i32)> = HashSet::from_iter([start]);
         while let Some(((i, j), d)) = queue.pop_front() {
             if let Some(&l) = self.labels.get(&(i, j)) {
                 return Some(l);
@@ -178,10 +179,9 @@ impl Segmentation {
             for (di, dj) in [(1, 0), (-1, 0), (0, 1), (0, -1)] {
                 let n = (i + di, j + dj);
                 // The start cell may itself hold wall (a switch on its face); never walk into walls after it.
-                if self.walls.contains_key(&n) || seen.contains_key(&n) {
+                if self.walls.contains(&n) || !seen.insert(n) {
                     continue;
                 }
-                seen.insert(n, ());
                 queue.push_back((n, d + 1));
             }
         }

@@ -85,4 +85,14 @@ fn stratified_subsets_are_equal_per_stratum_and_deterministic() {
     for t in domain::RoomType::ALL {
         assert_eq!(sub.iter().filter(|e| e.room_type == t).count(), 10);
     }
+    // Each room type's share is spread over its scenes, not taken from its first one.
+    let scenes = |sub: &[domain::Episode], t: domain::RoomType| sub.iter().filter(|e| e.room_type == t).map(|e| e.scene.clone()).collect::<BTreeSet<_>>().len();
+    let all = ithor.iter().map(|e| e.scene.clone()).collect::<BTreeSet<_>>().len();
+    for t in domain::RoomType::ALL {
+        assert_eq!(scenes(&sub, t), all / 4, "{t:?}");
+    }
+    let small = stratified_subset(&ithor, 8);
+    for t in domain::RoomType::ALL {
+        assert_eq!(scenes(&small, t), 2, "{t:?}");
+    }
 }
