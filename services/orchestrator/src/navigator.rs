@@ -194,8 +194,8 @@ impl Navigator {
     /// Records the action chosen from this step's inputs: the next step's inputs say
     /// what it was and whether it changed the pose.
     pub fn took(&mut self, action: Action) {
-        if let (Some(pose), Some(i)) = (self.last_pose, Action::ALL.iter().position(|&a| a == action)) {
-            self.took = Some((i, pose));
+        if let Some(pose) = self.last_pose {
+            self.took = Some((action.index(), pose));
         }
     }
 

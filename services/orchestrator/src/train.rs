@@ -57,10 +57,6 @@ fn internal(e: impl std::fmt::Display) -> ServiceError {
     ServiceError::Internal(e.to_string())
 }
 
-fn action_index(a: Action) -> usize {
-    Action::ALL.iter().position(|&b| b == a).expect("action in ALL")
-}
-
 /// The parts every training episode runs on: the simulator, the text encoder and the
 /// (heuristic or cached) planner.
 #[derive(Clone, Copy)]
@@ -281,7 +277,7 @@ pub fn run_episode(
         if record.is_some() && action == Action::Done && seen.expert != Action::Done {
             action = seen.expert;
         }
-        let expert = action_index(seen.expert);
+        let expert = seen.expert.index();
         if let Some(r) = record.as_deref_mut() {
             r.steps.push(StepRecord { cells: seen.cells, reach: seen.reach, graph: seen.graph, waypoint: seen.waypoint, last: seen.last, expert });
         }

@@ -77,8 +77,8 @@ pub struct PolicyConfig {
     #[serde(default)]
     pub reach: bool,
     /// Whether the LSTM also reads the previous action and whether it had an effect
-    /// ([`LastAction`]; `train --last-action`). Off by default: the committed checkpoint
-    /// does not read it, and a network trained with it did not beat it (README).
+    /// ([`LastAction`]; `train --last-action`). Off by default, so that configurations
+    /// written before it existed load as they were; the committed iTHOR checkpoint reads it.
     #[serde(default)]
     pub last_action: bool,
 }
@@ -108,8 +108,12 @@ impl PolicyConfig {
 
     /// The LSTM's input width: fused features, E_w and, when read, the last action.
     pub fn lstm_input_dim(&self) -> usize {
-        let e_w_dim = if self.without.hsge { self.hidden } else { self.e_w_dim };
-        self.fused_dim + e_w_dim + if self.last_action { LAST_ACTION_DIM } else { 0 }
+        self.fused_dim + self.e_w_width() + if self.last_action { LAST_ACTION_DIM } else { 0 }
+    }
+
+    /// E_w's width: HSGE's output, or without HSGE its stand-in's (`hidden`).
+    pub fn e_w_width(&self) -> usize {
+        if self.without.hsge { self.hidden } else { self.e_w_dim }
     }
 }
 
@@ -167,7 +171,7 @@ impl Policy {
             (Some(Hsge::new(c.node_dim(), c.hidden, c.rgcn_layers, c.e_w_dim, c.dropout, vb.pp("hsge"))?), None, None)
         };
         // Without HSGE, E_w is the waypoint projection's width.
-        let e_w_dim = if c.without.hsge { c.hidden } else { c.e_w_dim };
+        let e_w_dim = c.e_w_width();
         let (gafn, concat) = if c.without.gafn {
             (None, Some((linear(c.net_visual_dim(), CELL_CODE, vb.pp("concat_visual"))?, linear(CELLS * CELL_CODE + e_w_dim, c.fused_dim, vb.pp("concat_out"))?)))
         } else {
