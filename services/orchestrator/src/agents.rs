@@ -224,7 +224,7 @@ impl Agent for SageNavAgent {
         let u = self.sample.then(|| self.rng.random::<f32>());
         let i = match (&mut self.net, state) {
             (PolicyHandle::Local(net), Some(state)) => {
-                let out = net.step((&inputs.visual, &inputs.graph, &inputs.waypoint, inputs.last), state, false).map_err(internal)?;
+                let out = net.step((&inputs.visual, &inputs.graph, &inputs.waypoint, inputs.memory), state, false).map_err(internal)?;
                 *state = out.state;
                 let probs = policy::probabilities(&out.logits).map_err(internal)?;
                 let choice = self.stop_gate.choose(&probs, &inputs.reach, u);
@@ -233,7 +233,7 @@ impl Agent for SageNavAgent {
             }
             (PolicyHandle::Remote(r), _) => {
                 // The server chose with its own draw; a Done the gate refuses is chosen again here.
-                let (i, probs) = r.act(policy::grpc::input_to_wire(&inputs.visual, &inputs.graph, &inputs.waypoint, inputs.last), self.sample).await?;
+                let (i, probs) = r.act(policy::grpc::input_to_wire(&inputs.visual, &inputs.graph, &inputs.waypoint, inputs.memory), self.sample).await?;
                 if probs.len() != Action::ALL.len() {
                     return Err(ServiceError::invalid("probabilities", format!("the policy server sent {} probabilities for {} actions", probs.len(), Action::ALL.len())));
                 }

@@ -13,7 +13,7 @@ use std::sync::{mpsc, Arc};
 
 use domain::{Action, CellStats, Category, Features, Pose, ServiceError};
 use planner::{Accounting, Plan};
-use policy::{semantic_map, target_reach, GraphInput, LastAction, WaypointInput, Without};
+use policy::{semantic_map, target_reach, GraphInput, LastAction, Memory, SpatialMemory, WaypointInput, Without};
 use scenegraph::{Embedder, GraphConfig, Level, NoiseConfig, Perceiver, SceneGraph, Subgraph, SubgraphConfig};
 
 use crate::planning::{PlanJob, PlanRecord, PlanSource, Ticket, Timing, Trigger};
@@ -40,8 +40,8 @@ pub struct Inputs {
     pub reach: Vec<f32>,
     pub graph: GraphInput,
     pub waypoint: WaypointInput,
-    /// The previous step's action and whether it moved the agent.
-    pub last: LastAction,
+    /// The previous step's action, whether it moved the agent, and the agent's map.
+    pub memory: Memory,
     /// The plan this step's waypoint came from (`None` before the first arrives).
     pub plan: Option<u32>,
     /// Whether the subgraph holds an object of the target's category (a teacher's cue;
@@ -87,6 +87,9 @@ pub struct Navigator {
     /// was taken from: the next step's [`LastAction`].
     took: Option<(usize, Pose)>,
     last_pose: Option<Pose>,
+    /// The agent's own map: free floor and walls its scans saw, where it stood, the
+    /// moves that failed.
+    memory: SpatialMemory,
 }
 
 impl Navigator {
@@ -109,6 +112,7 @@ impl Navigator {
             history: Vec::new(),
             took: None,
             last_pose: None,
+            memory: SpatialMemory::new(),
         })
     }
 
@@ -177,6 +181,8 @@ impl Navigator {
         self.step += 1;
         let last = self.last_action(pose);
         self.last_pose = Some(*pose);
+        self.memory.observe(pose, &features.scan, last.no_effect && last.action == Some(Action::MoveAhead.index()));
+        let memory = Memory { last, map: self.memory.crop(pose) };
         let target_seen = sub.nodes.iter().any(|n| n.node.category == Some(self.target));
         let reach = target_reach(&features.detections, features.resolution, pose, self.encoder.as_ref(), &self.q).map_err(internal)?;
         Ok(Inputs {
@@ -186,7 +192,7 @@ impl Navigator {
             reach,
             graph: GraphInput::from_subgraph(&sub, pose, self.encoder.dim()),
             waypoint,
-            last,
+            memory,
             plan: self.active,
         })
     }

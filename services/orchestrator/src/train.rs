@@ -17,7 +17,7 @@ use candle::{Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use domain::{Action, CellStats, Episode, ObserveOptions, ServiceError};
 use planner::Planner;
-use policy::{semantic_map, GraphInput, LastAction, Policy, Recurrent, StopGate, WaypointInput, Without};
+use policy::{semantic_map, GraphInput, Memory, Policy, Recurrent, StopGate, WaypointInput, Without};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use scenegraph::{Embedder, NoiseConfig};
@@ -35,7 +35,7 @@ pub struct StepRecord {
     pub reach: Vec<f32>,
     pub graph: GraphInput,
     pub waypoint: WaypointInput,
-    pub last: LastAction,
+    pub memory: Memory,
     pub expert: usize,
 }
 
@@ -112,7 +112,7 @@ pub struct Seen {
     pub reach: Vec<f32>,
     pub graph: GraphInput,
     pub waypoint: WaypointInput,
-    pub last: LastAction,
+    pub memory: Memory,
     /// The teacher's action here (Done in a success state).
     pub expert: Action,
     /// The shortest-path expert's action here.
@@ -188,7 +188,7 @@ impl<'a> EpisodeEnv<'a> {
         let world = &self.scene.world;
         let (features, _) = self.sim.observe_state(&self.scene, self.s, ObserveOptions { resolution: 64, frame: false })?;
         let pose = world.grid.pose(self.s);
-        let Inputs { visual, cells, reach, graph, waypoint, last, target_seen, .. } = self.nav.perceive(self.planner, &features, &pose)?;
+        let Inputs { visual, cells, reach, graph, waypoint, memory, target_seen, .. } = self.nav.perceive(self.planner, &features, &pose)?;
         self.seen |= target_seen;
         let oracle = self.field.expert(world, self.s).unwrap_or(Action::Done);
         let expert = match self.teacher {
@@ -198,7 +198,7 @@ impl<'a> EpisodeEnv<'a> {
             Teacher::Waypoint if oracle == Action::Done || self.seen => oracle,
             Teacher::Waypoint => self.toward_waypoint(),
         };
-        Ok(Seen { visual, cells, reach, graph, waypoint, last, expert, oracle, target_seen: self.seen })
+        Ok(Seen { visual, cells, reach, graph, waypoint, memory, expert, oracle, target_seen: self.seen })
     }
 
     /// The shortest path's next action to the navigator's active waypoint; a left turn
@@ -263,7 +263,7 @@ pub fn run_episode(
     let mut state: Recurrent = net.initial_state().map_err(internal)?;
     while !env.done {
         let seen = env.observe()?;
-        let out = net.step((&seen.visual, &seen.graph, &seen.waypoint, seen.last), &state, false).map_err(internal)?;
+        let out = net.step((&seen.visual, &seen.graph, &seen.waypoint, seen.memory), &state, false).map_err(internal)?;
         state = out.state;
         let mut action = if rng.random::<f32>() < beta {
             seen.expert
@@ -279,7 +279,7 @@ pub fn run_episode(
         }
         let expert = seen.expert.index();
         if let Some(r) = record.as_deref_mut() {
-            r.steps.push(StepRecord { cells: seen.cells, reach: seen.reach, graph: seen.graph, waypoint: seen.waypoint, last: seen.last, expert });
+            r.steps.push(StepRecord { cells: seen.cells, reach: seen.reach, graph: seen.graph, waypoint: seen.waypoint, memory: seen.memory, expert });
         }
         env.step(action);
     }
@@ -298,7 +298,7 @@ pub fn window_loss_sum(net: &Policy, encoder: &dyn Embedder, ep: &EpisodeRecord,
     let steps = &ep.steps[range];
     let visuals = steps.iter().map(|r| semantic_map(&r.cells, &r.reach, encoder, &ep.goal).map_err(candle::Error::wrap)).collect::<candle::Result<Vec<_>>>()?;
     // The encoders over every step at once; only the LSTM runs step by step.
-    let inputs: Vec<_> = steps.iter().zip(&visuals).map(|(r, v)| (v.as_slice(), &r.graph, &r.waypoint, r.last)).collect();
+    let inputs: Vec<_> = steps.iter().zip(&visuals).map(|(r, v)| (v.as_slice(), &r.graph, &r.waypoint, r.memory)).collect();
     let x = net.features_batch(&inputs, true)?;
     let (logits, _, end) = net.unroll(&x, state)?;
     let targets: Vec<u32> = steps.iter().map(|r| r.expert as u32).collect();
@@ -699,7 +699,7 @@ pub fn a3c(
                             let (mut logits, mut values, mut actions, mut rewards) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
                             while !env.done && rewards.len() < cfg.rollout {
                                 let seen = env.observe()?;
-                                let out = net.step((&seen.visual, &seen.graph, &seen.waypoint, seen.last), &state, true).map_err(internal)?;
+                                let out = net.step((&seen.visual, &seen.graph, &seen.waypoint, seen.memory), &state, true).map_err(internal)?;
                                 let probs = policy::probabilities(&out.logits).map_err(internal)?;
                                 let a = policy::sample_index(&probs, rng.random());
                                 let r = env.step(Action::ALL[a]);
@@ -714,7 +714,7 @@ pub fn a3c(
                                 0.0
                             } else {
                                 let seen = env.observe()?;
-                                let out = net.step((&seen.visual, &seen.graph, &seen.waypoint, seen.last), &state, false).map_err(internal)?;
+                                let out = net.step((&seen.visual, &seen.graph, &seen.waypoint, seen.memory), &state, false).map_err(internal)?;
                                 out.value.flatten_all().and_then(|v| v.to_vec1::<f32>()).map_err(internal)?[0]
                             };
                             let loss = segment_loss(cfg, &logits, &values, &actions, &rewards, bootstrap).map_err(internal)?;

@@ -86,30 +86,39 @@ pub fn load(dir: &Path, dev: &Device) -> Result<Checkpoint, CheckpointError> {
 /// Sets every variable of `vars` (an f32 network) from `dir`'s stored weights, converting
 /// them from f16: how training starts from a checkpoint (`--init`). A variable the file
 /// lacks, or of another shape, is an error naming the checkpoint and the tensor — with
-/// one exception: a network that reads the last action (`PolicyConfig::last_action`)
-/// starts from one that does not, its first LSTM layer's input weights widened with
-/// zero columns for the new inputs, so it computes exactly what the old one did.
+/// one exception: a network that reads the last action or the ego map
+/// (`PolicyConfig::last_action`, `ego_map`) starts from one that does not. Its first
+/// LSTM layer's input weights are widened with zero columns for the new inputs, and the
+/// ego map's encoder keeps its fresh weights, so it computes exactly what the old one did.
 pub fn load_weights_into(dir: &Path, vars: &VarMap, dev: &Device) -> Result<(), CheckpointError> {
     let weights = dir.join("policy.safetensors");
     let bytes = std::fs::read(&weights).map_err(|e| CheckpointError::Io { path: dir.to_path_buf(), message: format!("policy.safetensors: {e}") })?;
-    set_weights_widening(dir, &bytes, vars, dev, &[WIDENED_ON_INIT])
+    set_weights_widening(dir, &bytes, vars, dev, &[WIDENED_ON_INIT], NEW_ON_INIT)
 }
 
 /// The one weight `--init` may widen: the first LSTM layer's input-to-hidden matrix,
-/// whose last columns read the last action.
+/// whose last columns read the last action and the ego map's code.
 pub const WIDENED_ON_INIT: &str = "lstm0.weight_ih_l0";
+/// The module `--init` may find missing from the stored network: the ego map's encoder.
+pub const NEW_ON_INIT: &str = "ego_map.";
 
 fn set_weights(dir: &Path, bytes: &[u8], vars: &VarMap, dev: &Device) -> Result<(), CheckpointError> {
-    set_weights_widening(dir, bytes, vars, dev, &[])
+    set_weights_widening(dir, bytes, vars, dev, &[], "")
 }
 
 /// As [`set_weights`]; a matrix named in `widen` that is stored narrower than the variable
-/// (same rows, fewer columns) fills the variable's first columns, the rest zero.
-fn set_weights_widening(dir: &Path, bytes: &[u8], vars: &VarMap, dev: &Device, widen: &[&str]) -> Result<(), CheckpointError> {
+/// (same rows, fewer columns) fills the variable's first columns, the rest zero, and a
+/// variable under the non-empty prefix `new` that is not stored keeps its value.
+fn set_weights_widening(dir: &Path, bytes: &[u8], vars: &VarMap, dev: &Device, widen: &[&str], new: &str) -> Result<(), CheckpointError> {
     let bad = |message: String| CheckpointError::Weights { path: dir.to_path_buf(), message };
     let stored = candle::safetensors::load_buffer(bytes, dev).map_err(|e| bad(e.to_string()))?;
     for (name, var) in vars.data().lock().expect("variable map lock poisoned").iter() {
-        let t = stored.get(name).ok_or_else(|| bad(format!("no tensor `{name}`")))?;
+        let Some(t) = stored.get(name) else {
+            if !new.is_empty() && name.starts_with(new) {
+                continue;
+            }
+            return Err(bad(format!("no tensor `{name}`")));
+        };
         let mut t = t.to_dtype(candle::DType::F32).map_err(|e| bad(format!("`{name}`: {e}")))?;
         if let (true, &[rows, have], &[want_rows, want]) = (widen.contains(&name.as_str()), t.dims(), var.as_tensor().dims()) {
             if rows == want_rows && have < want {

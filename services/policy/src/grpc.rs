@@ -17,7 +17,7 @@ use rand_chacha::ChaCha8Rng;
 use scenegraph::{Level, Relation};
 use tonic::{Request, Response, Status};
 
-use crate::input::{GraphInput, GraphNode, LastAction, WaypointInput, CELLS};
+use crate::input::{EgoMap, GraphInput, GraphNode, LastAction, Memory, WaypointInput, CELLS, EGO_CELLS};
 use crate::model::{Policy, Recurrent, StepInput};
 
 /// A batch of 64 requests with 32-node graphs is about 5 MB.
@@ -143,11 +143,18 @@ pub fn input_from_wire(prefix: &str, w: Option<pb::PolicyInput>, net: &Policy) -
         }
         Some(l) => LastAction { action: Some(l.action as usize), no_effect: l.no_effect },
     };
-    Ok((w.visual, GraphInput { nodes, edges }, WaypointInput { x: w.waypoint }, last))
+    let mut map = EgoMap::default();
+    if c.ego_map {
+        if w.ego_map.len() != EGO_CELLS {
+            return Err(invalid(format!("{prefix}input.ego_map"), format!("has {} bytes, expected {EGO_CELLS} (this network reads the ego map)", w.ego_map.len())));
+        }
+        map.0.copy_from_slice(&w.ego_map);
+    }
+    Ok((w.visual, GraphInput { nodes, edges }, WaypointInput { x: w.waypoint }, Memory { last, map }))
 }
 
-/// One request's validated inputs, owned: F_v, the graph, the waypoint, the last action.
-pub type WireInput = (Vec<f32>, GraphInput, WaypointInput, LastAction);
+/// One request's validated inputs, owned: F_v, the graph, the waypoint, the memory.
+pub type WireInput = (Vec<f32>, GraphInput, WaypointInput, Memory);
 
 fn internal(e: impl std::fmt::Display) -> Status {
     Status::internal(format!("policy step failed: {e}"))
@@ -287,6 +294,7 @@ impl PolicyRpc for PolicyGrpc {
             idle_timeout_s: self.idle.as_secs() as u32,
             actions: Action::ALL.iter().map(|a| a.name().to_string()).collect(),
             last_action: self.net.config.last_action,
+            ego_map: self.net.config.ego_map,
         }))
     }
 
@@ -368,13 +376,15 @@ fn relation_to_wire(r: Relation) -> i32 {
 }
 
 /// The policy's inputs as the wire carries them.
-pub fn input_to_wire(visual: &[f32], graph: &GraphInput, waypoint: &WaypointInput, last: LastAction) -> pb::PolicyInput {
+pub fn input_to_wire(visual: &[f32], graph: &GraphInput, waypoint: &WaypointInput, memory: Memory) -> pb::PolicyInput {
+    let last = memory.last;
     pb::PolicyInput {
         visual: visual.to_vec(),
         nodes: graph.nodes.iter().map(|n| pb::GraphNode { level: level_to_wire(n.level), x: n.x.clone() }).collect(),
         edges: graph.edges.iter().map(|&(f, t, r)| pb::GraphEdge { from: f as u32, to: t as u32, relation: relation_to_wire(r) }).collect(),
         waypoint: waypoint.x.clone(),
         last: last.action.map(|a| pb::LastAction { action: a as u32, no_effect: last.no_effect }),
+        ego_map: memory.map.0.to_vec(),
     }
 }
 
@@ -395,7 +405,7 @@ mod tests {
             nodes: (0..nodes).map(|i| GraphNode { level: levels[i % 3], x: wave(c.node_dim(), seed + i as f32) }).collect(),
             edges: (1..nodes).map(|i| (i, i - 1, Relation::Near)).collect(),
         };
-        (wave(CELLS * c.visual_dim(), seed), graph, WaypointInput { x: wave(c.node_dim(), seed + 0.5) }, LastAction { action: Some(seed as usize % 6), no_effect: false })
+        (wave(CELLS * c.visual_dim(), seed), graph, WaypointInput { x: wave(c.node_dim(), seed + 0.5) }, Memory { last: LastAction { action: Some(seed as usize % 6), no_effect: false }, map: EgoMap::default() })
     }
 
     fn sessions(net: &Policy, ids: &[u64]) -> Mutex<HashMap<u64, Session>> {
@@ -447,5 +457,25 @@ mod tests {
         }
         assert_eq!(bad.blocking_recv().unwrap().unwrap_err().code(), tonic::Code::NotFound);
         assert_eq!(queued.lock().unwrap().len(), 3, "a session was lost");
+    }
+
+    #[test]
+    fn a_network_that_reads_the_ego_map_takes_it_from_the_wire_and_refuses_a_wrong_length_by_name() {
+        let c = PolicyConfig { embed_dim: 16, hidden: 24, e_w_dim: 12, fusion_width: 20, fused_dim: 10, lstm_dim: 18, dropout: 0.0, last_action: true, ego_map: true, ..PolicyConfig::default() };
+        let (net, _vm) = fresh(c.clone(), &Device::Cpu, 0).unwrap();
+        let (v, g, w, mut memory) = input(&c, 0.5, 3);
+        memory.map.0[7] = 0b1001_1011;
+        let wire = input_to_wire(&v, &g, &w, memory);
+        assert_eq!(wire.ego_map.len(), EGO_CELLS);
+        assert_eq!(input_from_wire("", Some(wire.clone()), &net).unwrap().3, memory, "the memory round-trips");
+        for len in [0, EGO_CELLS - 1, EGO_CELLS + 1] {
+            let bad = pb::PolicyInput { ego_map: vec![0; len], ..wire.clone() };
+            let e = input_from_wire("requests[2].", Some(bad), &net).unwrap_err();
+            assert_eq!(e.code(), tonic::Code::InvalidArgument);
+            assert!(e.message().contains("requests[2].input.ego_map") && e.message().contains(&format!("has {len} bytes")), "{}", e.message());
+        }
+        // A network that does not read it ignores what is sent.
+        let (plain, _vm) = fresh(PolicyConfig { ego_map: false, ..c }, &Device::Cpu, 0).unwrap();
+        assert_eq!(input_from_wire("", Some(pb::PolicyInput { ego_map: vec![1; 3], ..wire }), &plain).unwrap().3.map, EgoMap::default());
     }
 }

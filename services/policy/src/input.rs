@@ -208,3 +208,171 @@ pub fn semantic_map(cells: &[CellStats], reach: &[f32], embedder: &dyn Embedder,
     }
     Ok(out)
 }
+
+/// Side of the egocentric map crop, cells ([`EgoMap`]).
+pub const EGO_SIDE: usize = 11;
+/// Cells of the crop.
+pub const EGO_CELLS: usize = EGO_SIDE * EGO_SIDE;
+/// Crop rows behind the agent's cell (the rest, `EGO_SIDE − 1 − EGO_BEHIND`, are ahead).
+pub const EGO_BEHIND: usize = 3;
+/// Channels per crop cell as the network reads them: free floor seen, wall seen, a
+/// MoveAhead into it failed, and the agent's visits (`min(n, 31) / 31`).
+pub const EGO_CHANNELS: usize = 4;
+/// Width of [`EgoMap::features`].
+pub const EGO_MAP_DIM: usize = EGO_CELLS * EGO_CHANNELS;
+
+const SEEN_FREE: u8 = 1;
+const SEEN_WALL: u8 = 2;
+const BLOCKED: u8 = 4;
+const VISIT_SHIFT: u8 = 3;
+const MAX_VISITS: u8 = 31;
+
+/// The agent's own memory of the space around it, cropped in its egocentric frame:
+/// `EGO_SIDE × EGO_SIDE` cells of `GRID_STEP` (0.25 m), rows from behind to ahead,
+/// columns from left to right, each a byte (bit 0 free floor seen, bit 1 wall seen,
+/// bit 2 blocked, bits 3–7 visits). The paper's observation has none: a 7×7 view and a
+/// graph of objects say nothing of the free space already seen or of having stood in
+/// the same cell for ten steps, which is where most failed episodes end (README
+/// *Results*: entrapment).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EgoMap(pub [u8; EGO_CELLS]);
+
+impl Default for EgoMap {
+    fn default() -> Self {
+        EgoMap([0; EGO_CELLS])
+    }
+}
+
+impl EgoMap {
+    /// `[free; wall; blocked; visits]` per cell, cell-major, each in `[0, 1]`.
+    pub fn features(&self) -> [f32; EGO_MAP_DIM] {
+        let mut f = [0.0; EGO_MAP_DIM];
+        for (i, &b) in self.0.iter().enumerate() {
+            let o = i * EGO_CHANNELS;
+            f[o] = f32::from(b & SEEN_FREE);
+            f[o + 1] = f32::from((b & SEEN_WALL) >> 1);
+            f[o + 2] = f32::from((b & BLOCKED) >> 2);
+            f[o + 3] = f32::from(b >> VISIT_SHIFT) / f32::from(MAX_VISITS);
+        }
+        f
+    }
+}
+
+/// What the previous step did and the map around the agent: the inputs that come from
+/// the episode so far rather than from this step's observation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Memory {
+    pub last: LastAction,
+    pub map: EgoMap,
+}
+
+/// The agent's world-frame grid behind [`EgoMap`], built step by step from the depth
+/// scan (free floor along each column's ray, its wall point), the poses it stood at and
+/// the moves that failed. Cells are `GRID_STEP` squares centred on the agent's grid.
+#[derive(Debug, Clone, Default)]
+pub struct SpatialMemory {
+    cells: rustc_hash::FxHashMap<(i32, i32), u8>,
+}
+
+fn grid_key(x: f32, z: f32) -> (i32, i32) {
+    ((x / domain::GRID_STEP).round() as i32, (z / domain::GRID_STEP).round() as i32)
+}
+
+impl SpatialMemory {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Integrates one step: a visit to `pose`'s cell, the scan's free floor and walls,
+    /// and, if a MoveAhead from `pose` just failed, its target cell as blocked.
+    pub fn observe(&mut self, pose: &Pose, scan: &domain::FloorScan, move_failed: bool) {
+        let here = grid_key(pose.x, pose.z);
+        let c = self.cells.entry(here).or_insert(0);
+        let visits = (*c >> VISIT_SHIFT).saturating_add(1).min(MAX_VISITS);
+        *c = (*c & !(MAX_VISITS << VISIT_SHIFT)) | SEEN_FREE | (visits << VISIT_SHIFT);
+        let step = domain::GRID_STEP * 0.5;
+        for p in &scan.floor {
+            let (dx, dz) = (p[0] - pose.x, p[1] - pose.z);
+            let n = ((dx * dx + dz * dz).sqrt() / step).ceil() as usize;
+            for k in 1..=n {
+                let t = k as f32 / n as f32;
+                *self.cells.entry(grid_key(pose.x + dx * t, pose.z + dz * t)).or_insert(0) |= SEEN_FREE;
+            }
+        }
+        for w in &scan.walls {
+            *self.cells.entry(grid_key(w[0], w[1])).or_insert(0) |= SEEN_WALL;
+        }
+        if move_failed {
+            let (s, c) = (pose.yaw as f32).to_radians().sin_cos();
+            // A diagonal heading's MoveAhead goes to the diagonal neighbour.
+            let key = (here.0 + s.round() as i32, here.1 + c.round() as i32);
+            *self.cells.entry(key).or_insert(0) |= BLOCKED;
+        }
+    }
+
+    /// The crop around `pose`, rotated into its heading (nearest cell).
+    pub fn crop(&self, pose: &Pose) -> EgoMap {
+        let (sy, cy) = (pose.yaw as f32).to_radians().sin_cos();
+        let mut out = EgoMap::default();
+        let half = (EGO_SIDE / 2) as f32;
+        for row in 0..EGO_SIDE {
+            let forward = (row as f32 - EGO_BEHIND as f32) * domain::GRID_STEP;
+            for col in 0..EGO_SIDE {
+                let right = (col as f32 - half) * domain::GRID_STEP;
+                // The inverse of `egocentric`: right is (cos, −sin), forward (sin, cos).
+                let (x, z) = (pose.x + right * cy + forward * sy, pose.z - right * sy + forward * cy);
+                out.0[row * EGO_SIDE + col] = self.cells.get(&grid_key(x, z)).copied().unwrap_or(0);
+            }
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use domain::FloorScan;
+
+    fn pose(x: f32, z: f32, yaw: u16) -> Pose {
+        Pose { x, z, yaw, pitch: 0 }
+    }
+
+    /// The crop cell `ahead` rows in front of the agent and `right` columns to its right.
+    fn at(map: &EgoMap, ahead: i32, right: i32) -> u8 {
+        map.0[(EGO_BEHIND as i32 + ahead) as usize * EGO_SIDE + (EGO_SIDE as i32 / 2 + right) as usize]
+    }
+
+    #[test]
+    fn the_crop_turns_with_the_agent_and_keeps_walls_free_floor_visits_and_failed_moves() {
+        let mut m = SpatialMemory::new();
+        // Facing +x (yaw 90) at (1, 1): floor seen 1 m ahead, a wall 1.5 m ahead.
+        let p = pose(1.0, 1.0, 90);
+        m.observe(&p, &FloorScan { floor: vec![[2.0, 1.0]], walls: vec![[2.5, 1.0]] }, false);
+        let c = m.crop(&p);
+        assert_eq!(at(&c, 0, 0) >> VISIT_SHIFT, 1, "one visit here");
+        assert_eq!(at(&c, 4, 0) & SEEN_FREE, SEEN_FREE, "free floor 1 m ahead");
+        assert_eq!(at(&c, 6, 0) & SEEN_WALL, SEEN_WALL, "the wall 1.5 m ahead");
+        assert_eq!(at(&c, 0, 4), 0, "nothing seen to the right");
+        // Turned to face +z (yaw 0), where +x is to the agent's right: the same floor and
+        // wall, now to the right.
+        let turned = pose(1.0, 1.0, 0);
+        m.observe(&turned, &FloorScan::default(), true);
+        let c = m.crop(&turned);
+        assert_eq!(at(&c, 0, 4) & SEEN_FREE, SEEN_FREE, "free floor 1 m to the right");
+        assert_eq!(at(&c, 0, 5) & SEEN_WALL, 0);
+        assert_eq!(at(&c, 4, 0), 0, "nothing seen ahead any more");
+        assert_eq!(at(&c, 0, 0) >> VISIT_SHIFT, 2, "two visits here");
+        assert_eq!(at(&c, 1, 0) & BLOCKED, BLOCKED, "the failed MoveAhead's cell");
+        assert_eq!(at(&c, -1, 0) & BLOCKED, 0);
+        // A diagonal heading's failed move blocks the diagonal neighbour.
+        let diag = pose(1.0, 1.0, 45);
+        m.observe(&diag, &FloorScan::default(), true);
+        assert_eq!(m.cells[&(5, 5)] & BLOCKED, BLOCKED);
+        // Visits saturate at 31 without touching the flags.
+        for _ in 0..40 {
+            m.observe(&p, &FloorScan::default(), false);
+        }
+        let here = m.cells[&(4, 4)];
+        assert_eq!((here >> VISIT_SHIFT, here & SEEN_FREE), (31, SEEN_FREE));
+    }
+}

@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::gafn::{Gafn, GafnConfig, CELL_CODE};
 use crate::hsge::Hsge;
-use crate::input::{GraphInput, LastAction, WaypointInput, CELLS, CELL_STATS, LAST_ACTION_DIM, POS_DIM};
+use crate::input::{GraphInput, Memory, WaypointInput, CELLS, CELL_STATS, EGO_MAP_DIM, LAST_ACTION_DIM, POS_DIM};
 
 /// The modules a variant goes without (Table IV; combinable).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -77,15 +77,23 @@ pub struct PolicyConfig {
     #[serde(default)]
     pub reach: bool,
     /// Whether the LSTM also reads the previous action and whether it had an effect
-    /// ([`LastAction`]; `train --last-action`). Off by default, so that configurations
+    /// ([`crate::LastAction`]; `train --last-action`). Off by default, so that configurations
     /// written before it existed load as they were; the committed iTHOR checkpoint reads it.
     #[serde(default)]
     pub last_action: bool,
+    /// Whether the LSTM also reads the agent's egocentric map ([`crate::EgoMap`]; `train
+    /// --ego-map`), through one ReLU layer to [`EGO_MAP_CODE`] values. Off by default,
+    /// as `last_action`.
+    #[serde(default)]
+    pub ego_map: bool,
 }
+
+/// Width of the ego map's code in the LSTM's input.
+pub const EGO_MAP_CODE: usize = 64;
 
 impl Default for PolicyConfig {
     fn default() -> Self {
-        PolicyConfig { embed_dim: 384, hidden: 128, rgcn_layers: 3, e_w_dim: 64, fusion_width: 128, fused_dim: 64, lstm_dim: 256, dropout: 0.1, eta: 0.5, kappa: 2.0, without: Without::default(), reach: true, last_action: false }
+        PolicyConfig { embed_dim: 384, hidden: 128, rgcn_layers: 3, e_w_dim: 64, fusion_width: 128, fused_dim: 64, lstm_dim: 256, dropout: 0.1, eta: 0.5, kappa: 2.0, without: Without::default(), reach: true, last_action: false, ego_map: false }
     }
 }
 
@@ -106,9 +114,10 @@ impl PolicyConfig {
         self.embed_dim + CELL_STATS - usize::from(!self.reach)
     }
 
-    /// The LSTM's input width: fused features, E_w and, when read, the last action.
+    /// The LSTM's input width: fused features, E_w and, when read, the last action and
+    /// the ego map's code.
     pub fn lstm_input_dim(&self) -> usize {
-        self.fused_dim + self.e_w_width() + if self.last_action { LAST_ACTION_DIM } else { 0 }
+        self.fused_dim + self.e_w_width() + if self.last_action { LAST_ACTION_DIM } else { 0 } + if self.ego_map { EGO_MAP_CODE } else { 0 }
     }
 
     /// E_w's width: HSGE's output, or without HSGE its stand-in's (`hidden`).
@@ -147,6 +156,7 @@ pub struct Policy {
     null_token: Option<Tensor>,
     gafn: Option<Gafn>,
     concat: Option<(Linear, Linear)>,
+    ego_map: Option<Linear>,
     lstm: [LSTM; 2],
     pi: Linear,
     v: Linear,
@@ -154,8 +164,9 @@ pub struct Policy {
 }
 
 /// One sample's inputs: F_v (`CELLS × visual_dim`, row-major), the graph, the waypoint
-/// and the last action (read only by networks with [`PolicyConfig::last_action`]).
-pub type StepInput<'a> = (&'a [f32], &'a GraphInput, &'a WaypointInput, LastAction);
+/// and the episode's memory (its last action is read only by networks with
+/// [`PolicyConfig::last_action`], its map only by those with [`PolicyConfig::ego_map`]).
+pub type StepInput<'a> = (&'a [f32], &'a GraphInput, &'a WaypointInput, Memory);
 
 /// The six actions in logit order (`domain::Action::ALL`).
 pub const ACTIONS: usize = 6;
@@ -178,9 +189,10 @@ impl Policy {
             let g = GafnConfig { visual_dim: c.net_visual_dim(), cells: CELLS, token_dim: c.hidden, e_w_dim, width: c.fusion_width, out: c.fused_dim, eta: c.eta, kappa: c.kappa };
             (Some(Gafn::new(&g, vb.pp("gafn"))?), None)
         };
+        let ego_map = if c.ego_map { Some(linear(EGO_MAP_DIM, EGO_MAP_CODE, vb.pp("ego_map"))?) } else { None };
         let l0 = candle_nn::rnn::lstm(c.lstm_input_dim(), c.lstm_dim, LSTMConfig::default(), vb.pp("lstm0"))?;
         let l1 = candle_nn::rnn::lstm(c.lstm_dim, c.lstm_dim, LSTMConfig::default(), vb.pp("lstm1"))?;
-        Ok(Policy { hsge, waypoint_only, null_token, gafn, concat, lstm: [l0, l1], pi: linear(c.lstm_dim, ACTIONS, vb.pp("pi"))?, v: linear(c.lstm_dim, 1, vb.pp("v"))?, config, dev })
+        Ok(Policy { hsge, waypoint_only, null_token, gafn, concat, ego_map, lstm: [l0, l1], pi: linear(c.lstm_dim, ACTIONS, vb.pp("pi"))?, v: linear(c.lstm_dim, 1, vb.pp("v"))?, config, dev })
     }
 
     pub fn device(&self) -> &Device {
@@ -245,12 +257,16 @@ impl Policy {
             }
             _ => candle::bail!("policy built without a fusion"),
         };
-        if !c.last_action {
-            return Tensor::cat(&[&fused, &e_w], D::Minus1);
+        let mut parts = vec![fused, e_w];
+        if c.last_action {
+            let last: Vec<f32> = inputs.iter().flat_map(|(_, _, _, m)| m.last.features()).collect();
+            parts.push(Tensor::from_vec(last, (b, LAST_ACTION_DIM), &self.dev)?);
         }
-        let last: Vec<f32> = inputs.iter().flat_map(|(_, _, _, l)| l.features()).collect();
-        let last = Tensor::from_vec(last, (b, LAST_ACTION_DIM), &self.dev)?;
-        Tensor::cat(&[&fused, &e_w, &last], D::Minus1)
+        if let Some(enc) = &self.ego_map {
+            let map: Vec<f32> = inputs.iter().flat_map(|(_, _, _, m)| m.map.features()).collect();
+            parts.push(enc.forward(&Tensor::from_vec(map, (b, EGO_MAP_DIM), &self.dev)?)?.relu()?);
+        }
+        Tensor::cat(&parts, D::Minus1)
     }
 
     /// Stacks the encoder's weights once: for a network that will only be run (a loaded

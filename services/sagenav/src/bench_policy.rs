@@ -89,7 +89,7 @@ pub fn policy_bench(a: PolicyBenchArgs) -> anyhow::Result<()> {
         while !env.done && inputs.len() < 64 {
             let s = env.observe()?;
             env.step(s.expert);
-            inputs.push((s.visual, s.graph, s.waypoint, s.last));
+            inputs.push((s.visual, s.graph, s.waypoint, s.memory));
         }
         if inputs.len() >= 64 {
             break;

@@ -72,6 +72,11 @@ pub struct TrainArgs {
     /// weights start at zero, so training starts from exactly the old network.
     #[arg(long)]
     pub last_action: bool,
+    /// The LSTM also reads the agent's egocentric map of what it has seen and where it
+    /// has stood (`policy::EgoMap`), as --last-action: from --init without it, training
+    /// starts from exactly the old network.
+    #[arg(long)]
+    pub ego_map: bool,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// How the policy's own rollouts and validation take its Done, as `eval --stop-gate`:
@@ -96,7 +101,7 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     let sim = SimulatorService::default();
     let enc: Arc<dyn Embedder> = Arc::new(TextEncoder::load_default().context("loading MiniLM (run `sagenav models fetch`)")?);
     let planner = Planner::new(None, enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
-    let config = PolicyConfig { embed_dim: enc.dim(), without, last_action: a.last_action, ..PolicyConfig::default() };
+    let config = PolicyConfig { embed_dim: enc.dim(), without, last_action: a.last_action, ego_map: a.ego_map, ..PolicyConfig::default() };
     let dev = candle::Device::Cpu;
     let (net, vars) = policy::fresh(config.clone(), &dev, a.seed)?;
     if let Some(dir) = &a.init {

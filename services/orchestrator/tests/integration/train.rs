@@ -206,9 +206,9 @@ fn each_step_sees_the_last_action_and_whether_it_moved_the_agent() {
     let mut blocked = 0;
     for ep in eps.iter().take(6) {
         let mut env = EpisodeEnv::new(h, ep).unwrap();
-        assert_eq!(env.observe().unwrap().last, LastAction::default(), "{}: nothing before the first step", ep.id);
+        assert_eq!(env.observe().unwrap().memory.last, LastAction::default(), "{}: nothing before the first step", ep.id);
         env.step(Action::RotateLeft);
-        assert_eq!(env.observe().unwrap().last, LastAction { action: Some(1), no_effect: false }, "{}: a turn changes the pose", ep.id);
+        assert_eq!(env.observe().unwrap().memory.last, LastAction { action: Some(1), no_effect: false }, "{}: a turn changes the pose", ep.id);
         // Walk ahead until a wall stops the agent: that MoveAhead had no effect.
         for _ in 0..40 {
             let before = env.state();
@@ -217,8 +217,14 @@ fn each_step_sees_the_last_action_and_whether_it_moved_the_agent() {
                 break;
             }
             let seen = env.observe().unwrap();
-            assert_eq!(seen.last, LastAction { action: Some(0), no_effect: env.state() == before }, "{}", ep.id);
+            assert_eq!(seen.memory.last, LastAction { action: Some(0), no_effect: env.state() == before }, "{}", ep.id);
+            // The agent stands in a cell of its own map that it has visited.
+            let here = seen.memory.map.0[policy::input::EGO_BEHIND * policy::input::EGO_SIDE + policy::input::EGO_SIDE / 2];
+            assert!(here >> 3 >= 1 && here & 1 == 1, "{}: the agent's own cell {here:#010b}", ep.id);
             if env.state() == before {
+                // The map now marks the cell it could not enter as blocked.
+                let ahead = seen.memory.map.0[(policy::input::EGO_BEHIND + 1) * policy::input::EGO_SIDE + policy::input::EGO_SIDE / 2];
+                assert_eq!(ahead & 4, 4, "{}: the cell ahead {ahead:#010b}", ep.id);
                 blocked += 1;
                 break;
             }

@@ -7,7 +7,7 @@ use candle_nn::{VarBuilder, VarMap};
 use domain::Pose;
 use policy::gafn::{Gafn, GafnConfig};
 use policy::hsge::{adjacency, Hsge};
-use policy::{egocentric, fresh, GraphInput, GraphNode, LastAction, PolicyConfig, WaypointInput, Without, ACTIONS, CELLS};
+use policy::{egocentric, fresh, GraphInput, GraphNode, LastAction, Memory, PolicyConfig, WaypointInput, Without, ACTIONS, CELLS};
 use scenegraph::{Level, Relation};
 
 mod grpc;
@@ -45,13 +45,13 @@ fn every_table_iv_variant_steps_to_six_finite_logits_and_a_value() {
         let (p, _) = fresh(c.clone(), &dev, 0).unwrap();
         let wp = if c.without.hgp { WaypointInput::target_only(&pattern(c.embed_dim, 9.0)) } else { WaypointInput { x: pattern(c.node_dim(), 9.0) } };
         let s0 = p.initial_state().unwrap();
-        let out = p.step((&pattern(CELLS * c.visual_dim(), 1.0), &graph(&c, 0.0), &wp, LastAction::default()), &s0, false).unwrap();
+        let out = p.step((&pattern(CELLS * c.visual_dim(), 1.0), &graph(&c, 0.0), &wp, Memory::default()), &s0, false).unwrap();
         assert_eq!(out.logits.dims(), &[1, ACTIONS], "{without}");
         assert_eq!(out.value.dims(), &[1, 1]);
         let l: Vec<f32> = out.logits.flatten_all().unwrap().to_vec1().unwrap();
         assert!(l.iter().all(|v| v.is_finite()), "{without}: {l:?}");
         // The recurrent state carries the episode: the same input a step later differs.
-        let again = p.step((&pattern(CELLS * c.visual_dim(), 1.0), &graph(&c, 0.0), &wp, LastAction::default()), &out.state, false).unwrap();
+        let again = p.step((&pattern(CELLS * c.visual_dim(), 1.0), &graph(&c, 0.0), &wp, Memory::default()), &out.state, false).unwrap();
         let l2: Vec<f32> = again.logits.flatten_all().unwrap().to_vec1().unwrap();
         assert_ne!(l, l2, "{without}: the LSTM state had no effect");
     }
@@ -67,7 +67,7 @@ fn a_seed_fixes_the_initial_weights() {
         let (p, _) = fresh(c.clone(), &Device::Cpu, seed).unwrap();
         let wp = WaypointInput { x: pattern(c.node_dim(), 1.0) };
         let v = pattern(p.blank_visual().len(), 0.2);
-        p.step((&v, &graph(&c, 0.0), &wp, LastAction::default()), &p.initial_state().unwrap(), false).unwrap().logits.flatten_all().unwrap().to_vec1().unwrap()
+        p.step((&v, &graph(&c, 0.0), &wp, Memory::default()), &p.initial_state().unwrap(), false).unwrap().logits.flatten_all().unwrap().to_vec1().unwrap()
     };
     let vars = |seed: u64| -> Vec<(String, Vec<f32>)> {
         let (_, vm) = fresh(c.clone(), &Device::Cpu, seed).unwrap();
@@ -88,9 +88,9 @@ fn wrong_input_widths_are_errors_naming_what_was_wrong() {
     let (p, _) = fresh(c.clone(), &Device::Cpu, 0).unwrap();
     let s = p.initial_state().unwrap();
     let wp = WaypointInput { x: pattern(c.node_dim(), 0.0) };
-    let e = p.step((&[0.0; 7], &graph(&c, 0.0), &wp, LastAction::default()), &s, false).err().unwrap().to_string();
+    let e = p.step((&[0.0; 7], &graph(&c, 0.0), &wp, Memory::default()), &s, false).err().unwrap().to_string();
     assert!(e.contains("visual"), "{e}");
-    let e = p.step((&p.blank_visual(), &graph(&c, 0.0), &WaypointInput { x: vec![0.0; 3] }, LastAction::default()), &s, false).err().unwrap().to_string();
+    let e = p.step((&p.blank_visual(), &graph(&c, 0.0), &WaypointInput { x: vec![0.0; 3] }, Memory::default()), &s, false).err().unwrap().to_string();
     assert!(e.contains("waypoint"), "{e}");
 }
 
@@ -247,7 +247,7 @@ fn gradients_reach_the_graph_encoder_and_the_fusion() {
     let c = small();
     let (p, vm) = fresh(c.clone(), &dev, 0).unwrap();
     let s = p.initial_state().unwrap();
-    let out = p.step((&pattern(CELLS * c.visual_dim(), 1.0), &graph(&c, 0.0), &WaypointInput { x: pattern(c.node_dim(), 3.0) }, LastAction::default()), &s, true).unwrap();
+    let out = p.step((&pattern(CELLS * c.visual_dim(), 1.0), &graph(&c, 0.0), &WaypointInput { x: pattern(c.node_dim(), 3.0) }, Memory::default()), &s, true).unwrap();
     let loss = (out.logits.sum_all().unwrap() + out.value.sum_all().unwrap()).unwrap();
     let grads = loss.backward().unwrap();
     let data = vm.data().lock().unwrap();
@@ -287,8 +287,8 @@ fn a_checkpoint_round_trips_with_vb_pp_names() {
     let vb = VarBuilder::from_buffered_safetensors(bytes, DType::F32, &dev).unwrap();
     let q = policy::Policy::new(c.clone(), vb).unwrap();
     let (g, wp, v) = (graph(&c, 0.0), WaypointInput { x: pattern(c.node_dim(), 3.0) }, pattern(CELLS * c.visual_dim(), 1.0));
-    let a: Vec<f32> = p.step((&v, &g, &wp, LastAction::default()), &p.initial_state().unwrap(), false).unwrap().logits.flatten_all().unwrap().to_vec1().unwrap();
-    let b: Vec<f32> = q.step((&v, &g, &wp, LastAction::default()), &q.initial_state().unwrap(), false).unwrap().logits.flatten_all().unwrap().to_vec1().unwrap();
+    let a: Vec<f32> = p.step((&v, &g, &wp, Memory::default()), &p.initial_state().unwrap(), false).unwrap().logits.flatten_all().unwrap().to_vec1().unwrap();
+    let b: Vec<f32> = q.step((&v, &g, &wp, Memory::default()), &q.initial_state().unwrap(), false).unwrap().logits.flatten_all().unwrap().to_vec1().unwrap();
     assert_eq!(a, b);
     std::fs::remove_dir_all(&dir).unwrap();
 }
@@ -389,11 +389,11 @@ fn a_batched_step_equals_the_steps_one_by_one() {
     inputs[1].1.edges.retain(|e| e.0 < 4 && e.1 < 4);
     inputs[2].1 = GraphInput::default();
     // Distinct, non-zero states: each sample has taken one step already.
-    let states: Vec<_> = inputs.iter().map(|(v, g, w)| p.step((v, g, w, LastAction::default()), &p.initial_state().unwrap(), false).unwrap().state).collect();
+    let states: Vec<_> = inputs.iter().map(|(v, g, w)| p.step((v, g, w, Memory::default()), &p.initial_state().unwrap(), false).unwrap().state).collect();
     // Each sample took another last action: the batch keeps them apart.
     let last = [LastAction { action: Some(2), no_effect: true }, LastAction { action: Some(0), no_effect: false }, LastAction::default()];
-    let one: Vec<_> = inputs.iter().zip(&states).zip(last).map(|(((v, g, w), s), l)| p.step((v, g, w, l), s, false).unwrap()).collect();
-    let refs: Vec<_> = inputs.iter().zip(last).map(|((v, g, w), l)| (v.as_slice(), g, w, l)).collect();
+    let one: Vec<_> = inputs.iter().zip(&states).zip(last).map(|(((v, g, w), s), l)| p.step((v, g, w, Memory { last: l, ..Memory::default() }), s, false).unwrap()).collect();
+    let refs: Vec<_> = inputs.iter().zip(last).map(|((v, g, w), l)| (v.as_slice(), g, w, Memory { last: l, ..Memory::default() })).collect();
     let batch = p.step_batch(&refs, &states.iter().collect::<Vec<_>>()).unwrap();
     assert_eq!(batch.len(), 3);
     let flat = |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
@@ -419,8 +419,8 @@ fn a_saved_checkpoint_loads_with_its_config_and_digest_and_a_mismatch_names_the_
     let bytes = std::fs::read(dir.join("policy.safetensors")).unwrap();
     assert_eq!(ck.sha256, sha2::Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect::<String>());
     let (v, g, w) = (pattern(CELLS * c.visual_dim(), 1.0), graph(&c, 0.0), WaypointInput { x: pattern(c.node_dim(), 3.0) });
-    let a = p.step((&v, &g, &w, LastAction::default()), &p.initial_state().unwrap(), false).unwrap().logits.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    let b = ck.policy.step((&v, &g, &w, LastAction::default()), &ck.policy.initial_state().unwrap(), false).unwrap().logits.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let a = p.step((&v, &g, &w, Memory::default()), &p.initial_state().unwrap(), false).unwrap().logits.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let b = ck.policy.step((&v, &g, &w, Memory::default()), &ck.policy.initial_state().unwrap(), false).unwrap().logits.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     // Weights are stored as f16: each comes back as exactly its f16 rounding, all of them named.
     let (orig, back) = (vm.data().lock().unwrap(), ck.vars.data().lock().unwrap());
     assert_eq!(orig.len(), back.len());
@@ -465,8 +465,8 @@ fn a_network_that_reads_the_last_action_starts_from_one_that_did_not_and_compute
     assert_eq!(extra, 0.0, "the last action's columns start at zero");
     let (v, g, wp) = (pattern(CELLS * old.visual_dim(), 1.0), graph(&old, 0.0), WaypointInput { x: pattern(old.node_dim(), 3.0) });
     let logits = |p: &policy::Policy, l: LastAction| -> Vec<f32> {
-        let s = p.step((&v, &g, &wp, LastAction::default()), &p.initial_state().unwrap(), false).unwrap().state;
-        p.step((&v, &g, &wp, l), &s, false).unwrap().logits.flatten_all().unwrap().to_vec1().unwrap()
+        let s = p.step((&v, &g, &wp, Memory::default()), &p.initial_state().unwrap(), false).unwrap().state;
+        p.step((&v, &g, &wp, Memory { last: l, ..Memory::default() }), &s, false).unwrap().logits.flatten_all().unwrap().to_vec1().unwrap()
     };
     let blocked = LastAction { action: Some(0), no_effect: true };
     let a = logits(&before, blocked);
@@ -481,6 +481,47 @@ fn a_network_that_reads_the_last_action_starts_from_one_that_did_not_and_compute
     let (_, other) = fresh(PolicyConfig { lstm_dim: old.lstm_dim + 2, ..old }, &dev, 1).unwrap();
     let e = policy::checkpoint::load_weights_into(&dir, &other, &dev).err().expect("another LSTM width").to_string();
     assert!(e.contains("shape mismatch"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn a_network_that_reads_the_ego_map_starts_from_one_that_did_not_and_computes_the_same() {
+    use policy::{EgoMap, EGO_CELLS, EGO_MAP_CODE};
+    let dev = Device::Cpu;
+    let old = PolicyConfig { last_action: true, ..small() };
+    let new = PolicyConfig { ego_map: true, ..old.clone() };
+    assert_eq!(new.lstm_input_dim(), old.lstm_input_dim() + EGO_MAP_CODE);
+    let (_, vm) = fresh(old.clone(), &dev, 5).unwrap();
+    let dir = std::env::temp_dir().join(format!("sagenav-egomap-{}", std::process::id()));
+    policy::checkpoint::save(&dir, &old, &vm, serde_json::json!({})).unwrap();
+    let before = policy::checkpoint::load(&dir, &dev).unwrap().policy;
+    let (after, init) = fresh(new.clone(), &dev, 9).unwrap();
+    policy::checkpoint::load_weights_into(&dir, &init, &dev).unwrap();
+    // A map with something in every channel somewhere.
+    let mut map = EgoMap::default();
+    for (i, b) in map.0.iter_mut().enumerate() {
+        *b = (i % 8) as u8 | (((i % 32) as u8) << 3);
+    }
+    let memory = Memory { last: LastAction { action: Some(0), no_effect: true }, map };
+    let (v, g, wp) = (pattern(CELLS * old.visual_dim(), 1.0), graph(&old, 0.0), WaypointInput { x: pattern(old.node_dim(), 3.0) });
+    let logits = |p: &policy::Policy, m: Memory| -> Vec<f32> { p.step((&v, &g, &wp, m), &p.initial_state().unwrap(), false).unwrap().logits.flatten_all().unwrap().to_vec1().unwrap() };
+    let (a, b) = (logits(&before, memory), logits(&after, memory));
+    assert!(a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-5), "the new inputs start unread: {a:?} vs {b:?}");
+    // A fresh network of the new shape reads the map: another map, other logits.
+    let (fresh_new, _) = fresh(new, &dev, 9).unwrap();
+    assert_ne!(logits(&fresh_new, memory), logits(&fresh_new, Memory { map: EgoMap::default(), ..memory }));
+    // Each cell decodes to free, wall, blocked and visits / 31.
+    let f = map.features();
+    assert_eq!(f.len(), EGO_CELLS * 4);
+    assert_eq!(&f[7 * 4..8 * 4], &[1.0, 1.0, 1.0, 7.0 / 31.0]);
+    assert_eq!(&f[31 * 4..32 * 4], &[1.0, 1.0, 1.0, 1.0]);
+    assert_eq!(&f[0..4], &[0.0; 4]);
+    // Without --init's allowance, a checkpoint lacking the encoder is refused, naming it.
+    let e = policy::checkpoint::load(&dir, &dev).map(|_| ()).and_then(|_| {
+        std::fs::write(dir.join("config.json"), serde_json::to_string(&serde_json::json!({"policy": PolicyConfig { ego_map: true, ..old.clone() }})).unwrap()).unwrap();
+        policy::checkpoint::load(&dir, &dev).map(|_| ())
+    });
+    assert!(e.err().expect("a checkpoint without the map encoder").to_string().contains("ego_map"));
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -539,11 +580,11 @@ fn a_network_reads_the_reach_channel_only_if_its_config_says_so() {
         let (p, _vm) = fresh(c.clone(), &dev, 0).unwrap();
         let (g, w) = (graph(&c, 0.0), WaypointInput { x: pattern(c.node_dim(), 3.0) });
         let mut v = pattern(CELLS * c.visual_dim(), 1.0);
-        let a = p.features((&v, &g, &w, LastAction::default()), false).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let a = p.features((&v, &g, &w, Memory::default()), false).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
         for cell in 0..CELLS {
             v[cell * c.visual_dim() + c.visual_dim() - 1] += 1.0;
         }
-        let b = p.features((&v, &g, &w, LastAction::default()), false).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let b = p.features((&v, &g, &w, Memory::default()), false).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
         assert_eq!(a != b, reads, "reach {}: the last statistic {} the features", c.reach, if reads { "must change" } else { "must not change" });
     }
 }
