@@ -21,6 +21,7 @@ fn input(c: &policy::PolicyConfig, seed: f32) -> pb::PolicyInput {
         edges: g.edges.iter().map(|&(f, t, r)| pb::GraphEdge { from: f as u32, to: t as u32, relation: r.index() as i32 + 1 }).collect(),
         waypoint: pattern(c.node_dim(), seed + 3.0),
         last: Some(pb::LastAction { action: (seed as u32) % 6, no_effect: seed as u32 % 2 == 0 }),
+        ego_map: vec![(seed as u8) & 7; policy::EGO_CELLS],
     }
 }
 
@@ -46,6 +47,7 @@ async fn sessions_carry_state_and_a_batch_equals_single_acts() {
     let info = client.info(pb::InfoRequest {}).await.unwrap().into_inner();
     assert_eq!((info.variant.as_str(), info.visual_dim as usize, info.node_dim as usize, info.actions.len()), ("full", c.visual_dim(), c.node_dim(), 6));
     assert_eq!(info.last_action, c.last_action);
+    assert_eq!(info.ego_map, c.ego_map);
     let mut ids = Vec::new();
     for _ in 0..4 {
         ids.push(client.open_session(pb::OpenSessionRequest {}).await.unwrap().into_inner().session_id);
