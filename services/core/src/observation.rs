@@ -76,6 +76,21 @@ pub struct FloorScan {
     pub walls: Vec<[f32; 2]>,
 }
 
+impl FloorScan {
+    /// Calls `f` with points every at most `step` metres along each ray from the agent
+    /// at `(x, z)` to a floor point, both ends included: the free space the scan saw.
+    pub fn for_each_free(&self, x: f32, z: f32, step: f32, mut f: impl FnMut(f32, f32)) {
+        for p in &self.floor {
+            let (dx, dz) = (p[0] - x, p[1] - z);
+            let n = ((dx * dx + dz * dz).sqrt() / step).ceil() as usize;
+            for k in 0..=n {
+                let t = if n == 0 { 0.0 } else { k as f32 / n as f32 };
+                f(x + dx * t, z + dz * t);
+            }
+        }
+    }
+}
+
 /// What to render on an `observe` call.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ObserveOptions {

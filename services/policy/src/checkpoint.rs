@@ -93,7 +93,7 @@ pub fn load(dir: &Path, dev: &Device) -> Result<Checkpoint, CheckpointError> {
 pub fn load_weights_into(dir: &Path, vars: &VarMap, dev: &Device) -> Result<(), CheckpointError> {
     let weights = dir.join("policy.safetensors");
     let bytes = std::fs::read(&weights).map_err(|e| CheckpointError::Io { path: dir.to_path_buf(), message: format!("policy.safetensors: {e}") })?;
-    set_weights_widening(dir, &bytes, vars, dev, &[WIDENED_ON_INIT], NEW_ON_INIT)
+    set_weights_widening(dir, &bytes, vars, dev, &[WIDENED_ON_INIT], &[NEW_ON_INIT])
 }
 
 /// The one weight `--init` may widen: the first LSTM layer's input-to-hidden matrix,
@@ -103,18 +103,18 @@ pub const WIDENED_ON_INIT: &str = "lstm0.weight_ih_l0";
 pub const NEW_ON_INIT: &str = "ego_map.";
 
 fn set_weights(dir: &Path, bytes: &[u8], vars: &VarMap, dev: &Device) -> Result<(), CheckpointError> {
-    set_weights_widening(dir, bytes, vars, dev, &[], "")
+    set_weights_widening(dir, bytes, vars, dev, &[], &[])
 }
 
 /// As [`set_weights`]; a matrix named in `widen` that is stored narrower than the variable
 /// (same rows, fewer columns) fills the variable's first columns, the rest zero, and a
-/// variable under the non-empty prefix `new` that is not stored keeps its value.
-fn set_weights_widening(dir: &Path, bytes: &[u8], vars: &VarMap, dev: &Device, widen: &[&str], new: &str) -> Result<(), CheckpointError> {
+/// variable under a prefix in `new` that is not stored keeps its value.
+fn set_weights_widening(dir: &Path, bytes: &[u8], vars: &VarMap, dev: &Device, widen: &[&str], new: &[&str]) -> Result<(), CheckpointError> {
     let bad = |message: String| CheckpointError::Weights { path: dir.to_path_buf(), message };
     let stored = candle::safetensors::load_buffer(bytes, dev).map_err(|e| bad(e.to_string()))?;
     for (name, var) in vars.data().lock().expect("variable map lock poisoned").iter() {
         let Some(t) = stored.get(name) else {
-            if !new.is_empty() && name.starts_with(new) {
+            if new.iter().any(|p| name.starts_with(p)) {
                 continue;
             }
             return Err(bad(format!("no tensor `{name}`")));

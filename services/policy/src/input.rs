@@ -243,7 +243,28 @@ impl Default for EgoMap {
     }
 }
 
+/// One cell of an [`EgoMap`], decoded.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EgoCell {
+    pub free: bool,
+    pub wall: bool,
+    pub blocked: bool,
+    pub visits: u8,
+}
+
 impl EgoMap {
+    /// The cell `ahead` rows in front of the agent (negative: behind) and `right`
+    /// columns to its right (negative: left); `None` outside the crop.
+    pub fn at(&self, ahead: i32, right: i32) -> Option<EgoCell> {
+        let (row, col) = (EGO_BEHIND as i32 + ahead, (EGO_SIDE / 2) as i32 + right);
+        let side = 0..EGO_SIDE as i32;
+        if !side.contains(&row) || !side.contains(&col) {
+            return None;
+        }
+        let b = self.0[row as usize * EGO_SIDE + col as usize];
+        Some(EgoCell { free: b & SEEN_FREE != 0, wall: b & SEEN_WALL != 0, blocked: b & BLOCKED != 0, visits: b >> VISIT_SHIFT })
+    }
+
     /// `[free; wall; blocked; visits]` per cell, cell-major, each in `[0, 1]`.
     pub fn features(&self) -> [f32; EGO_MAP_DIM] {
         let mut f = [0.0; EGO_MAP_DIM];
@@ -290,15 +311,8 @@ impl SpatialMemory {
         let c = self.cells.entry(here).or_insert(0);
         let visits = (*c >> VISIT_SHIFT).saturating_add(1).min(MAX_VISITS);
         *c = (*c & !(MAX_VISITS << VISIT_SHIFT)) | SEEN_FREE | (visits << VISIT_SHIFT);
-        let step = domain::GRID_STEP * 0.5;
-        for p in &scan.floor {
-            let (dx, dz) = (p[0] - pose.x, p[1] - pose.z);
-            let n = ((dx * dx + dz * dz).sqrt() / step).ceil() as usize;
-            for k in 1..=n {
-                let t = k as f32 / n as f32;
-                *self.cells.entry(grid_key(pose.x + dx * t, pose.z + dz * t)).or_insert(0) |= SEEN_FREE;
-            }
-        }
+        let cells = &mut self.cells;
+        scan.for_each_free(pose.x, pose.z, domain::GRID_STEP * 0.5, |x, z| *cells.entry(grid_key(x, z)).or_insert(0) |= SEEN_FREE);
         for w in &scan.walls {
             *self.cells.entry(grid_key(w[0], w[1])).or_insert(0) |= SEEN_WALL;
         }
@@ -337,9 +351,8 @@ mod tests {
         Pose { x, z, yaw, pitch: 0 }
     }
 
-    /// The crop cell `ahead` rows in front of the agent and `right` columns to its right.
-    fn at(map: &EgoMap, ahead: i32, right: i32) -> u8 {
-        map.0[(EGO_BEHIND as i32 + ahead) as usize * EGO_SIDE + (EGO_SIDE as i32 / 2 + right) as usize]
+    fn at(map: &EgoMap, ahead: i32, right: i32) -> EgoCell {
+        map.at(ahead, right).expect("inside the crop")
     }
 
     #[test]
@@ -349,21 +362,22 @@ mod tests {
         let p = pose(1.0, 1.0, 90);
         m.observe(&p, &FloorScan { floor: vec![[2.0, 1.0]], walls: vec![[2.5, 1.0]] }, false);
         let c = m.crop(&p);
-        assert_eq!(at(&c, 0, 0) >> VISIT_SHIFT, 1, "one visit here");
-        assert_eq!(at(&c, 4, 0) & SEEN_FREE, SEEN_FREE, "free floor 1 m ahead");
-        assert_eq!(at(&c, 6, 0) & SEEN_WALL, SEEN_WALL, "the wall 1.5 m ahead");
-        assert_eq!(at(&c, 0, 4), 0, "nothing seen to the right");
+        assert_eq!(at(&c, 0, 0).visits, 1, "one visit here");
+        assert_eq!(at(&c, 4, 0).free, true, "free floor 1 m ahead");
+        assert_eq!(at(&c, 6, 0).wall, true, "the wall 1.5 m ahead");
+        assert_eq!(at(&c, 0, 4), EgoCell { free: false, wall: false, blocked: false, visits: 0 }, "nothing seen to the right");
+        assert_eq!(c.at(0, 6), None, "outside the crop");
         // Turned to face +z (yaw 0), where +x is to the agent's right: the same floor and
         // wall, now to the right.
         let turned = pose(1.0, 1.0, 0);
         m.observe(&turned, &FloorScan::default(), true);
         let c = m.crop(&turned);
-        assert_eq!(at(&c, 0, 4) & SEEN_FREE, SEEN_FREE, "free floor 1 m to the right");
-        assert_eq!(at(&c, 0, 5) & SEEN_WALL, 0);
-        assert_eq!(at(&c, 4, 0), 0, "nothing seen ahead any more");
-        assert_eq!(at(&c, 0, 0) >> VISIT_SHIFT, 2, "two visits here");
-        assert_eq!(at(&c, 1, 0) & BLOCKED, BLOCKED, "the failed MoveAhead's cell");
-        assert_eq!(at(&c, -1, 0) & BLOCKED, 0);
+        assert_eq!(at(&c, 0, 4).free, true, "free floor 1 m to the right");
+        assert_eq!(at(&c, 0, 5).wall, false);
+        assert!(!at(&c, 4, 0).free, "nothing seen ahead any more");
+        assert_eq!(at(&c, 0, 0).visits, 2, "two visits here");
+        assert_eq!(at(&c, 1, 0).blocked, true, "the failed MoveAhead's cell");
+        assert_eq!(at(&c, -1, 0).blocked, false);
         // A diagonal heading's failed move blocks the diagonal neighbour.
         let diag = pose(1.0, 1.0, 45);
         m.observe(&diag, &FloorScan::default(), true);

@@ -66,21 +66,14 @@ impl RoomMap {
     /// Returns whether any cell changed (a new one, or free space turned wall): the
     /// segmentation is a function of the cells alone, so only then can it change.
     pub fn integrate(&mut self, x: f32, z: f32, scan: &FloorScan) -> bool {
-        let step = self.cell * 0.5;
         let mut changed = false;
-        for p in &scan.floor {
-            let (dx, dz) = (p[0] - x, p[1] - z);
-            let len = (dx * dx + dz * dz).sqrt();
-            let n = (len / step).ceil() as usize;
-            for k in 0..=n {
-                let t = if n == 0 { 0.0 } else { k as f32 / n as f32 };
-                let key = self.key(x + dx * t, z + dz * t);
-                if let std::collections::hash_map::Entry::Vacant(e) = self.cells.entry(key) {
-                    e.insert(FREE);
-                    changed = true;
-                }
+        scan.for_each_free(x, z, self.cell * 0.5, |px, pz| {
+            let key = self.key(px, pz);
+            if let std::collections::hash_map::Entry::Vacant(e) = self.cells.entry(key) {
+                e.insert(FREE);
+                changed = true;
             }
-        }
+        });
         for w in &scan.walls {
             let key = self.key(w[0], w[1]);
             changed |= self.cells.insert(key, WALL) != Some(WALL);

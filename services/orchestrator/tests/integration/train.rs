@@ -219,12 +219,12 @@ fn each_step_sees_the_last_action_and_whether_it_moved_the_agent() {
             let seen = env.observe().unwrap();
             assert_eq!(seen.memory.last, LastAction { action: Some(0), no_effect: env.state() == before }, "{}", ep.id);
             // The agent stands in a cell of its own map that it has visited.
-            let here = seen.memory.map.0[policy::input::EGO_BEHIND * policy::input::EGO_SIDE + policy::input::EGO_SIDE / 2];
-            assert!(here >> 3 >= 1 && here & 1 == 1, "{}: the agent's own cell {here:#010b}", ep.id);
+            let here = seen.memory.map.at(0, 0).unwrap();
+            assert!(here.visits >= 1 && here.free, "{}: the agent's own cell {here:?}", ep.id);
             if env.state() == before {
                 // The map now marks the cell it could not enter as blocked.
-                let ahead = seen.memory.map.0[(policy::input::EGO_BEHIND + 1) * policy::input::EGO_SIDE + policy::input::EGO_SIDE / 2];
-                assert_eq!(ahead & 4, 4, "{}: the cell ahead {ahead:#010b}", ep.id);
+                let ahead = seen.memory.map.at(1, 0).unwrap();
+                assert!(ahead.blocked, "{}: the cell ahead {ahead:?}", ep.id);
                 blocked += 1;
                 break;
             }

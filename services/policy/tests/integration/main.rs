@@ -517,11 +517,9 @@ fn a_network_that_reads_the_ego_map_starts_from_one_that_did_not_and_computes_th
     assert_eq!(&f[31 * 4..32 * 4], &[1.0, 1.0, 1.0, 1.0]);
     assert_eq!(&f[0..4], &[0.0; 4]);
     // Without --init's allowance, a checkpoint lacking the encoder is refused, naming it.
-    let e = policy::checkpoint::load(&dir, &dev).map(|_| ()).and_then(|_| {
-        std::fs::write(dir.join("config.json"), serde_json::to_string(&serde_json::json!({"policy": PolicyConfig { ego_map: true, ..old.clone() }})).unwrap()).unwrap();
-        policy::checkpoint::load(&dir, &dev).map(|_| ())
-    });
-    assert!(e.err().expect("a checkpoint without the map encoder").to_string().contains("ego_map"));
+    std::fs::write(dir.join("config.json"), serde_json::to_string(&serde_json::json!({"policy": PolicyConfig { ego_map: true, ..old.clone() }})).unwrap()).unwrap();
+    let e = policy::checkpoint::load(&dir, &dev).err().expect("a checkpoint without the map encoder").to_string();
+    assert!(e.contains("ego_map"), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
