@@ -227,7 +227,7 @@ impl Agent for SageNavAgent {
                 let out = net.step((&inputs.visual, &inputs.graph, &inputs.waypoint, inputs.memory), state, false).map_err(internal)?;
                 *state = out.state;
                 let probs = policy::probabilities(&out.logits).map_err(internal)?;
-                let choice = self.stop_gate.choose(&probs, &inputs.reach, u);
+                let choice = self.stop_gate.choose(&probs, &inputs.stop, u);
                 self.vetoed += choice.vetoed as u64;
                 choice.action
             }
@@ -237,7 +237,7 @@ impl Agent for SageNavAgent {
                 if probs.len() != Action::ALL.len() {
                     return Err(ServiceError::invalid("probabilities", format!("the policy server sent {} probabilities for {} actions", probs.len(), Action::ALL.len())));
                 }
-                if i == DONE && !self.stop_gate.allows_done(&inputs.reach) {
+                if i == DONE && !self.stop_gate.allows_done(&inputs.stop) {
                     self.vetoed += 1;
                     policy::stop::without_done(&probs, u)
                 } else {

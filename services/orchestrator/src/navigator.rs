@@ -13,7 +13,7 @@ use std::sync::{mpsc, Arc};
 
 use domain::{Action, CellStats, Category, Features, Pose, ServiceError};
 use planner::{Accounting, Plan};
-use policy::{semantic_map, target_reach, GraphInput, LastAction, Memory, SpatialMemory, WaypointInput, Without};
+use policy::{semantic_map, target_reach, GraphInput, LastAction, Memory, SpatialMemory, StopEvidence, TargetReach, WaypointInput, Without};
 use scenegraph::{Embedder, GraphConfig, Level, NoiseConfig, Perceiver, SceneGraph, Subgraph, SubgraphConfig};
 
 use crate::planning::{PlanJob, PlanRecord, PlanSource, Ticket, Timing, Trigger};
@@ -38,6 +38,9 @@ pub struct Inputs {
     /// The observation's cells and reach F_v was built from (kept compact for training).
     pub cells: Vec<CellStats>,
     pub reach: Vec<f32>,
+    /// What the stop gate weighs: the detections behind `reach`, and whether the way
+    /// ahead is blocked.
+    pub stop: StopEvidence,
     pub graph: GraphInput,
     pub waypoint: WaypointInput,
     /// The previous step's action, whether it moved the agent, and the agent's map.
@@ -184,12 +187,13 @@ impl Navigator {
         self.memory.observe(pose, &features.scan, last.no_effect && last.action == Some(Action::MoveAhead.index()));
         let memory = Memory { last, map: self.memory.crop(pose) };
         let target_seen = sub.nodes.iter().any(|n| n.node.category == Some(self.target));
-        let reach = target_reach(&features.detections, features.resolution, pose, self.encoder.as_ref(), &self.q).map_err(internal)?;
+        let TargetReach { cells: reach, sightings } = target_reach(&features.detections, features.resolution, pose, self.encoder.as_ref(), &self.q).map_err(internal)?;
         Ok(Inputs {
             target_seen,
             visual: semantic_map(&features.cells, &reach, self.encoder.as_ref(), &self.q).map_err(internal)?,
             cells: features.cells.clone(),
             reach,
+            stop: StopEvidence::new(sightings, &memory.map),
             graph: GraphInput::from_subgraph(&sub, pose, self.encoder.dim()),
             waypoint,
             memory,

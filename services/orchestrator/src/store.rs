@@ -14,13 +14,17 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
 use domain::{Action, Episode, Pose};
-use rusqlite::{params, Connection, OptionalExtension};
+use rusqlite::{params, Connection, OptionalExtension, TransactionBehavior};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use sha2::{Digest, Sha256};
 
 use crate::agents::Trace;
 use crate::metrics::EpisodeMetrics;
+
+/// How long a statement waits for another connection's write lock (another `eval` on
+/// the same file, the dashboard reading) before it fails as locked.
+const BUSY_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(30);
 
 /// Each entry is one migration; never edit one that has shipped, append another.
 const MIGRATIONS: &[&str] = &[r#"
@@ -150,19 +154,23 @@ impl Store {
             std::fs::create_dir_all(dir).map_err(|e| sql(rusqlite::Error::ToSqlConversionFailure(Box::new(e))))?;
         }
         let mut conn = Connection::open(path).map_err(sql)?;
+        // First, so that every statement below waits for another process (a second
+        // `eval` started at the same moment) rather than failing at once as locked.
+        conn.busy_timeout(BUSY_TIMEOUT).map_err(sql)?;
         conn.pragma_update(None, "journal_mode", "WAL").map_err(sql)?;
         conn.pragma_update(None, "foreign_keys", true).map_err(sql)?;
-        conn.busy_timeout(std::time::Duration::from_secs(5)).map_err(sql)?;
-        let version: i64 = conn.pragma_query_value(None, "user_version", |r| r.get(0)).map_err(sql)?;
+        // The version is read and the migrations applied under one write lock, so two
+        // processes opening a new file together migrate it once.
+        let tx = conn.transaction_with_behavior(TransactionBehavior::Immediate).map_err(sql)?;
+        let version: i64 = tx.pragma_query_value(None, "user_version", |r| r.get(0)).map_err(sql)?;
         if version as usize > MIGRATIONS.len() {
             return Err(StoreError::TooNew { path: path.to_path_buf(), found: version, known: MIGRATIONS.len() });
         }
         for (i, m) in MIGRATIONS.iter().enumerate().skip(version as usize) {
-            let tx = conn.transaction().map_err(sql)?;
             tx.execute_batch(m).map_err(sql)?;
             tx.pragma_update(None, "user_version", (i + 1) as i64).map_err(sql)?;
-            tx.commit().map_err(sql)?;
         }
+        tx.commit().map_err(sql)?;
         Ok(Store { conn: Mutex::new(conn), path: path.to_path_buf() })
     }
 

@@ -17,7 +17,7 @@ use candle::{Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use domain::{Action, CellStats, Episode, ObserveOptions, ServiceError};
 use planner::Planner;
-use policy::{semantic_map, GraphInput, Memory, Policy, Recurrent, StopGate, WaypointInput, Without};
+use policy::{semantic_map, GraphInput, Memory, Policy, Recurrent, StopEvidence, StopGate, WaypointInput, Without};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use scenegraph::{Embedder, NoiseConfig};
@@ -110,6 +110,8 @@ pub struct Seen {
     /// The observation's cells and reach F_v was built from.
     pub cells: Vec<CellStats>,
     pub reach: Vec<f32>,
+    /// What the stop gate weighs.
+    pub stop: StopEvidence,
     pub graph: GraphInput,
     pub waypoint: WaypointInput,
     pub memory: Memory,
@@ -188,7 +190,7 @@ impl<'a> EpisodeEnv<'a> {
         let world = &self.scene.world;
         let (features, _) = self.sim.observe_state(&self.scene, self.s, ObserveOptions { resolution: 64, frame: false })?;
         let pose = world.grid.pose(self.s);
-        let Inputs { visual, cells, reach, graph, waypoint, memory, target_seen, .. } = self.nav.perceive(self.planner, &features, &pose)?;
+        let Inputs { visual, cells, reach, stop, graph, waypoint, memory, target_seen, .. } = self.nav.perceive(self.planner, &features, &pose)?;
         self.seen |= target_seen;
         let oracle = self.field.expert(world, self.s).unwrap_or(Action::Done);
         let expert = match self.teacher {
@@ -198,7 +200,7 @@ impl<'a> EpisodeEnv<'a> {
             Teacher::Waypoint if oracle == Action::Done || self.seen => oracle,
             Teacher::Waypoint => self.toward_waypoint(),
         };
-        Ok(Seen { visual, cells, reach, graph, waypoint, memory, expert, oracle, target_seen: self.seen })
+        Ok(Seen { visual, cells, reach, stop, graph, waypoint, memory, expert, oracle, target_seen: self.seen })
     }
 
     /// The shortest path's next action to the navigator's active waypoint; a left turn
@@ -269,7 +271,7 @@ pub fn run_episode(
             seen.expert
         } else {
             let probs = policy::probabilities(&out.logits).map_err(internal)?;
-            Action::ALL[gate.choose(&probs, &seen.reach, None).action]
+            Action::ALL[gate.choose(&probs, &seen.stop, None).action]
         };
         // While recording, a premature Done is labelled and overridden by the expert's
         // action instead of ending the episode: otherwise the data would hold few states

@@ -145,14 +145,37 @@ fn goal_relevance(e: &[f32], goal: &[f32], goal_norm: f32) -> f32 {
     (dot / (sq.sqrt().max(1e-6) * goal_norm)).max(0.0).powi(4)
 }
 
+/// A detection within [`REACH_M`] of the agent, as the stop gate weighs it
+/// ([`crate::StopGate`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sighting {
+    /// `max(cos(e_c, q), 0)⁴` of its category against the target's.
+    pub relevance: f32,
+    /// Horizontal distance from the agent to the detection's centroid, metres. The
+    /// centroid is the mean of the *visible* surface, so for a deep object (a fridge, a
+    /// sink in its counter) it lies nearer than the object's own centre, which the
+    /// success test measures.
+    pub distance_m: f32,
+}
+
+/// What the agent sees of the target within reach: per F_v cell the `reach` channel,
+/// and the detections behind it.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct TargetReach {
+    /// Per cell, the largest relevance of a sighting whose image box covers it, else 0.
+    pub cells: Vec<f32>,
+    pub sightings: Vec<Sighting>,
+}
+
 /// Per cell, whether something like the target is seen there within reach: the largest
 /// `max(cos(e_c, q), 0)⁴` over the detections whose image box covers the cell and whose
 /// visible surface is within [`REACH_M`] of the agent on the floor, else 0. Depth and
 /// semantics say it together; the other channels say it only apart (a cell's depth is
 /// every pixel's, its relevance every distance's), and stopping at the right place is
-/// what the policy got wrong most (DESIGN §7; README *Results*).
-pub fn target_reach(detections: &[Detection], resolution: u32, pose: &Pose, embedder: &dyn Embedder, goal: &[f32]) -> scenegraph::Result<Vec<f32>> {
-    let mut out = vec![0.0f32; CELLS];
+/// what the policy got wrong most (DESIGN §7; README *Results*). The sightings are the
+/// detections within reach, for the stop gate.
+pub fn target_reach(detections: &[Detection], resolution: u32, pose: &Pose, embedder: &dyn Embedder, goal: &[f32]) -> scenegraph::Result<TargetReach> {
+    let mut out = TargetReach { cells: vec![0.0f32; CELLS], sightings: Vec::new() };
     let goal_norm = norm(goal);
     let res = resolution.max(1) as usize;
     let g = FEATURE_GRID;
@@ -161,12 +184,13 @@ pub fn target_reach(detections: &[Detection], resolution: u32, pose: &Pose, embe
         if dx * dx + dz * dz > REACH_M * REACH_M {
             continue;
         }
-        let r = goal_relevance(&embedder.embed(d.category.name())?, goal, goal_norm);
+        let relevance = goal_relevance(&embedder.embed(d.category.name())?, goal, goal_norm);
+        out.sightings.push(Sighting { relevance, distance_m: (dx * dx + dz * dz).sqrt() });
         let cell = |px: u16| (px as usize * g / res).min(g - 1);
         for row in cell(d.bbox[1])..=cell(d.bbox[3]) {
             for col in cell(d.bbox[0])..=cell(d.bbox[2]) {
-                let v = &mut out[row * g + col];
-                *v = v.max(r);
+                let v = &mut out.cells[row * g + col];
+                *v = v.max(relevance);
             }
         }
     }

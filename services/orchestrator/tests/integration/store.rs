@@ -99,3 +99,29 @@ fn a_database_from_a_newer_build_is_refused() {
     let e = Store::open(&path).err().expect("refused").to_string();
     assert!(e.contains("99") && e.contains(&path.display().to_string()), "{e}");
 }
+
+#[test]
+fn two_evaluations_opening_a_new_database_at_once_both_get_it() {
+    // Session 14 started `eval --split val` and `eval --split test` together on a new
+    // file, and one failed with "database is locked" before its first episode.
+    let path = db("together");
+    let start = std::sync::Barrier::new(6);
+    let keys: Vec<String> = std::thread::scope(|s| {
+        let opened: Vec<_> = (0..6)
+            .map(|i| {
+                let (path, start) = (&path, &start);
+                s.spawn(move || {
+                    start.wait();
+                    let store = Store::open(path).map_err(|e| e.to_string())?;
+                    store.ensure_run(&serde_json::json!({ "opener": i })).map_err(|e| e.to_string())
+                })
+            })
+            .collect();
+        opened.into_iter().map(|h| h.join().unwrap().expect("every opener gets the database")).collect()
+    });
+    let distinct: std::collections::BTreeSet<_> = keys.iter().collect();
+    assert_eq!(distinct.len(), 6, "six runs recorded: {keys:?}");
+    let conn = rusqlite::Connection::open(&path).unwrap();
+    let runs: i64 = conn.query_row("SELECT COUNT(*) FROM runs", [], |r| r.get(0)).unwrap();
+    assert_eq!(runs, 6);
+}

@@ -550,7 +550,11 @@ fn reach_marks_the_cells_where_the_target_is_seen_within_the_success_distance() 
     let near = det(Category::Microwave, [10, 20, 30, 25], 1.0);
     let far = det(Category::Microwave, [40, 50, 60, 60], 2.0);
     let related = det(Category::Toaster, [0, 60, 5, 63], 1.4);
-    let r = policy::target_reach(&[near, far, related], 64, &pose, &Table, &goal).unwrap();
+    let policy::TargetReach { cells: r, sightings } = policy::target_reach(&[near, far, related], 64, &pose, &Table, &goal).unwrap();
+    // The stop gate's evidence: the two within reach, with their distances.
+    assert_eq!(sightings.len(), 2);
+    assert!((sightings[0].relevance - 1.0).abs() < 1e-6 && (sightings[0].distance_m - 1.0).abs() < 1e-6, "{sightings:?}");
+    assert!((sightings[1].relevance - 0.5f32.powi(4)).abs() < 1e-6 && (sightings[1].distance_m - 1.4).abs() < 1e-6, "{sightings:?}");
     let mut expected = vec![0.0f32; CELLS];
     for col in 1..=3 {
         expected[2 * 7 + col] = 1.0;
