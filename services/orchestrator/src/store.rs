@@ -186,6 +186,14 @@ impl Store {
         StoreError::Corrupt { path: self.path.clone(), what, message: e.to_string() }
     }
 
+    /// A transaction that takes the write lock when it begins. A deferred one that reads
+    /// first and then writes cannot wait for the lock: under WAL, if another process
+    /// wrote in between, its upgrade fails at once as "database is locked" (two `eval`s
+    /// sharing `results/sagenav.sqlite` did, minutes in).
+    fn write_tx<'c>(&self, conn: &'c mut Connection) -> Result<rusqlite::Transaction<'c>> {
+        conn.transaction_with_behavior(TransactionBehavior::Immediate).map_err(|e| self.sql(e))
+    }
+
     fn conn(&self) -> std::sync::MutexGuard<'_, Connection> {
         self.conn.lock().unwrap_or_else(|p| p.into_inner())
     }
@@ -219,7 +227,7 @@ impl Store {
     /// never writes one twice. A failed attempt is replaced by a later one.
     pub fn insert(&self, rec: &EpisodeRecord) -> Result<i64> {
         let mut conn = self.conn();
-        let tx = conn.transaction().map_err(|e| self.sql(e))?;
+        let tx = self.write_tx(&mut conn)?;
         if let Some(run) = &rec.run {
             let existing: Option<(i64, String)> = tx
                 .query_row("SELECT id, status FROM episodes WHERE run_key = ?1 AND episode_id = ?2", params![run, rec.episode.id], |r| Ok((r.get(0)?, r.get(1)?)))
@@ -253,7 +261,7 @@ impl Store {
     /// Stores a finished (done, failed or cancelled) episode over its queued row, in one transaction.
     pub fn complete(&self, id: i64, rec: &EpisodeRecord) -> Result<()> {
         let mut conn = self.conn();
-        let tx = conn.transaction().map_err(|e| self.sql(e))?;
+        let tx = self.write_tx(&mut conn)?;
         tx.execute("DELETE FROM episodes WHERE id = ?1", [id]).map_err(|e| self.sql(e))?;
         write(&tx, Some(id), rec).map_err(|e| self.sql(e))?;
         tx.commit().map_err(|e| self.sql(e))

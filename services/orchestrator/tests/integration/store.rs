@@ -101,27 +101,35 @@ fn a_database_from_a_newer_build_is_refused() {
 }
 
 #[test]
-fn two_evaluations_opening_a_new_database_at_once_both_get_it() {
+fn two_evaluations_sharing_a_new_database_both_finish_and_store_every_episode() {
     // Session 14 started `eval --split val` and `eval --split test` together on a new
-    // file, and one failed with "database is locked" before its first episode.
+    // file: one failed with "database is locked" at once, and, once that was fixed, the
+    // other failed minutes in, writing an episode.
     let path = db("together");
-    let start = std::sync::Barrier::new(6);
-    let keys: Vec<String> = std::thread::scope(|s| {
-        let opened: Vec<_> = (0..6)
+    let sim = SimulatorService::default();
+    let eps = stratified_subset(&load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), 24);
+    let start = std::sync::Barrier::new(4);
+    let runs: Vec<String> = std::thread::scope(|s| {
+        let workers: Vec<_> = (0..4u64)
             .map(|i| {
-                let (path, start) = (&path, &start);
+                let (path, start, sim, eps) = (&path, &start, &sim, &eps);
                 s.spawn(move || {
                     start.wait();
                     let store = Store::open(path).map_err(|e| e.to_string())?;
-                    store.ensure_run(&serde_json::json!({ "opener": i })).map_err(|e| e.to_string())
+                    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+                    let out = rt.block_on(evaluate_stored(sim, &mut RandomAgent::new(i), eps, options(Benchmark::Ithor), Some(&store), |_, _| {}));
+                    out.map(|o| o.run.expect("a stored run has a key")).map_err(|e| e.to_string())
                 })
             })
             .collect();
-        opened.into_iter().map(|h| h.join().unwrap().expect("every opener gets the database")).collect()
+        workers.into_iter().map(|h| h.join().unwrap().expect("every evaluation finishes")).collect()
     });
-    let distinct: std::collections::BTreeSet<_> = keys.iter().collect();
-    assert_eq!(distinct.len(), 6, "six runs recorded: {keys:?}");
-    let conn = rusqlite::Connection::open(&path).unwrap();
-    let runs: i64 = conn.query_row("SELECT COUNT(*) FROM runs", [], |r| r.get(0)).unwrap();
-    assert_eq!(runs, 6);
+    // The four share one configuration, so one run: whoever finished an episode first
+    // stored it, and nobody stored it twice.
+    let distinct: std::collections::BTreeSet<_> = runs.iter().collect();
+    assert_eq!(distinct.len(), 1, "{runs:?}");
+    let store = Store::open(&path).unwrap();
+    let (total, _) = store.list(&Filter { run: Some(runs[0].clone()), ..Default::default() }, 0, 1).unwrap();
+    assert_eq!(total, 24, "each episode stored once");
+    assert_eq!(store.list(&Filter::default(), 0, 1).unwrap().0, 24);
 }
