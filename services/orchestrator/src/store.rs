@@ -159,18 +159,23 @@ impl Store {
         conn.busy_timeout(BUSY_TIMEOUT).map_err(sql)?;
         conn.pragma_update(None, "journal_mode", "WAL").map_err(sql)?;
         conn.pragma_update(None, "foreign_keys", true).map_err(sql)?;
-        // The version is read and the migrations applied under one write lock, so two
-        // processes opening a new file together migrate it once.
-        let tx = conn.transaction_with_behavior(TransactionBehavior::Immediate).map_err(sql)?;
-        let version: i64 = tx.pragma_query_value(None, "user_version", |r| r.get(0)).map_err(sql)?;
-        if version as usize > MIGRATIONS.len() {
-            return Err(StoreError::TooNew { path: path.to_path_buf(), found: version, known: MIGRATIONS.len() });
+        let version = |c: &Connection| -> Result<usize> {
+            let v: i64 = c.pragma_query_value(None, "user_version", |r| r.get(0)).map_err(sql)?;
+            match usize::try_from(v) {
+                Ok(v) if v <= MIGRATIONS.len() => Ok(v),
+                _ => Err(StoreError::TooNew { path: path.to_path_buf(), found: v, known: MIGRATIONS.len() }),
+            }
+        };
+        if version(&conn)? < MIGRATIONS.len() {
+            // Read again and migrate under one write lock, so that two processes opening
+            // a new file together migrate it once.
+            let tx = conn.transaction_with_behavior(TransactionBehavior::Immediate).map_err(sql)?;
+            for (i, m) in MIGRATIONS.iter().enumerate().skip(version(&tx)?) {
+                tx.execute_batch(m).map_err(sql)?;
+                tx.pragma_update(None, "user_version", (i + 1) as i64).map_err(sql)?;
+            }
+            tx.commit().map_err(sql)?;
         }
-        for (i, m) in MIGRATIONS.iter().enumerate().skip(version as usize) {
-            tx.execute_batch(m).map_err(sql)?;
-            tx.pragma_update(None, "user_version", (i + 1) as i64).map_err(sql)?;
-        }
-        tx.commit().map_err(sql)?;
         Ok(Store { conn: Mutex::new(conn), path: path.to_path_buf() })
     }
 
