@@ -157,7 +157,18 @@ impl Store {
         // First, so that every statement below waits for another process (a second
         // `eval` started at the same moment) rather than failing at once as locked.
         conn.busy_timeout(BUSY_TIMEOUT).map_err(sql)?;
-        conn.pragma_update(None, "journal_mode", "WAL").map_err(sql)?;
+        // Switching a new file to WAL takes a shared lock, then an exclusive one; two
+        // connections doing it at once deadlock, and SQLite fails one at once, without
+        // waiting. The other finishes the switch, so trying again succeeds.
+        let deadline = std::time::Instant::now() + BUSY_TIMEOUT;
+        loop {
+            match conn.pragma_update(None, "journal_mode", "WAL") {
+                Err(e) if e.sqlite_error_code() == Some(rusqlite::ErrorCode::DatabaseBusy) && std::time::Instant::now() < deadline => {
+                    std::thread::sleep(std::time::Duration::from_millis(10));
+                }
+                other => break other.map_err(sql)?,
+            }
+        }
         conn.pragma_update(None, "foreign_keys", true).map_err(sql)?;
         let version = |c: &Connection| -> Result<usize> {
             let v: i64 = c.pragma_query_value(None, "user_version", |r| r.get(0)).map_err(sql)?;
