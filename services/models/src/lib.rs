@@ -2,9 +2,13 @@
 //! cache, verified by SHA-256 and unpacked. Fetching is idempotent, and every loader
 //! calls [`ensure`] so a first use fetches automatically.
 //!
-//! The cache is `SAGENAV__MODELS__DIR` if set, else `.cache/models` in the repository
-//! the binary was built in (found from the executable's or the working directory's
-//! ancestors), else `~/.cache/sagenav/models`.
+//! The cache is `SAGENAV__MODELS__DIR` if set, else `.cache/models` in the checkout the
+//! command runs in (found from the working directory's ancestors), else in the
+//! checkout the binary was built in (the executable's ancestors), else
+//! `~/.cache/sagenav/models`. The working directory comes first because several
+//! checkouts may share one target directory (`CARGO_TARGET_DIR`): the binary's path
+//! then names another checkout, and the models would land outside this one, where
+//! its containers, which mount `./.cache/models`, do not see them.
 
 use std::io::Read;
 use std::path::{Path, PathBuf};
@@ -106,14 +110,18 @@ pub fn cache_dir() -> PathBuf {
     if let Some(d) = std::env::var_os("SAGENAV__MODELS__DIR") {
         return PathBuf::from(d);
     }
-    let starts = [std::env::current_exe().ok(), std::env::current_dir().ok()];
-    for start in starts.into_iter().flatten() {
-        if let Some(root) = start.ancestors().find(|a| a.join("proto/sagenav").is_dir() && a.join("Cargo.toml").is_file()) {
-            return root.join(".cache/models");
-        }
+    let starts = [std::env::current_dir().ok(), std::env::current_exe().ok()];
+    if let Some(dir) = checkout_cache(starts.iter().flatten()) {
+        return dir;
     }
     let home = std::env::var_os("HOME").map_or_else(|| PathBuf::from("."), PathBuf::from);
     home.join(".cache/sagenav/models")
+}
+
+/// `.cache/models` of the first checkout (a directory holding `Cargo.toml` and
+/// `proto/sagenav`) that one of `starts`, in order, lies in.
+fn checkout_cache<'a>(starts: impl IntoIterator<Item = &'a PathBuf>) -> Option<PathBuf> {
+    starts.into_iter().find_map(|start| start.ancestors().find(|a| a.join("proto/sagenav").is_dir() && a.join("Cargo.toml").is_file()).map(|root| root.join(".cache/models")))
 }
 
 /// Where a model's files live once fetched.
@@ -318,6 +326,27 @@ pub fn sha256_file(path: &Path) -> Result<String, ModelError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_cache_is_the_working_checkouts_even_when_the_binary_lies_in_another() {
+        let base = std::env::temp_dir().join(format!("sagenav-checkouts-{}", std::process::id()));
+        let checkout = |name: &str| {
+            let root = base.join(name);
+            std::fs::create_dir_all(root.join("proto/sagenav")).unwrap();
+            std::fs::create_dir_all(root.join("services/policy")).unwrap();
+            std::fs::write(root.join("Cargo.toml"), "").unwrap();
+            root
+        };
+        let (clone, main) = (checkout("clone"), checkout("main"));
+        // A clone run with CARGO_TARGET_DIR pointing into the main checkout.
+        let (cwd, exe) = (clone.join("services/policy"), main.join("target/debug/sagenav"));
+        assert_eq!(checkout_cache([&cwd, &exe]), Some(clone.join(".cache/models")));
+        // Run from outside any checkout, the binary's own checkout is used.
+        let outside = base.join("elsewhere");
+        assert_eq!(checkout_cache([&outside, &exe]), Some(main.join(".cache/models")));
+        assert_eq!(checkout_cache([&outside]), None);
+        std::fs::remove_dir_all(base).ok();
+    }
 
     #[test]
     fn sha256_of_a_known_file() {
