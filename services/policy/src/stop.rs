@@ -9,8 +9,9 @@
 //! at most the success distance. The visible surface of a deep object lies nearer than
 //! its centre, which the success test measures, so a `within_m` below 1.5 m asks the
 //! agent to come a step closer (README *Results*: the stop distance).
-//! It uses only what the agent perceives (noisy detections and depth), never the
-//! simulator's ground truth, so it is part of the agent, not of the evaluation.
+//! It uses only what the agent perceives (noisy detections and depth) and its own map
+//! of failed moves, never the simulator's ground truth, so it is part of the agent, not
+//! of the evaluation.
 
 use crate::input::{EgoMap, Sighting, REACH_M};
 use domain::Action;
@@ -65,7 +66,7 @@ impl StopGate {
     /// How near the visible surface must be, by default: half a grid step inside the
     /// success distance. The surface of a deep object lies nearer than its centre, and
     /// at 1.5 m most of the gate's failed Dones were one step short (README *Results*).
-    /// Chosen on iTHOR val over 1.1–1.5 m.
+    /// Chosen on iTHOR val over 1.0–1.5 m.
     pub const DEFAULT_WITHIN_M: f32 = REACH_M - domain::GRID_STEP * 0.5;
     /// The gate `eval`, `train`, `up` and `bench loop` use unless told otherwise.
     pub const REACH: StopGate = StopGate::Reach { min_reach: Self::DEFAULT_MIN_REACH, within_m: Self::DEFAULT_WITHIN_M };
