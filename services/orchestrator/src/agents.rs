@@ -7,7 +7,6 @@ use std::time::Instant;
 
 use async_trait::async_trait;
 use domain::{Action, Episode, ObserveOptions, Result, ServiceError, SessionId, Simulator};
-use policy::stop::DONE;
 use policy::{Policy, Recurrent, StopGate, Without};
 use scenegraph::{Embedder, NoiseConfig};
 
@@ -104,7 +103,8 @@ pub enum PolicyHandle {
 }
 
 /// SAGE-Nav: the learned policy driving every step, on inputs from the scene graph built
-/// online and the planner's waypoints (`crate::navigator`). Greedy unless `sample`.
+/// online and the planner's waypoints (`crate::navigator`). Greedy unless `sample`, or,
+/// with an escape ([`SageNavAgent::with_escape`]), at a pose it keeps coming back to.
 pub struct SageNavAgent {
     net: PolicyHandle,
     encoder: Arc<dyn Embedder>,
@@ -117,6 +117,11 @@ pub struct SageNavAgent {
     stop_gate: StopGate,
     /// Done choices the gate turned into another action, over the agent's life.
     vetoed: u64,
+    /// Greedy, but an action drawn from the policy at a pose already stood in more than
+    /// this many times this episode (0: never; [`SageNavAgent::with_escape`]).
+    escape_after: u32,
+    /// This episode's poses and how often the agent has stood in each.
+    visits: std::collections::HashMap<(i32, i32, u16, i16), u32>,
     seed: u64,
     rng: ChaCha8Rng,
     /// The episode's navigator and, for a local network, its recurrent state.
@@ -147,7 +152,7 @@ impl SageNavAgent {
 
     #[allow(clippy::too_many_arguments)]
     pub fn with_policy(net: PolicyHandle, encoder: Arc<dyn Embedder>, planner: Arc<dyn PlanSource>, timing: Timing, without: Without, noise: NoiseConfig, sample: bool, seed: u64) -> Self {
-        SageNavAgent { net, encoder, planner, timing, without, noise, sample, stop_gate: StopGate::Off, vetoed: 0, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), graph_server: None, stages: None }
+        SageNavAgent { net, encoder, planner, timing, without, noise, sample, stop_gate: StopGate::Off, vetoed: 0, escape_after: 0, visits: Default::default(), seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), graph_server: None, stages: None }
     }
 
     /// Keeps every step's [`StageTimes`], across episodes (for benchmarks).
@@ -159,6 +164,15 @@ impl SageNavAgent {
     /// Takes the policy's Done only when `gate` says the agent's perception backs it.
     pub fn with_stop_gate(mut self, gate: StopGate) -> Self {
         self.stop_gate = gate;
+        self
+    }
+
+    /// Breaks the greedy policy's cycles: at a pose the agent has already stood in more
+    /// than `after` times this episode, the action is drawn from the policy's
+    /// probabilities (through the stop gate) instead of taken greedily. The draws come
+    /// from the episode's seeded generator, so results stay deterministic. 0 turns it off.
+    pub fn with_escape(mut self, after: u32) -> Self {
+        self.escape_after = after;
         self
     }
 
@@ -179,6 +193,15 @@ impl SageNavAgent {
     }
 }
 
+/// The escape the CLI, `up` and `bench loop` use ([`SageNavAgent::with_escape`]): a draw
+/// at a pose stood in more than this many times. Chosen on iTHOR val (README, *Results*).
+pub const DEFAULT_ESCAPE_AFTER: u32 = 3;
+
+/// A grid pose as a key: the cell (0.25 m) and the heading.
+fn pose_key(p: &domain::Pose) -> (i32, i32, u16, i16) {
+    ((p.x / domain::GRID_STEP).round() as i32, (p.z / domain::GRID_STEP).round() as i32, p.yaw, p.pitch)
+}
+
 fn internal(e: impl std::fmt::Display) -> ServiceError {
     ServiceError::Internal(e.to_string())
 }
@@ -193,6 +216,7 @@ impl Agent for SageNavAgent {
         // An episode not finished leaves its session and graph to the servers' idle eviction.
         self.episode = None;
         self.step_plans.clear();
+        self.visits.clear();
     }
     async fn act(&mut self, sim: &dyn Simulator, session: SessionId, episode: &Episode) -> Result<Action> {
         let t0 = Instant::now();
@@ -221,7 +245,11 @@ impl Agent for SageNavAgent {
         };
         self.step_plans.push(inputs.plan);
         let t2 = Instant::now();
-        let u = self.sample.then(|| self.rng.random::<f32>());
+        let stood = self.visits.entry(pose_key(&obs.pose)).or_insert(0);
+        *stood += 1;
+        let trapped = self.escape_after > 0 && *stood > self.escape_after;
+        let sample = self.sample || trapped;
+        let u = sample.then(|| self.rng.random::<f32>());
         let i = match (&mut self.net, state) {
             (PolicyHandle::Local(net), Some(state)) => {
                 let out = net.step((&inputs.visual, &inputs.graph, &inputs.waypoint, inputs.memory), state, false).map_err(internal)?;
@@ -232,17 +260,15 @@ impl Agent for SageNavAgent {
                 choice.action
             }
             (PolicyHandle::Remote(r), _) => {
-                // The server chose with its own draw; a Done the gate refuses is chosen again here.
-                let (i, probs) = r.act(policy::grpc::input_to_wire(&inputs.visual, &inputs.graph, &inputs.waypoint, inputs.memory), self.sample).await?;
+                // The action is chosen here from the server's probabilities, with this
+                // agent's own draw, so a remote policy acts exactly as a local one.
+                let (_, probs) = r.act(policy::grpc::input_to_wire(&inputs.visual, &inputs.graph, &inputs.waypoint, inputs.memory), false).await?;
                 if probs.len() != Action::ALL.len() {
                     return Err(ServiceError::invalid("probabilities", format!("the policy server sent {} probabilities for {} actions", probs.len(), Action::ALL.len())));
                 }
-                if i == DONE && !self.stop_gate.allows_done(&inputs.stop) {
-                    self.vetoed += 1;
-                    policy::stop::without_done(&probs, u)
-                } else {
-                    i
-                }
+                let choice = self.stop_gate.choose(&probs, &inputs.stop, u);
+                self.vetoed += choice.vetoed as u64;
+                choice.action
             }
             (PolicyHandle::Local(_), None) => return Err(internal("a local policy without its state")),
         };

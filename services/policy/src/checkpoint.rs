@@ -43,9 +43,15 @@ pub fn models_dir() -> PathBuf {
 /// Where a variant's checkpoint lives: `models/policy/<benchmark>[-zeroshot]-<tag>`.
 /// Variants that share the full model's network (`hgp`, `unseen`) share its weights.
 pub fn default_dir(benchmark: &str, without: Without, zero_shot: bool) -> PathBuf {
+    dir_in(&models_dir().join("policy"), benchmark, without, zero_shot)
+}
+
+/// A variant's checkpoint in a directory laid out as `models/policy/` is:
+/// `<root>/<benchmark>[-zeroshot]-<tag>`.
+pub fn dir_in(root: &Path, benchmark: &str, without: Without, zero_shot: bool) -> PathBuf {
     let net = Without { hgp: false, unseen: false, ..without };
     let split = if zero_shot { "-zeroshot" } else { "" };
-    models_dir().join("policy").join(format!("{benchmark}{split}-{}", net.tag()))
+    root.join(format!("{benchmark}{split}-{}", net.tag()))
 }
 
 /// Writes `policy.safetensors` and `config.json` into `dir`.

@@ -127,12 +127,22 @@ pub struct EvalArgs {
     /// sage-nav: modules the variant goes without (hgp, hsge, gafn, unseen; comma-separated).
     #[arg(long, default_value = "")]
     pub without: String,
-    /// sage-nav: the checkpoint directory (default: the variant's under `models/policy/`).
+    /// sage-nav: the checkpoint directory (default: the variant's under --policies).
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
+    /// sage-nav: the directory holding one checkpoint per variant, each named
+    /// `<benchmark>[-zeroshot]-<variant>` (e.g. `ithor-no-gafn`), as `models/policy/` is.
+    /// With --paper every row's checkpoint is looked up here.
+    #[arg(long, default_value_os_t = policy::checkpoint::models_dir().join("policy"))]
+    pub policies: PathBuf,
     /// sage-nav: sample actions from the policy instead of taking the greedy one.
     #[arg(long)]
     pub sample: bool,
+    /// sage-nav: greedy, except at a pose the agent has already stood in more than N
+    /// times this episode, where the action is drawn from the policy (seeded, so still
+    /// deterministic). Breaks the greedy policy's cycles; 0: purely greedy.
+    #[arg(long, default_value_t = orchestrator::DEFAULT_ESCAPE_AFTER)]
+    pub escape_after: u32,
     /// sage-nav: detector noise, `off` or `default`.
     #[arg(long, default_value = "default")]
     pub noise: String,
@@ -160,6 +170,9 @@ pub struct EvalArgs {
     /// under --out. Rows whose checkpoint is missing are reported, not run.
     #[arg(long)]
     pub paper: bool,
+    /// --paper: only these tables, comma-separated (`I`, `II`, `III`, `IV`); default all.
+    #[arg(long, default_value = "I,II,III,IV")]
+    pub tables: String,
     /// --paper: where tables.md and tables.json go.
     #[arg(long, default_value = "results")]
     pub out: PathBuf,
@@ -239,7 +252,7 @@ pub fn run_eval(a: &EvalArgs, progress: bool) -> anyhow::Result<orchestrator::Ev
                     (orchestrator::PolicyHandle::Remote(orchestrator::remote::RemotePolicy::new(addr, deadline)), addr.clone(), info.checkpoint_sha256)
                 }
                 None => {
-                    let dir = a.checkpoint.clone().unwrap_or_else(|| policy::checkpoint::default_dir(a.benchmark.name(), without, zero_shot));
+                    let dir = a.checkpoint.clone().unwrap_or_else(|| policy::checkpoint::dir_in(&a.policies, a.benchmark.name(), without, zero_shot));
                     let ck = policy::checkpoint::load(&dir, &candle::Device::Cpu)?;
                     if ck.policy.config.without.hsge != without.hsge || ck.policy.config.without.gafn != without.gafn {
                         bail!("--without {}: checkpoint {} was trained as {}", without.tag(), dir.display(), ck.policy.config.without.tag());
@@ -247,7 +260,7 @@ pub fn run_eval(a: &EvalArgs, progress: bool) -> anyhow::Result<orchestrator::Ev
                     (orchestrator::PolicyHandle::Local(Arc::new(ck.policy)), dir.display().to_string(), ck.sha256)
                 }
             };
-            let provenance = serde_json::json!({
+            let mut provenance = serde_json::json!({
                 "checkpoint": checkpoint,
                 "sha256": sha256,
                 "variant": without.tag(),
@@ -258,8 +271,12 @@ pub fn run_eval(a: &EvalArgs, progress: bool) -> anyhow::Result<orchestrator::Ev
                 "plan_latency_steps": a.plan_latency_steps,
                 "stop_gate": a.stop_gate.tag(),
             });
+            if a.escape_after > 0 {
+                // Only when set, so runs from before the option keep their identity.
+                provenance["escape_after"] = a.escape_after.into();
+            }
             let timing = orchestrator::Timing::Steps(a.plan_latency_steps);
-            let mut agent = SageNavAgent::with_policy(net, enc, planner, timing, without, noise_cfg, a.sample, seed).with_stop_gate(a.stop_gate);
+            let mut agent = SageNavAgent::with_policy(net, enc, planner, timing, without, noise_cfg, a.sample, seed).with_stop_gate(a.stop_gate).with_escape(a.escape_after);
             if let Some(addr) = &a.remote.scene_graph_addr {
                 agent = agent.with_graph_server(orchestrator::remote::GraphServer::new(addr, deadline));
             }

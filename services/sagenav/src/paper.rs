@@ -65,8 +65,21 @@ pub struct PaperArgs {
     pub out: PathBuf,
 }
 
-/// The train command that makes a row's missing checkpoint.
-fn train_command(r: &Row) -> String {
+/// The tables `--tables` names, checked: `I`, `II`, `III` or `IV`, comma-separated.
+fn parse_tables(list: &str) -> anyhow::Result<Vec<&'static str>> {
+    let mut out = Vec::new();
+    for t in list.split(',').map(str::trim).filter(|t| !t.is_empty()) {
+        let t = ["I", "II", "III", "IV"].into_iter().find(|k| k.eq_ignore_ascii_case(t)).with_context(|| format!("--tables: {t:?} is not a table; use I, II, III or IV, comma-separated"))?;
+        if !out.contains(&t) {
+            out.push(t);
+        }
+    }
+    anyhow::ensure!(!out.is_empty(), "--tables: no table named; use I, II, III or IV, comma-separated");
+    Ok(out)
+}
+
+/// The train command that makes a row's missing checkpoint at `dir`.
+fn train_command(r: &Row, dir: &std::path::Path) -> String {
     let without = policy::Without::parse(r.without).unwrap_or_default();
     let net = policy::Without { hgp: false, unseen: false, ..without };
     let mut c = format!("sagenav train --benchmark {}", r.benchmark.name());
@@ -75,6 +88,9 @@ fn train_command(r: &Row) -> String {
     }
     if r.zero_shot {
         c.push_str(" --zero-shot");
+    }
+    if dir != policy::checkpoint::default_dir(r.benchmark.name(), net, r.zero_shot) {
+        c.push_str(&format!(" --out {}", shown(dir)));
     }
     c
 }
@@ -95,7 +111,8 @@ fn fmt(v: Option<f64>, d: usize) -> String {
 /// Runs every row that can run and writes the tables. `base` carries the run-wide
 /// options (episodes subset, backend, noise, database).
 pub fn paper(base: &EvalArgs, a: &PaperArgs) -> anyhow::Result<()> {
-    let rows = rows();
+    let tables = parse_tables(&base.tables)?;
+    let rows: Vec<Row> = rows().into_iter().filter(|r| tables.contains(&r.table)).collect();
     let mut done: BTreeMap<String, Value> = BTreeMap::new();
     let mut out_rows = Vec::new();
     for (k, r) in rows.iter().enumerate() {
@@ -107,7 +124,7 @@ pub fn paper(base: &EvalArgs, a: &PaperArgs) -> anyhow::Result<()> {
         };
         let key = format!("{}/{agent}/{}/{}/{backend}", r.benchmark, r.without, r.zero_shot);
         let without = policy::Without::parse(r.without).map_err(anyhow::Error::msg)?;
-        let dir = policy::checkpoint::default_dir(r.benchmark.name(), without, r.zero_shot);
+        let dir = policy::checkpoint::dir_in(&base.policies, r.benchmark.name(), without, r.zero_shot);
         let needs_checkpoint = matches!(r.agent, AgentKind::SageNav);
         let missing = needs_checkpoint && !(dir.join("config.json").is_file() && dir.join("policy.safetensors").is_file());
         let ours = if missing {
@@ -143,12 +160,12 @@ pub fn paper(base: &EvalArgs, a: &PaperArgs) -> anyhow::Result<()> {
                 "provenance": j["provenance"], "run": j["run"],
             })),
             "timing": ours.as_ref().map(|j| j["timing"].clone()),
-            "missing": missing.then(|| format!("no checkpoint at {}; train it with `{}`", shown(&dir), train_command(r))),
+            "missing": missing.then(|| format!("no checkpoint at {}; train it with `{}`", shown(&dir), train_command(r, &dir))),
             "paper": r.paper,
         }));
     }
     let command = std::env::args().skip(1).collect::<Vec<_>>().join(" ");
-    let doc = json!({ "commit": COMMIT, "command": format!("sagenav {command}"), "episodes_per_row": base.episodes, "rows": out_rows });
+    let doc = json!({ "commit": COMMIT, "command": format!("sagenav {command}"), "episodes_per_row": base.episodes, "policies": shown(&base.policies), "rows": out_rows });
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     std::fs::write(a.out.join("tables.json"), serde_json::to_string_pretty(&doc)?)?;
     let md = markdown(&doc);
@@ -161,13 +178,19 @@ pub fn paper(base: &EvalArgs, a: &PaperArgs) -> anyhow::Result<()> {
 fn markdown(doc: &Value) -> String {
     let rows = doc["rows"].as_array().expect("rows");
     let mut s = format!(
-        "# The paper's tables on our benchmark\n\nCommit `{}`, command `{}`{}. Ours are measured on our simulator, not AI2-THOR; the paper's figures are printed beside them, marked *paper*. — means not run (see the notes) or not reported.\n",
+        "# The paper's tables on our benchmark\n\nCommit `{}`, command `{}`{}, checkpoints from `{}`. Ours are measured on our simulator, not AI2-THOR; the paper's figures are printed beside them, marked *paper*. — means not run (see the notes) or not reported.\n",
         doc["commit"].as_str().unwrap_or(""),
         doc["command"].as_str().unwrap_or(""),
-        doc["episodes_per_row"].as_u64().map(|n| format!(", a stratified subset of {n} test episodes per row")).unwrap_or_default()
+        doc["episodes_per_row"].as_u64().map(|n| format!(", a stratified subset of {n} test episodes per row")).unwrap_or_default(),
+        doc["policies"].as_str().unwrap_or("models/policy"),
     );
     let mut notes = Vec::new();
     let fig = |r: &Value, bucket: &str, key: &str| r["ours"][bucket][key].as_f64();
+    // SR with its 95 % interval, as the ablation ordering is read against it.
+    let sr = |r: &Value, bucket: &str| match (fig(r, bucket, "sr"), r["ours"][bucket]["sr_ci95"].as_array()) {
+        (Some(v), Some(ci)) if ci.len() == 2 => format!("{v:.2} [{}, {}]", fmt(ci[0].as_f64(), 1), fmt(ci[1].as_f64(), 1)),
+        (v, _) => fmt(v, 2),
+    };
     let paper = |r: &Value, i: usize| r["paper"].get(i).and_then(Value::as_f64);
     let mut note = |r: &Value| {
         if let Some(m) = r["missing"].as_str() {
@@ -178,18 +201,21 @@ fn markdown(doc: &Value) -> String {
         }
     };
     for (table, title) in [("I", "Table I — iTHOR and RoboTHOR"), ("II", "Table II — zero-shot (iTHOR, the six unseen categories)"), ("III", "Table III — performance vs. efficiency (RoboTHOR)"), ("IV", "Table IV — modules (iTHOR)")] {
+        if !rows.iter().any(|r| r["table"] == table) {
+            continue;
+        }
         s.push_str(&format!("\n## {title}\n\n"));
         match table {
             "I" | "IV" => {
-                s.push_str("| Benchmark | Row | Planner | Episodes | ALL SR | ALL SPL | ALL DTS | L≥5 SR | L≥5 SPL | L≥5 DTS | *paper* ALL SR / SPL / DTS | *paper* L≥5 SR / SPL / DTS |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+                s.push_str("| Benchmark | Row | Planner | Episodes | ALL SR [95 %] | ALL SPL | ALL DTS | L≥5 SR [95 %] | L≥5 SPL | L≥5 DTS | *paper* ALL SR / SPL / DTS | *paper* L≥5 SR / SPL / DTS |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n");
                 for r in rows.iter().filter(|r| r["table"] == table) {
                     note(r);
                     s.push_str(&format!(
                         "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} / {} / {} | {} / {} / {} |\n",
                         r["benchmark"].as_str().unwrap_or(""), r["row"].as_str().unwrap_or(""), r["planner"].as_str().unwrap_or(""),
                         r["ours"]["episodes"].as_u64().map(|n| n.to_string()).unwrap_or_else(|| "—".into()),
-                        fmt(fig(r, "all", "sr"), 2), fmt(fig(r, "all", "spl"), 2), fmt(fig(r, "all", "dts"), 2),
-                        fmt(fig(r, "long", "sr"), 2), fmt(fig(r, "long", "spl"), 2), fmt(fig(r, "long", "dts"), 2),
+                        sr(r, "all"), fmt(fig(r, "all", "spl"), 2), fmt(fig(r, "all", "dts"), 2),
+                        sr(r, "long"), fmt(fig(r, "long", "spl"), 2), fmt(fig(r, "long", "dts"), 2),
                         fmt(paper(r, 0), 2), fmt(paper(r, 1), 2), fmt(paper(r, 2), 2), fmt(paper(r, 3), 2), fmt(paper(r, 4), 2), fmt(paper(r, 5), 2),
                     ));
                 }

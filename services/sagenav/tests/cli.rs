@@ -279,6 +279,43 @@ fn eval_paper_writes_four_tables_and_a_second_run_agrees() {
     assert_eq!(strip(first), strip(tables(&args)), "a second run gives identical JSON outside timing");
 }
 
+/// `eval --paper --tables IV --policies DIR`: only Table IV's rows, each checkpoint looked
+/// up in DIR. The full network's (rows 4 and 7) is there and measured; the others are
+/// reported missing, with a train command that writes into DIR.
+#[test]
+fn eval_paper_takes_its_checkpoints_from_policies_and_runs_only_the_tables_named() {
+    let dir = std::env::temp_dir().join(format!("sagenav-paper-policies-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let policies = dir.join("policies");
+    std::fs::create_dir_all(policies.join("ithor-full")).unwrap();
+    let committed = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/policy/ithor-full");
+    for f in ["config.json", "policy.safetensors"] {
+        std::fs::copy(committed.join(f), policies.join("ithor-full").join(f)).unwrap();
+    }
+    let out = dir.join("out");
+    let (p, o, db) = (policies.to_str().unwrap(), out.to_str().unwrap(), dir.join("db.sqlite"));
+    let run = sagenav(&["eval", "--paper", "--tables", "iv", "--policies", p, "--episodes", "2", "--backend", "heuristic", "--out", o, "--db", db.to_str().unwrap()]);
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let doc: Value = serde_json::from_str(&std::fs::read_to_string(out.join("tables.json")).unwrap()).unwrap();
+    let rows = doc["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 7, "Table IV's seven rows and no others");
+    for r in rows {
+        assert_eq!(r["table"], "IV");
+        let full_net = r["without"] == "" || r["without"] == "hgp";
+        if full_net {
+            assert_eq!(r["ours"]["episodes"], 2, "{r}");
+            assert!(r["ours"]["provenance"]["policy"]["checkpoint"].as_str().unwrap().starts_with(p), "{r}");
+        } else {
+            let m = r["missing"].as_str().unwrap();
+            assert!(m.contains(&format!("no checkpoint at {p}/ithor-no-")) && m.contains(&format!("--out {p}/ithor-no-")), "{m}");
+        }
+    }
+    let md = std::fs::read_to_string(out.join("tables.md")).unwrap();
+    assert!(md.contains("Table IV ") && !md.contains("Table I ") && !md.contains("Table II "), "{md}");
+    let bad = sagenav(&["eval", "--paper", "--tables", "I,V", "--out", o, "--no-db"]);
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("--tables: \"V\""), "{}", String::from_utf8_lossy(&bad.stderr));
+}
+
 /// `sagenav up` as a user starts it: it serves the dashboard and the API, and episodes
 /// run and are stored without anyone posting them; a restart keeps them.
 #[test]

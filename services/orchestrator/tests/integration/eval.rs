@@ -91,3 +91,37 @@ async fn the_sage_nav_agent_acts_as_the_training_loop_does() {
     let got = gated;
     assert!(got.iter().any(|&(steps, _)| steps > 1), "the agent took more than one step somewhere");
 }
+
+/// `with_escape`: a greedy network that prefers turning left everywhere never leaves its
+/// cell. With the escape, its actions at poses it has stood in before are drawn from the
+/// same probabilities, which moves it; and the draws are seeded, so a second run of the
+/// same episodes ends exactly as the first.
+#[tokio::test]
+async fn the_escape_breaks_a_greedy_cycle_and_stays_deterministic() {
+    use std::sync::Arc;
+    let sim = SimulatorService::default();
+    let enc: Arc<dyn scenegraph::Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
+    let planner = Arc::new(planner::Planner::new(None, enc.clone(), Arc::new(planner::LlmCache::memory()), planner::PlannerConfig::default()));
+    let (net, vm) = policy::fresh(crate::small_policy(enc.dim()), &candle::Device::Cpu, 0).unwrap();
+    // RotateLeft about 0.8 likely everywhere: the greedy choice, but not the only draw.
+    let bias = candle::Tensor::new(&[0.0f32, 3.0, 0.0, 0.0, 0.0, 0.0], &candle::Device::Cpu).unwrap();
+    vm.data().lock().unwrap()["pi.bias"].set(&bias).unwrap();
+    let net = Arc::new(net);
+    let eps = stratified_subset(&load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), 3);
+    let run = |after: u32| {
+        let (sim, eps, net, enc, planner) = (&sim, &eps, net.clone(), enc.clone(), planner.clone());
+        async move {
+            let mut agent = orchestrator::SageNavAgent::new(net, enc, planner, orchestrator::Timing::default(), Default::default(), scenegraph::NoiseConfig::default_level(), false, DEFAULT_SEED)
+                .with_stop_gate(policy::StopGate::REACH)
+                .with_escape(after);
+            evaluate(sim, &mut agent, eps, options(Benchmark::Ithor), |_, _| {}).await.unwrap().metrics
+        }
+    };
+    let greedy = run(0).await;
+    for (m, ep) in greedy.iter().zip(eps.iter()) {
+        assert_eq!((m.path_m, m.steps), (0.0, ep.t_max), "greedy, it turns in place until the clock runs out: {m:?}");
+    }
+    let escaped = run(1).await;
+    assert!(escaped.iter().any(|m| m.path_m > 0.0), "the draws at revisited poses moved it somewhere: {escaped:?}");
+    assert_eq!(escaped, run(1).await, "seeded draws: the same episodes end the same way");
+}
