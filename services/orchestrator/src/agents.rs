@@ -199,7 +199,8 @@ pub const DEFAULT_ESCAPE_AFTER: u32 = 3;
 
 /// A grid pose as a key: the cell (0.25 m) and the heading.
 fn pose_key(p: &domain::Pose) -> (i32, i32, u16, i16) {
-    ((p.x / domain::GRID_STEP).round() as i32, (p.z / domain::GRID_STEP).round() as i32, p.yaw, p.pitch)
+    let (i, j) = p.grid();
+    (i, j, p.yaw, p.pitch)
 }
 
 fn internal(e: impl std::fmt::Display) -> ServiceError {
