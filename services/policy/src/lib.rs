@@ -7,6 +7,7 @@ pub mod gafn;
 pub mod grpc;
 pub mod hsge;
 pub mod input;
+pub mod lstm;
 pub mod model;
 pub mod stop;
 

@@ -8,12 +8,13 @@
 //! caller builds it with [`crate::WaypointInput::target_only`]); the network is the same.
 
 use candle::{DType, Device, Module, Result, Tensor, D};
-use candle_nn::rnn::{LSTMConfig, LSTMState, LSTM, RNN};
+use candle_nn::rnn::LSTMState;
 use candle_nn::{linear, Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use crate::gafn::{Gafn, GafnConfig, CELL_CODE};
 use crate::hsge::Hsge;
+use crate::lstm::Lstm;
 use crate::input::{GraphInput, Memory, WaypointInput, CELLS, CELL_STATS, EGO_MAP_DIM, LAST_ACTION_DIM, POS_DIM};
 
 /// The modules a variant goes without (Table IV; combinable).
@@ -157,7 +158,7 @@ pub struct Policy {
     gafn: Option<Gafn>,
     concat: Option<(Linear, Linear)>,
     ego_map: Option<Linear>,
-    lstm: [LSTM; 2],
+    lstm: [Lstm; 2],
     pi: Linear,
     v: Linear,
     dev: Device,
@@ -190,8 +191,8 @@ impl Policy {
             (Some(Gafn::new(&g, vb.pp("gafn"))?), None)
         };
         let ego_map = if c.ego_map { Some(linear(EGO_MAP_DIM, EGO_MAP_CODE, vb.pp("ego_map"))?) } else { None };
-        let l0 = candle_nn::rnn::lstm(c.lstm_input_dim(), c.lstm_dim, LSTMConfig::default(), vb.pp("lstm0"))?;
-        let l1 = candle_nn::rnn::lstm(c.lstm_dim, c.lstm_dim, LSTMConfig::default(), vb.pp("lstm1"))?;
+        let l0 = Lstm::new(c.lstm_input_dim(), c.lstm_dim, vb.pp("lstm0"))?;
+        let l1 = Lstm::new(c.lstm_dim, c.lstm_dim, vb.pp("lstm1"))?;
         Ok(Policy { hsge, waypoint_only, null_token, gafn, concat, ego_map, lstm: [l0, l1], pi: linear(c.lstm_dim, ACTIONS, vb.pp("pi"))?, v: linear(c.lstm_dim, 1, vb.pp("v"))?, config, dev })
     }
 
@@ -282,15 +283,9 @@ impl Policy {
     /// e_w)`, from `state`, for training: the logits `(T, 6)`, the values `(T, 1)` and the
     /// final state, all differentiable.
     pub fn unroll(&self, x: &Tensor, state: &Recurrent) -> Result<(Tensor, Tensor, Recurrent)> {
-        let mut state = state.clone();
-        let (mut logits, mut values) = (Vec::new(), Vec::new());
-        for t in 0..x.dim(0)? {
-            let out = self.core(&x.narrow(0, t, 1)?, &[&state], true)?.remove(0);
-            logits.push(out.logits);
-            values.push(out.value);
-            state = out.state;
-        }
-        Ok((Tensor::cat(&logits, 0)?, Tensor::cat(&values, 0)?, state))
+        let (h0, s0) = self.lstm[0].sequence(x, &state.layers[0])?;
+        let (h1, s1) = self.lstm[1].sequence(&h0, &state.layers[1])?;
+        Ok((self.pi.forward(&h1)?, self.v.forward(&h1)?, Recurrent { layers: [s0, s1] }))
     }
 
     /// The recurrent core and the heads over a batch: `x` is `(B, fused + e_w)`, one

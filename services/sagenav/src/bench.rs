@@ -29,6 +29,8 @@ pub enum BenchKind {
     Policy(crate::bench_policy::PolicyBenchArgs),
     /// Control-loop step latency with the planner normal, slow and down.
     Loop(crate::bench_loop::LoopBenchArgs),
+    /// Imitation training throughput: trained steps per second on one learner.
+    Train(crate::bench_train::TrainBenchArgs),
 }
 
 #[derive(Args)]
@@ -72,6 +74,7 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
         BenchKind::Planner(p) => crate::plan_cmd::planner_bench(p),
         BenchKind::Policy(p) => crate::bench_policy::policy_bench(p),
         BenchKind::Loop(l) => crate::bench_loop::loop_bench(l),
+        BenchKind::Train(t) => crate::bench_train::train_bench(t),
     }
 }
 

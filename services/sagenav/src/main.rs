@@ -5,6 +5,7 @@
 mod bench;
 mod bench_loop;
 mod bench_policy;
+mod bench_train;
 mod commands;
 mod graph_cmd;
 mod health;
