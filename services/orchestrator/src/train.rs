@@ -420,10 +420,12 @@ fn copy_weights(from: &candle_nn::VarMap, to: &candle_nn::VarMap) -> candle::Res
     Ok(())
 }
 
-/// An independent copy of the network with the current weights.
+/// An independent copy of the network with the current weights, frozen (its encoder's
+/// weights stacked once) for running only.
 fn frozen_copy(net: &Policy, vars: &candle_nn::VarMap) -> candle::Result<(Policy, candle_nn::VarMap)> {
-    let (copy, copy_vars) = policy::fresh(net.config.clone(), net.device(), 0)?;
+    let (mut copy, copy_vars) = policy::fresh(net.config.clone(), net.device(), 0)?;
     copy_weights(vars, &copy_vars)?;
+    copy.freeze()?;
     Ok((copy, copy_vars))
 }
 
@@ -511,6 +513,10 @@ pub fn dagger(
     };
     let collector = || -> Result<(), ServiceError> {
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+        // Each episode is rolled out by the weights as they stand at its start, copied
+        // into this network and frozen. The live network restacked HSGE's weights at
+        // every step: 18 % of a training run's time.
+        let (mut rollout, rollout_vars) = policy::fresh(net.config.clone(), net.device(), 0).map_err(internal)?;
         let (mut n, mut steps) = (0usize, 0usize);
         let beta = |n: usize| 0.5f64.powf(n as f64 / cfg.beta_half_life.max(1e-9)) as f32;
         while n < cfg.max_episodes && t0.elapsed().as_secs_f64() < cfg.seconds && !learner_failed.load(Ordering::Relaxed) {
@@ -523,7 +529,12 @@ pub fn dagger(
             let ep = &episodes[n % episodes.len()];
             let mut rec = EpisodeRecord { goal: Arc::from(Vec::new()), steps: Vec::new() };
             let t = Instant::now();
-            let o = run_episode(h, net, ep, cfg.teacher, beta(n), cfg.stop_gate, &mut rng, Some(&mut rec))?;
+            {
+                let _updates_paused = opt.lock().expect("optimizer lock");
+                copy_weights(vars, &rollout_vars).map_err(internal)?;
+            }
+            rollout.freeze().map_err(internal)?;
+            let o = run_episode(h, &rollout, ep, cfg.teacher, beta(n), cfg.stop_gate, &mut rng, Some(&mut rec))?;
             {
                 let mut w = window.lock().expect("window lock");
                 w.rollout_s += t.elapsed().as_secs_f64();
