@@ -84,7 +84,8 @@ pub struct TrainArgs {
     /// trained so, before the gate existed).
     #[arg(long, default_value = "reach", value_parser = policy::StopGate::parse)]
     pub stop_gate: policy::StopGate,
-    /// Train on the zero-shot split: the six unseen categories are never targets.
+    /// Train on the zero-shot split: the six unseen categories are never targets, in
+    /// training or in validation (which picks the weights kept).
     #[arg(long)]
     pub zero_shot: bool,
     /// Checkpoint directory (policy.safetensors, config.json, curve.csv, curve.svg);
@@ -111,7 +112,12 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     if a.zero_shot {
         train_eps.retain(|e| !e.unseen);
     }
-    let val_eps = orchestrator::stratified_subset(&orchestrator::load_episodes(sim.scenes_store(), a.benchmark, Split::Val, orchestrator::DEFAULT_SEED)?, a.val_episodes);
+    let mut val_eps = orchestrator::load_episodes(sim.scenes_store(), a.benchmark, Split::Val, orchestrator::DEFAULT_SEED)?;
+    if a.zero_shot {
+        // Model selection must not see the unseen categories either.
+        val_eps.retain(|e| !e.unseen);
+    }
+    let val_eps = orchestrator::stratified_subset(&val_eps, a.val_episodes);
     // Shuffle the training episodes deterministically so consecutive episodes mix scenes.
     let mut order: Vec<usize> = (0..train_eps.len()).collect();
     let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(a.seed);
