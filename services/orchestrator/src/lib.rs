@@ -4,6 +4,7 @@
 //! Following habitat-lab's split, the simulator knows nothing of rewards or success; the
 //! [`Task`] owns both, and agents are separate from either.
 
+pub mod adam;
 pub mod agents;
 pub mod api;
 pub mod balance;

@@ -10,6 +10,8 @@
 //! through the LSTM, on minibatches drawn from every episode collected so far (DAgger's
 //! dataset aggregation) while a collector thread keeps playing. Stage two, [`a3c`], fine-tunes with asynchronous workers.
 
+use std::collections::HashMap;
+use std::path::Path;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -21,10 +23,11 @@ use policy::{semantic_map, GraphInput, Memory, Policy, Recurrent, StopEvidence, 
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use scenegraph::{Embedder, NoiseConfig};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use sim::oracle::transition;
 use sim::SimulatorService;
 
+use crate::adam::Adam;
 use crate::navigator::{Inputs, Navigator};
 use crate::planning::Timing;
 
@@ -392,7 +395,7 @@ impl Default for DaggerConfig {
 }
 
 /// A progress report, written after every validation and at the end.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct DaggerReport {
     pub seconds: f64,
     pub episodes: usize,
@@ -407,6 +410,114 @@ pub struct DaggerReport {
     pub val_sr: f32,
     pub rollout_steps_per_s: f64,
     pub train_steps_per_s: f64,
+}
+
+/// Where an imitation run stands. Saved with its tensors at every validation, so a run
+/// that is stopped resumes there ([`save_resume`], [`load_resume`]).
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct Progress {
+    /// Episodes and steps collected so far.
+    pub episodes: usize,
+    pub steps_collected: usize,
+    /// Optimizer updates, and the steps they trained on.
+    pub updates: usize,
+    pub trained_steps: usize,
+    /// Wall clock spent so far, over every run of it (the budget counts it all).
+    pub seconds: f64,
+    /// The best validation SR so far (its weights are saved as `best.*`).
+    pub best_val_sr: Option<f32>,
+    pub reports: Vec<DaggerReport>,
+    /// The collector's generator position (a `u128`, in decimal): β's draws go on
+    /// where they stopped.
+    pub rng_word_pos: String,
+    /// The episode counts at which the run was resumed.
+    pub resumed_at: Vec<usize>,
+    /// Saves so far; names the tensor file.
+    pub saves: usize,
+    /// Imitation finished: the weights saved are the best ones, restored.
+    pub finished: bool,
+}
+
+/// What a resumed run starts from: its progress and its tensors, `weights.*` (the
+/// current weights), `best.*` (the best validation's) and `m.*`, `v.*` (Adam's moments).
+pub struct Resume {
+    pub progress: Progress,
+    pub tensors: HashMap<String, Tensor>,
+}
+
+impl Resume {
+    /// The tensors saved under `prefix.`, with the prefix stripped.
+    pub fn part(&self, prefix: &str) -> HashMap<String, Tensor> {
+        let p = format!("{prefix}.");
+        self.tensors.iter().filter_map(|(k, t)| Some((k.strip_prefix(&p)?.to_string(), t.clone()))).collect()
+    }
+}
+
+/// Sets every variable of `vars` from `tensors` by name; all must be there, shaped alike.
+pub fn set_weights(vars: &candle_nn::VarMap, tensors: &HashMap<String, Tensor>) -> candle::Result<()> {
+    let data = vars.data().lock().expect("varmap lock");
+    for (name, v) in data.iter() {
+        let t = tensors.get(name).ok_or_else(|| candle::Error::Msg(format!("resume state has no weight {name}")))?;
+        if t.shape() != v.shape() {
+            return Err(candle::Error::Msg(format!("resume state's {name} has shape {:?}, the network's {:?}", t.shape(), v.shape())));
+        }
+        v.set(&t.to_dtype(v.dtype())?)?;
+    }
+    Ok(())
+}
+
+fn tensors_of(vars: &candle_nn::VarMap, prefix: &str, out: &mut HashMap<String, Tensor>) -> candle::Result<()> {
+    for (name, v) in vars.data().lock().expect("varmap lock").iter() {
+        out.insert(format!("{prefix}.{name}"), v.as_tensor().copy()?);
+    }
+    Ok(())
+}
+
+/// The resume state's files in a checkpoint directory: `resume.json` names the tensor
+/// file it goes with, written first, so a run killed mid-save leaves the last whole state.
+pub const RESUME_FILE: &str = "resume.json";
+
+/// Writes `state` into `dir` with `args`, the options the run was started with.
+pub fn save_resume(dir: &Path, args: &serde_json::Value, state: &Resume) -> Result<(), ServiceError> {
+    let io = |what: &str, e: &dyn std::fmt::Display| ServiceError::Internal(format!("saving the resume state in {}: {what}: {e}", dir.display()));
+    std::fs::create_dir_all(dir).map_err(|e| io("creating the directory", &e))?;
+    let name = format!("resume-{}.safetensors", state.progress.saves);
+    candle::safetensors::save(&state.tensors, dir.join(&name)).map_err(|e| io(&name, &e))?;
+    let doc = serde_json::json!({ "args": args, "progress": state.progress, "tensors": name });
+    let tmp = dir.join("resume.json.tmp");
+    std::fs::write(&tmp, serde_json::to_vec_pretty(&doc).map_err(|e| io("resume.json", &e))?).map_err(|e| io("resume.json", &e))?;
+    std::fs::rename(&tmp, dir.join(RESUME_FILE)).map_err(|e| io("resume.json", &e))?;
+    for old in resume_tensor_files(dir).into_iter().filter(|f| f.file_name().is_some_and(|n| *n != *name)) {
+        std::fs::remove_file(&old).map_err(|e| io("removing an older tensor file", &e))?;
+    }
+    Ok(())
+}
+
+fn resume_tensor_files(dir: &Path) -> Vec<std::path::PathBuf> {
+    let Ok(entries) = std::fs::read_dir(dir) else { return Vec::new() };
+    entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("resume-") && n.ends_with(".safetensors"))).collect()
+}
+
+/// Reads the resume state in `dir`: the run's options and where it stood.
+pub fn load_resume(dir: &Path) -> Result<(serde_json::Value, Resume), ServiceError> {
+    let bad = |e: &dyn std::fmt::Display| ServiceError::InvalidArgument { field: "--resume".into(), message: format!("{}: {e}", dir.display()) };
+    let text = std::fs::read_to_string(dir.join(RESUME_FILE)).map_err(|e| bad(&format!("{RESUME_FILE}: {e} (no interrupted run here)")))?;
+    let doc: serde_json::Value = serde_json::from_str(&text).map_err(|e| bad(&format!("{RESUME_FILE}: {e}")))?;
+    let progress: Progress = serde_json::from_value(doc["progress"].clone()).map_err(|e| bad(&format!("{RESUME_FILE} field \"progress\": {e}")))?;
+    let name = doc["tensors"].as_str().ok_or_else(|| bad(&format!("{RESUME_FILE} field \"tensors\" is missing")))?;
+    let tensors = candle::safetensors::load(dir.join(name), &Device::Cpu).map_err(|e| bad(&format!("{name}: {e}")))?;
+    Ok((doc["args"].clone(), Resume { progress, tensors }))
+}
+
+/// Removes the resume state from `dir` (the run it belonged to has finished).
+pub fn clear_resume(dir: &Path) -> std::io::Result<()> {
+    for f in resume_tensor_files(dir) {
+        std::fs::remove_file(f)?;
+    }
+    match std::fs::remove_file(dir.join(RESUME_FILE)) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(e),
+        _ => Ok(()),
+    }
 }
 
 /// Copies every variable of `from` into the same-named variable of `to`.
@@ -454,8 +565,12 @@ struct Window {
 /// threads take gradient steps on minibatches drawn from all of it, `replay` steps
 /// trained per step collected. Every
 /// `validate_every` episodes the collector measures the policy alone on `val`; the
-/// weights with the best validation SR are restored at the end. `progress` sees each
-/// report as it is made.
+/// weights with the best validation SR are restored at the end. `on_report` sees each
+/// report as it is made; `save` gets the run's state after every validation and at the
+/// end (`finished`), and `resume` starts from such a state: the weights, Adam's moments,
+/// the counts (so β and the budget go on), the best validation and the reports. The
+/// aggregated dataset is not part of it (about 30 KB a step): a resumed run refills it.
+#[allow(clippy::too_many_arguments)]
 pub fn dagger(
     h: Harness<'_>,
     net: &Policy,
@@ -463,25 +578,47 @@ pub fn dagger(
     episodes: &[Episode],
     val: &[Episode],
     cfg: &DaggerConfig,
-    progress: impl Fn(&DaggerReport) + Sync,
+    resume: Option<Resume>,
+    on_report: impl Fn(&DaggerReport) + Sync,
+    save: impl Fn(&Resume) -> Result<(), ServiceError> + Sync,
 ) -> Result<Vec<DaggerReport>, ServiceError> {
     use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
     use std::sync::Mutex;
-    let opt = Mutex::new(AdamW::new(vars.all_vars(), ParamsAdamW { lr: cfg.lr, weight_decay: 0.0, ..Default::default() }).map_err(internal)?);
-    let trained = AtomicUsize::new(0);
+    let mut adam = Adam::new(vars, ParamsAdamW { lr: cfg.lr, weight_decay: 0.0, ..Default::default() }).map_err(internal)?;
+    let mut start = Progress::default();
+    let mut best_start = None;
+    if let Some(r) = &resume {
+        set_weights(vars, &r.part("weights")).map_err(internal)?;
+        start = r.progress.clone();
+        if start.finished {
+            return Ok(start.reports);
+        }
+        adam.restore(&r.tensors, start.updates).map_err(internal)?;
+        if let Some(sr) = start.best_val_sr {
+            let (_, best_vars) = policy::fresh(net.config.clone(), net.device(), 0).map_err(internal)?;
+            set_weights(&best_vars, &r.part("best")).map_err(internal)?;
+            best_start = Some((sr, best_vars));
+        }
+        start.resumed_at.push(start.episodes);
+    }
+    let opt = Mutex::new(adam);
+    let trained = AtomicUsize::new(start.trained_steps);
     let data = Mutex::new(Dataset::default());
     let window = Mutex::new(Window::default());
     let stop = AtomicBool::new(false);
     // Set by a learner that failed, so the collector does not wait for it.
     let learner_failed = AtomicBool::new(false);
-    let updates = AtomicUsize::new(0);
-    let reports = Mutex::new(Vec::new());
-    let best: Mutex<Option<(f32, candle_nn::VarMap)>> = Mutex::new(None);
+    let updates = AtomicUsize::new(start.updates);
+    let reports = Mutex::new(start.reports.clone());
+    let best: Mutex<Option<(f32, candle_nn::VarMap)>> = Mutex::new(best_start);
+    let saves = AtomicUsize::new(start.saves);
     let t0 = Instant::now();
+    // The budget and the reports count the time of every run of this one.
+    let elapsed = || start.seconds + t0.elapsed().as_secs_f64();
     let report = |episodes: usize, steps: usize, beta: f32, val_sr: f32| {
         let mut w = window.lock().expect("window lock");
         let r = DaggerReport {
-            seconds: t0.elapsed().as_secs_f64(),
+            seconds: elapsed(),
             episodes,
             steps_collected: steps,
             updates: updates.load(Ordering::Relaxed),
@@ -493,8 +630,39 @@ pub fn dagger(
             train_steps_per_s: w.loss_steps as f64 / w.train_s.max(1e-9),
         };
         *w = Window::default();
-        progress(&r);
+        on_report(&r);
         reports.lock().expect("reports lock").push(r);
+    };
+    // The run's state, taken under the optimizer's lock so weights and moments agree.
+    let snapshot = |episodes: usize, steps: usize, rng_word_pos: u128, finished: bool| -> Result<(), ServiceError> {
+        let mut tensors = HashMap::new();
+        let (updates, trained) = {
+            let o = opt.lock().expect("optimizer lock");
+            tensors_of(vars, "weights", &mut tensors).map_err(internal)?;
+            tensors.extend(o.state().map_err(internal)?);
+            (o.steps(), trained.load(Ordering::Relaxed))
+        };
+        let best_val_sr = match best.lock().expect("best lock").as_ref() {
+            Some((sr, w)) => {
+                tensors_of(w, "best", &mut tensors).map_err(internal)?;
+                Some(*sr)
+            }
+            None => None,
+        };
+        let progress = Progress {
+            episodes,
+            steps_collected: steps,
+            updates,
+            trained_steps: trained,
+            seconds: elapsed(),
+            best_val_sr,
+            reports: reports.lock().expect("reports lock").clone(),
+            rng_word_pos: rng_word_pos.to_string(),
+            resumed_at: start.resumed_at.clone(),
+            saves: saves.fetch_add(1, Ordering::Relaxed) + 1,
+            finished,
+        };
+        save(&Resume { progress, tensors })
     };
     // Validation runs on a frozen copy taken under the optimizer's lock, so the weights
     // validated (and kept, if best) are one consistent set while the learners go on.
@@ -511,17 +679,19 @@ pub fn dagger(
         }
         Ok(sr)
     };
-    let collector = || -> Result<(), ServiceError> {
+    let collector = || -> Result<u128, ServiceError> {
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+        let word_pos: u128 = start.rng_word_pos.parse().unwrap_or(0);
+        rng.set_word_pos(word_pos);
         // Each episode is rolled out by the weights as they stand at its start, copied
         // into this network and frozen. The live network restacked HSGE's weights at
         // every step: 18 % of a training run's time.
         let (mut rollout, rollout_vars) = policy::fresh(net.config.clone(), net.device(), 0).map_err(internal)?;
-        let (mut n, mut steps) = (0usize, 0usize);
+        let (mut n, mut steps) = (start.episodes, start.steps_collected);
         let beta = |n: usize| 0.5f64.powf(n as f64 / cfg.beta_half_life.max(1e-9)) as f32;
-        while n < cfg.max_episodes && t0.elapsed().as_secs_f64() < cfg.seconds && !learner_failed.load(Ordering::Relaxed) {
-            // Let the learners catch up (the first minibatch is collected freely).
-            let warmup = cfg.batch_episodes;
+        while n < cfg.max_episodes && elapsed() < cfg.seconds && !learner_failed.load(Ordering::Relaxed) {
+            // Let the learners catch up (the first minibatch, of this run, is collected freely).
+            let warmup = start.episodes + cfg.batch_episodes;
             if n > warmup && steps as f64 * cfg.replay > trained.load(Ordering::Relaxed) as f64 {
                 std::thread::sleep(std::time::Duration::from_millis(20));
                 continue;
@@ -556,15 +726,16 @@ pub fn dagger(
             if cfg.validate_every > 0 && n % cfg.validate_every == 0 {
                 let sr = validate()?;
                 report(n, steps, beta(n), sr);
+                snapshot(n, steps, rng.get_word_pos(), false)?;
             }
         }
         let sr = validate()?;
         report(n, steps, beta(n), sr);
-        Ok(())
+        Ok(rng.get_word_pos())
     };
     let all_vars = vars.all_vars();
     let learner = |id: u64| -> Result<(), ServiceError> {
-        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5eed ^ id.wrapping_mul(7919));
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5eed ^ id.wrapping_mul(7919) ^ (start.episodes as u64).wrapping_mul(0x9e37_79b9));
         while !stop.load(Ordering::Relaxed) {
             let batch: Vec<Arc<EpisodeRecord>> = {
                 let d = data.lock().expect("dataset lock");
@@ -609,11 +780,13 @@ pub fn dagger(
         stop.store(true, Ordering::Relaxed);
         (c, ls.into_iter().map(|l| l.join().expect("learner thread")).collect::<Result<Vec<()>, _>>())
     });
-    c?;
+    let word_pos = c?;
     l?;
-    if let Some((_, weights)) = best.into_inner().expect("best lock") {
-        copy_weights(&weights, vars).map_err(internal)?;
+    if let Some((_, weights)) = best.lock().expect("best lock").as_ref() {
+        copy_weights(weights, vars).map_err(internal)?;
     }
+    let last = reports.lock().expect("reports lock").last().map(|r| (r.episodes, r.steps_collected)).unwrap_or_default();
+    snapshot(last.0, last.1, word_pos, true)?;
     Ok(reports.into_inner().expect("reports lock"))
 }
 

@@ -1,5 +1,6 @@
 //! `sagenav train`: imitation (DAgger), then optional A3C fine-tuning; validation by the
 //! policy alone, a learning-curve CSV, and a safetensors checkpoint with its JSON config.
+//! The run's state is saved at every validation, and `train --resume DIR` continues it.
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -8,14 +9,14 @@ use std::time::Instant;
 use anyhow::Context;
 use clap::Args;
 use domain::{Benchmark, Split};
-use orchestrator::train::{dagger, evaluate_policy, DaggerConfig, Harness};
+use orchestrator::train::{dagger, evaluate_policy, DaggerConfig, Harness, RESUME_FILE};
 use planner::{LlmCache, Planner, PlannerConfig};
 use policy::{PolicyConfig, Without};
 use scenegraph::{Embedder, TextEncoder};
 use serde_json::json;
 use sim::SimulatorService;
 
-#[derive(Args)]
+#[derive(Args, serde::Serialize, serde::Deserialize)]
 pub struct TrainArgs {
     #[arg(long, default_value = "ithor")]
     pub benchmark: Benchmark,
@@ -92,11 +93,36 @@ pub struct TrainArgs {
     /// default `models/policy/<benchmark>[-zeroshot]-<variant>`.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Continue the interrupted run in this checkpoint directory, with the options it was
+    /// started with (saved in its `resume.json` at every validation): the weights, Adam's
+    /// moments, β, the episode count, the budget spent and the best validation go on
+    /// from there. The dataset is collected afresh. Takes no other option but --json.
+    #[arg(long, value_name = "DIR")]
+    #[serde(skip)]
+    pub resume: Option<PathBuf>,
     #[arg(long)]
+    #[serde(skip)]
     pub json: bool,
 }
 
-pub fn train(a: TrainArgs) -> anyhow::Result<()> {
+pub fn train(mut a: TrainArgs) -> anyhow::Result<()> {
+    // The command as first given: a resumed run keeps it.
+    let mut command = std::env::args().skip(1).collect::<Vec<_>>().join(" ");
+    let resume = match a.resume.take() {
+        Some(dir) => {
+            let others: Vec<String> = std::env::args().skip(2).filter(|x| x != "--json" && !x.starts_with("--resume") && std::path::Path::new(x) != dir).collect();
+            anyhow::ensure!(others.is_empty(), "--resume takes the run's options from {}; give no others (got {})", dir.join(RESUME_FILE).display(), others.join(" "));
+            let (args, state) = orchestrator::train::load_resume(&dir)?;
+            command = args["command"].as_str().map(str::to_string).with_context(|| format!("{}: field \"args.command\" is missing", dir.join(RESUME_FILE).display()))?;
+            let json = a.json;
+            a = serde_json::from_value(args["options"].clone()).with_context(|| format!("{}: field \"args.options\"", dir.join(RESUME_FILE).display()))?;
+            a.out = Some(dir);
+            a.json = json;
+            eprintln!("resuming `sagenav {command}` at episode {} ({:.0} s spent)", state.progress.episodes, state.progress.seconds);
+            Some(state)
+        }
+        None => None,
+    };
     let without = Without::parse(&a.without).map_err(anyhow::Error::msg)?;
     anyhow::ensure!(a.unroll > 0, "--unroll must be at least 1 step");
     let sim = SimulatorService::default();
@@ -105,9 +131,20 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     let config = PolicyConfig { embed_dim: enc.dim(), without, last_action: a.last_action, ego_map: a.ego_map, ..PolicyConfig::default() };
     let dev = candle::Device::Cpu;
     let (net, vars) = policy::fresh(config.clone(), &dev, a.seed)?;
-    if let Some(dir) = &a.init {
-        policy::checkpoint::load_weights_into(dir, &vars, &dev).context("--init")?;
+    let dir = a.out.clone().unwrap_or_else(|| policy::checkpoint::default_dir(a.benchmark.name(), without, a.zero_shot));
+    anyhow::ensure!(
+        resume.is_some() || !dir.join(RESUME_FILE).exists(),
+        "{} holds an interrupted run: continue it with `sagenav train --resume {}`, or delete {} to start over",
+        dir.display(),
+        dir.display(),
+        dir.join(RESUME_FILE).display()
+    );
+    // A resumed run takes its weights from the saved state, not from --init.
+    if let (Some(init), None) = (&a.init, &resume) {
+        policy::checkpoint::load_weights_into(init, &vars, &dev).context("--init")?;
     }
+    let base_seconds = resume.as_ref().map_or(0.0, |r| r.progress.seconds);
+    let saved_args = json!({ "command": command, "options": &a });
     let mut train_eps = orchestrator::load_episodes(sim.scenes_store(), a.benchmark, Split::Train, a.seed)?;
     if a.zero_shot {
         train_eps.retain(|e| !e.unseen);
@@ -144,12 +181,23 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without };
     let t0 = Instant::now();
     eprintln!("{} {}: imitation for up to {} episodes or {:.0} min; validating on {} val episodes every {}", a.benchmark, without.tag(), a.episodes, a.minutes, val_eps.len(), a.validate_every);
-    let reports = dagger(h, &net, &vars, &train_eps, &val_eps, &cfg, |r| {
-        eprintln!(
-            "[{:>6.0} s] episodes {:>5}  steps {:>6}  updates {:>5}  β {:.2}  loss {:.3}  rollout success {:.2}  val SR {:.1}%  rollout {:.0} steps/s  train {:.0} steps/s",
-            r.seconds, r.episodes, r.steps_collected, r.updates, r.beta, r.mean_loss, r.rollout_success, r.val_sr * 100.0, r.rollout_steps_per_s, r.train_steps_per_s
-        );
-    })?;
+    let resumed_at = resume.as_ref().map(|r| r.progress.resumed_at.iter().copied().chain([r.progress.episodes]).collect::<Vec<_>>()).unwrap_or_default();
+    let reports = dagger(
+        h,
+        &net,
+        &vars,
+        &train_eps,
+        &val_eps,
+        &cfg,
+        resume,
+        |r| {
+            eprintln!(
+                "[{:>6.0} s] episodes {:>5}  steps {:>6}  updates {:>5}  β {:.2}  loss {:.3}  rollout success {:.2}  val SR {:.1}%  rollout {:.0} steps/s  train {:.0} steps/s",
+                r.seconds, r.episodes, r.steps_collected, r.updates, r.beta, r.mean_loss, r.rollout_success, r.val_sr * 100.0, r.rollout_steps_per_s, r.train_steps_per_s
+            );
+        },
+        |state| orchestrator::train::save_resume(&dir, &saved_args, state),
+    )?;
     let a3c = if a.a3c_seconds > 0.0 {
         let cfg = orchestrator::train::A3cConfig { workers: a.workers, seconds: a.a3c_seconds, seed: a.seed, ..Default::default() };
         eprintln!("A3C: {} workers for {:.0} s", cfg.workers, cfg.seconds);
@@ -159,7 +207,7 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     } else {
         None
     };
-    let train_s = t0.elapsed().as_secs_f64();
+    let train_s = base_seconds + t0.elapsed().as_secs_f64();
     let t1 = Instant::now();
     let outcomes = evaluate_policy(h, &net, &val_eps, a.stop_gate, a.seed)?;
     let val_s = t1.elapsed().as_secs_f64();
@@ -168,7 +216,8 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
         "benchmark": a.benchmark.name(),
         "variant": without.tag(),
         "zero_shot": a.zero_shot,
-        "command": std::env::args().skip(1).collect::<Vec<_>>().join(" "),
+        "command": command,
+        "resumed_at_episodes": resumed_at,
         "stage": if a3c.is_some() { "dagger+a3c" } else { "dagger" },
         "a3c": a3c,
         "reports": reports,
@@ -178,7 +227,6 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
         "val_seconds": (val_s * 10.0).round() / 10.0,
         "val_steps_per_s": (outcomes.iter().map(|o| o.steps as f64).sum::<f64>() / val_s.max(1e-9)).round(),
     });
-    let dir = a.out.clone().unwrap_or_else(|| policy::checkpoint::default_dir(a.benchmark.name(), without, a.zero_shot));
     policy::checkpoint::save(&dir, &config, &vars, out.clone())?;
     let mut csv = String::from("seconds,episodes,steps,updates,beta,mean_loss,rollout_success,val_sr\n");
     for r in &reports {
@@ -186,6 +234,8 @@ pub fn train(a: TrainArgs) -> anyhow::Result<()> {
     }
     std::fs::write(dir.join("curve.csv"), csv)?;
     std::fs::write(dir.join("curve.svg"), learning_curve_svg(&reports))?;
+    // The run is done: nothing is left to resume.
+    orchestrator::train::clear_resume(&dir).with_context(|| format!("removing the resume state in {}", dir.display()))?;
     eprintln!("wrote {}", dir.display());
     if a.json {
         println!("{}", serde_json::to_string(&out)?);

@@ -39,12 +39,80 @@ fn imitation_lowers_the_loss_against_the_expert() {
     // β stays ≈ 1 (the expert drives); the collector waits while the learner trains 5
     // steps per step collected, so the amount of training does not depend on the clock.
     let dc = DaggerConfig { max_episodes: 12, seconds: 300.0, beta_half_life: 1e9, lr: 3e-3, batch_episodes: 1, replay: 5.0, learners: 1, validate_every: 0, teacher: orchestrator::train::Teacher::Oracle, ..DaggerConfig::default() };
-    let reports = dagger(h, &net, &vars, std::slice::from_ref(&ep), std::slice::from_ref(&ep), &dc, |_| {}).unwrap();
+    let reports = dagger(h, &net, &vars, std::slice::from_ref(&ep), std::slice::from_ref(&ep), &dc, None, |_| {}, |_| Ok(())).unwrap();
     let after = loss(&rec);
     assert_eq!(reports.len(), 1, "one report: the final validation");
     assert_eq!(reports[0].episodes, 12);
     assert!(reports[0].updates >= 12, "{:?}", reports[0]);
     assert!(after < 0.5 * before, "loss {before} → {after}");
+}
+
+/// A run stopped after a save resumes there: the episode count, β, the updates and the
+/// clock go on from the saved state, the reports made before the stop are kept, and a
+/// finished run's state gives back its weights without training.
+#[test]
+fn a_stopped_run_resumes_from_its_last_save() {
+    use orchestrator::train::{clear_resume, load_resume, save_resume, RESUME_FILE};
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    let (sim, enc, planner) = parts();
+    let cfg = crate::small_policy(enc.dim());
+    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default() };
+    let all = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
+    let eps: Vec<_> = all.iter().filter(|e| e.optimal_actions >= 4 && e.optimal_actions <= 10).take(3).cloned().collect();
+    let dc = DaggerConfig { max_episodes: 6, seconds: 300.0, beta_half_life: 2.0, lr: 3e-3, batch_episodes: 1, replay: 2.0, learners: 1, validate_every: 2, teacher: orchestrator::train::Teacher::Oracle, ..DaggerConfig::default() };
+    let dir = std::env::temp_dir().join(format!("sagenav-resume-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let args = serde_json::json!({ "command": "train --test" });
+    let weights = |vars: &candle_nn::VarMap| -> Vec<(String, Vec<f32>)> {
+        let mut w: Vec<_> = vars.data().lock().unwrap().iter().map(|(n, v)| (n.clone(), v.as_tensor().flatten_all().unwrap().to_vec1().unwrap())).collect();
+        w.sort_by(|a, b| a.0.cmp(&b.0));
+        w
+    };
+
+    // The first run ends at its second save, as a killed process would.
+    let (net, vars) = policy::fresh(cfg.clone(), &Device::Cpu, 0).unwrap();
+    let saves = AtomicUsize::new(0);
+    let e = dagger(h, &net, &vars, &eps, &eps[..1], &dc, None, |_| {}, |state| {
+        if saves.fetch_add(1, Ordering::Relaxed) == 1 {
+            return Err(domain::ServiceError::Unavailable("killed".into()));
+        }
+        save_resume(&dir, &args, state)
+    })
+    .unwrap_err();
+    assert!(e.to_string().contains("killed"), "{e}");
+    let (saved_args, state) = load_resume(&dir).unwrap();
+    assert_eq!(saved_args, args);
+    let before = state.progress.clone();
+    assert_eq!((before.episodes, before.reports.len(), before.finished), (2, 1, false));
+    assert!(before.updates > 0 && before.seconds > 0.0, "{before:?}");
+    assert_eq!(state.part("weights").len(), vars.all_vars().len());
+    assert_eq!(state.part("m").len(), vars.all_vars().len());
+
+    // Resumed in another process's network (other initial weights).
+    let (net2, vars2) = policy::fresh(cfg.clone(), &Device::Cpu, 7).unwrap();
+    let reports = dagger(h, &net2, &vars2, &eps, &eps[..1], &dc, Some(state), |_| {}, |s| save_resume(&dir, &args, s)).unwrap();
+    assert_eq!(reports.iter().map(|r| r.episodes).collect::<Vec<_>>(), vec![2, 4, 6, 6], "the reports go on from episode 2");
+    assert_eq!(reports[0].seconds, before.reports[0].seconds, "the report made before the stop is kept");
+    assert!((reports[1].beta - 0.25).abs() < 1e-6, "β at episode 4 is 0.5^(4/2): {}", reports[1].beta);
+    assert!(reports[1].seconds > before.seconds, "the clock goes on: {:?}", reports[1]);
+    // The first minibatch of the refilled dataset is collected freely, then the learner
+    // trains before the collector goes on.
+    assert!(reports[3].updates > before.updates, "the updates go on: {:?}", reports[3]);
+    let (_, end) = load_resume(&dir).unwrap();
+    assert!(end.progress.finished);
+    assert_eq!((end.progress.episodes, end.progress.resumed_at.clone()), (6, vec![2]));
+    let tensor_files = std::fs::read_dir(&dir).unwrap().filter(|f| f.as_ref().unwrap().file_name().to_string_lossy().ends_with(".safetensors")).count();
+    assert_eq!(tensor_files, 1, "older tensor files are removed");
+
+    // A finished run's state: its (best) weights, its reports, no training, no save.
+    let (net3, vars3) = policy::fresh(cfg, &Device::Cpu, 9).unwrap();
+    let again = dagger(h, &net3, &vars3, &eps, &eps[..1], &dc, Some(end), |_| panic!("no report"), |_| panic!("no save")).unwrap();
+    assert_eq!(again.len(), reports.len());
+    assert_eq!(weights(&vars3), weights(&vars2));
+    clear_resume(&dir).unwrap();
+    assert!(!dir.join(RESUME_FILE).exists());
+    assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 0, "nothing of the resume state is left");
+    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// The scan teacher says what the agent can know: it turns left in place until the
