@@ -29,7 +29,8 @@ pub struct PolicyBenchArgs {
     pub json: bool,
 }
 
-fn pct(v: &mut [f64], q: f64) -> f64 {
+/// The `q` quantile of `v` (sorted in place), nearest rank; 0 for no samples.
+pub(crate) fn pct(v: &mut [f64], q: f64) -> f64 {
     v.sort_by(f64::total_cmp);
     if v.is_empty() { 0.0 } else { v[((v.len() - 1) as f64 * q).round() as usize] }
 }

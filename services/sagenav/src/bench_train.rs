@@ -74,8 +74,7 @@ pub fn train_bench(a: TrainBenchArgs) -> anyhow::Result<()> {
     }
     let seconds: f64 = batch_ms.iter().sum::<f64>() / 1000.0;
     let mut sorted = batch_ms.clone();
-    sorted.sort_by(f64::total_cmp);
-    let at = |q: f64| (sorted[((sorted.len() - 1) as f64 * q).round() as usize] * 10.0).round() / 10.0;
+    let mut at = |q: f64| (crate::bench_policy::pct(&mut sorted, q) * 10.0).round() / 10.0;
     let out = json!({
         "variant": config.without.tag(),
         "config_from": weights,

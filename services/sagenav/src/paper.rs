@@ -78,13 +78,19 @@ fn parse_tables(list: &str) -> anyhow::Result<Vec<&'static str>> {
     Ok(out)
 }
 
-/// The train command that makes a row's missing checkpoint at `dir`.
+/// The train command that makes a row's missing checkpoint at `dir`: the recipe the
+/// other checkpoints of its set were trained with, when one of them has a one-stage
+/// command for the same benchmark and split, else the bare command.
 fn train_command(r: &Row, dir: &std::path::Path) -> String {
     let without = policy::Without::parse(r.without).unwrap_or_default();
     let net = policy::Without { hgp: false, unseen: false, ..without };
+    let variant = [(net.hsge, "hsge"), (net.gafn, "gafn")].iter().filter(|x| x.0).map(|x| x.1).collect::<Vec<_>>().join(",");
+    if let Some(c) = recipe_of_set(r, dir, &variant) {
+        return c;
+    }
     let mut c = format!("sagenav train --benchmark {}", r.benchmark.name());
-    if net.changes_network() {
-        c.push_str(&format!(" --without {}", [(net.hsge, "hsge"), (net.gafn, "gafn")].iter().filter(|x| x.0).map(|x| x.1).collect::<Vec<_>>().join(",")));
+    if !variant.is_empty() {
+        c.push_str(&format!(" --without {variant}"));
     }
     if r.zero_shot {
         c.push_str(" --zero-shot");
@@ -93,6 +99,37 @@ fn train_command(r: &Row, dir: &std::path::Path) -> String {
         c.push_str(&format!(" --out {}", shown(dir)));
     }
     c
+}
+
+/// A sibling checkpoint's one-stage `train` command (no `&&`, no `--init`) for the same
+/// benchmark and split, in name order, with `--without` and `--out` set for `dir`.
+fn recipe_of_set(r: &Row, dir: &std::path::Path, variant: &str) -> Option<String> {
+    let mut siblings: Vec<PathBuf> = std::fs::read_dir(dir.parent()?).ok()?.filter_map(|e| Some(e.ok()?.path())).collect();
+    siblings.sort();
+    siblings.into_iter().find_map(|sib| {
+        let doc: Value = serde_json::from_str(&std::fs::read_to_string(sib.join("config.json")).ok()?).ok()?;
+        let t = &doc["training"];
+        let same = t["benchmark"].as_str() == Some(r.benchmark.name()) && t["zero_shot"].as_bool().unwrap_or(false) == r.zero_shot;
+        let cmd = t["command"].as_str().filter(|c| same && c.starts_with("train ") && !c.contains("&&"))?;
+        // Arguments were joined by single spaces, so an empty `--without` value survives.
+        let mut args: Vec<String> = cmd.split(' ').map(str::to_string).collect();
+        if args.iter().any(|a| a == "--init" || a.starts_with("--init=")) {
+            return None;
+        }
+        set_option(&mut args, "--without", variant);
+        set_option(&mut args, "--out", &shown(dir));
+        Some(format!("sagenav {}", args.join(" ")))
+    })
+}
+
+/// Sets `flag`'s value in `args` (removing the flag when `value` is empty).
+fn set_option(args: &mut Vec<String>, flag: &str, value: &str) {
+    if let Some(i) = args.iter().position(|a| a == flag) {
+        args.drain(i..(i + 2).min(args.len()));
+    }
+    if !value.is_empty() {
+        args.extend([flag.to_string(), value.to_string()]);
+    }
 }
 
 /// A checkpoint path as the README spells it: under `models/`, when it is.
@@ -257,4 +294,39 @@ fn markdown(doc: &Value) -> String {
         }
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A missing row of a set trained with one recipe is given that recipe, with its
+    /// own variant and directory; a set without one gets the bare command.
+    #[test]
+    fn a_missing_rows_command_is_its_sets_recipe() {
+        let set = std::env::temp_dir().join(format!("sagenav-recipe-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&set);
+        std::fs::create_dir_all(set.join("ithor-full")).unwrap();
+        let rows = rows();
+        let id5 = rows.iter().find(|r| r.table == "IV" && r.without == "hsge").unwrap();
+        let zero_shot = rows.iter().find(|r| r.table == "II" && r.without == "gafn").unwrap();
+        let missing = set.join("ithor-no-hsge");
+        let bare = format!("sagenav train --benchmark ithor --without hsge --out {}", missing.display());
+        assert_eq!(train_command(id5, &missing), bare, "no sibling has a config");
+        let write = |command: &str, zero_shot: bool| {
+            let doc = json!({ "training": { "benchmark": "ithor", "zero_shot": zero_shot, "command": command } });
+            std::fs::write(set.join("ithor-full/config.json"), doc.to_string()).unwrap();
+        };
+        let recipe = format!("train --benchmark ithor --without  --episodes 1500 --teacher waypoint --seed 1 --out {}", set.join("ithor-full").display());
+        write(&recipe, false);
+        assert_eq!(train_command(id5, &missing), format!("sagenav train --benchmark ithor --episodes 1500 --teacher waypoint --seed 1 --without hsge --out {}", missing.display()));
+        // The recipe is for the other split, or is several stages, or starts from weights.
+        let zs_missing = set.join("ithor-zeroshot-no-gafn");
+        assert_eq!(train_command(zero_shot, &zs_missing), format!("sagenav train --benchmark ithor --without gafn --zero-shot --out {}", zs_missing.display()));
+        write(&format!("{recipe} && train --benchmark ithor --init x"), false);
+        assert_eq!(train_command(id5, &missing), bare);
+        write(&format!("{recipe} --init x"), false);
+        assert_eq!(train_command(id5, &missing), bare);
+        std::fs::remove_dir_all(&set).unwrap();
+    }
 }
