@@ -6,7 +6,6 @@
 //! variables they belong to.
 
 use std::collections::HashMap;
-use std::path::Path;
 
 use candle::{Tensor, Var};
 use candle_nn::{ParamsAdamW, VarMap};
@@ -96,11 +95,6 @@ impl Adam {
         self.step_t = steps;
         Ok(())
     }
-
-    /// Saves the moments to a safetensors file.
-    pub fn save(&self, path: &Path) -> candle::Result<()> {
-        candle::safetensors::save(&self.state()?, path)
-    }
 }
 
 #[cfg(test)]
@@ -171,7 +165,7 @@ mod tests {
         // Stopped after two updates: the weights, and the moments through a file.
         let (resumed, restarted) = (copy_of(&straight), copy_of(&straight));
         let path = std::env::temp_dir().join(format!("sagenav-adam-{}.safetensors", std::process::id()));
-        a.save(&path).unwrap();
+        candle::safetensors::save(&a.state().unwrap(), &path).unwrap();
         let saved = candle::safetensors::load(&path, &Device::Cpu).unwrap();
         std::fs::remove_file(&path).unwrap();
         let mut b = Adam::new(&resumed, params()).unwrap();
