@@ -120,6 +120,8 @@ pub struct SageNavAgent {
     /// Greedy, but an action drawn from the policy at a pose already stood in more than
     /// this many times this episode (0: never; [`SageNavAgent::with_escape`]).
     escape_after: u32,
+    /// Frontier waypoints past the plan ([`SageNavAgent::with_exploration`]).
+    explore: bool,
     /// This episode's poses and how often the agent has stood in each.
     visits: std::collections::HashMap<(i32, i32, u16, i16), u32>,
     seed: u64,
@@ -152,7 +154,13 @@ impl SageNavAgent {
 
     #[allow(clippy::too_many_arguments)]
     pub fn with_policy(net: PolicyHandle, encoder: Arc<dyn Embedder>, planner: Arc<dyn PlanSource>, timing: Timing, without: Without, noise: NoiseConfig, sample: bool, seed: u64) -> Self {
-        SageNavAgent { net, encoder, planner, timing, without, noise, sample, stop_gate: StopGate::Off, vetoed: 0, escape_after: 0, visits: Default::default(), seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), graph_server: None, stages: None }
+        SageNavAgent { net, encoder, planner, timing, without, noise, sample, stop_gate: StopGate::Off, vetoed: 0, escape_after: 0, explore: false, visits: Default::default(), seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), graph_server: None, stages: None }
+    }
+
+    /// Runs every episode's navigator with its exploration ([`Navigator::with_exploration`]).
+    pub fn with_exploration(mut self, on: bool) -> Self {
+        self.explore = on;
+        self
     }
 
     /// Keeps every step's [`StageTimes`], across episodes (for benchmarks).
@@ -225,7 +233,7 @@ impl Agent for SageNavAgent {
         let t1 = Instant::now();
         if self.episode.is_none() {
             let seed = sim::fnv1a(episode.id.as_bytes());
-            let mut nav = Navigator::new(self.encoder.clone(), episode.target, self.noise.clone(), seed, self.without, self.timing.clone())?;
+            let mut nav = Navigator::new(self.encoder.clone(), episode.target, self.noise.clone(), seed, self.without, self.timing.clone())?.with_exploration(self.explore);
             if let Some(server) = &mut self.graph_server {
                 nav = nav.with_remote_graph(server.create(&self.noise, seed).await?);
             }

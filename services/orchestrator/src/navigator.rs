@@ -26,6 +26,10 @@ pub const WAYPOINT_REACHED_M: f32 = 1.5;
 pub const DEADLOCK_STEPS: u32 = 20;
 /// Getting this much closer (metres) to the active waypoint counts as progress.
 pub const PROGRESS_M: f32 = 0.25;
+/// A frontier waypoint is at least this far (metres) from the agent when chosen.
+pub const FRONTIER_MIN_M: f32 = 2.0;
+/// Frontiers this close (metres) to one given up on are not chosen again.
+pub const FRONTIER_GIVEN_UP_M: f32 = 1.0;
 
 fn internal(e: impl std::fmt::Display) -> ServiceError {
     ServiceError::Internal(e.to_string())
@@ -61,6 +65,15 @@ enum Pending {
     Waiting { id: u32, ticket: Ticket, nodes: HashMap<u64, Vec<f32>> },
 }
 
+/// The frontier being explored: where, the closest the agent has come, and the steps
+/// since it last came closer.
+#[derive(Debug, Clone, Copy)]
+struct Frontier {
+    at: [f32; 3],
+    best: f32,
+    stalled: u32,
+}
+
 /// Where the episode's scene graph is built.
 pub enum GraphHandle {
     /// In this process: the detector and the graph.
@@ -78,9 +91,16 @@ pub struct Navigator {
     without: Without,
     timing: Timing,
     step: u32,
-    /// The active plan's id and its remaining waypoints (embedding, position).
+    /// The active plan's id and its remaining waypoints (embedding, position, the group
+    /// it grounds).
     active: Option<u32>,
-    waypoints: Vec<(Vec<f32>, [f32; 3])>,
+    waypoints: Vec<(Vec<f32>, [f32; 3], Option<u64>)>,
+    /// [`Navigator::with_exploration`]: groups whose waypoint was reached, and the
+    /// frontier being explored (with its own progress count) and those given up on.
+    explore: bool,
+    visited: BTreeSet<u64>,
+    frontier: Option<Frontier>,
+    given_up: Vec<[f32; 3]>,
     pending: Option<Pending>,
     /// Closest distance to the active waypoint so far, and steps since it last improved.
     best: f32,
@@ -109,6 +129,10 @@ impl Navigator {
             step: 0,
             active: None,
             waypoints: Vec::new(),
+            explore: false,
+            visited: BTreeSet::new(),
+            frontier: None,
+            given_up: Vec::new(),
             pending: None,
             best: f32::INFINITY,
             stalled: 0,
@@ -122,6 +146,20 @@ impl Navigator {
     /// Builds the episode's graph on a scene-graph server instead of in this process.
     pub fn with_remote_graph(mut self, remote: RemoteGraph) -> Self {
         self.graph = GraphHandle::Remote(remote);
+        self
+    }
+
+    /// Explores past the plan: a group whose waypoint the agent reached is not planned
+    /// again, and while the target is not in the graph and the plan has no waypoint
+    /// left, the waypoint is the nearest frontier of the agent's own map
+    /// ([`SpatialMemory::frontier`]), with the target's embedding as a virtual waypoint
+    /// has. A frontier is kept until it is reached, stops being one, or brings no
+    /// progress for [`DEADLOCK_STEPS`] (then it is given up). Without it the plan's
+    /// seen groups are planned again and again, and once they are reached the policy has
+    /// no waypoint to head for: in a multi-room scene the rooms not yet seen are never
+    /// proposed.
+    pub fn with_exploration(mut self, on: bool) -> Self {
+        self.explore = on;
         self
     }
 
@@ -142,9 +180,12 @@ impl Navigator {
         }
     }
 
-    /// The active waypoint's position, if a plan is in use and has one left.
+    /// The active waypoint's position: the plan's next, or the frontier being explored.
     pub fn waypoint(&self) -> Option<[f32; 3]> {
-        self.waypoints.first().filter(|_| !self.without.hgp).map(|(_, p)| *p)
+        if self.without.hgp {
+            return None;
+        }
+        self.waypoints.first().map(|(_, p, _)| *p).or(self.frontier.map(|f| f.at))
     }
 
     /// Every plan asked for so far.
@@ -177,16 +218,21 @@ impl Navigator {
             }
             self.poll();
         }
-        let waypoint = match self.waypoints.first() {
-            Some((e, p)) if !self.without.hgp => WaypointInput::new(e, pose, *p),
-            _ => WaypointInput::target_only(&self.q),
-        };
         self.step += 1;
         let last = self.last_action(pose);
         self.last_pose = Some(*pose);
         self.memory.observe(pose, &features.scan, last.no_effect && last.action == Some(Action::MoveAhead.index()));
         let memory = Memory { last, map: self.memory.crop(pose) };
         let target_seen = sub.nodes.iter().any(|n| n.node.category == Some(self.target));
+        if self.explore {
+            self.explore_frontier(pose, target_seen);
+        }
+        let waypoint = match (self.waypoints.first(), self.frontier) {
+            _ if self.without.hgp => WaypointInput::target_only(&self.q),
+            (Some((e, p, _)), _) => WaypointInput::new(e, pose, *p),
+            (None, Some(f)) => WaypointInput::new(&self.q, pose, f.at),
+            (None, None) => WaypointInput::target_only(&self.q),
+        };
         let TargetReach { cells: reach, sightings } = target_reach(&features.detections, features.resolution, pose, self.encoder.as_ref(), &self.q).map_err(internal)?;
         Ok(Inputs {
             target_seen,
@@ -199,6 +245,37 @@ impl Navigator {
             memory,
             plan: self.active,
         })
+    }
+
+    /// Keeps, drops or chooses the frontier for this step ([`Self::with_exploration`]).
+    fn explore_frontier(&mut self, pose: &Pose, target_seen: bool) {
+        if self.without.hgp || target_seen || !self.waypoints.is_empty() {
+            self.frontier = None;
+            return;
+        }
+        let dist = |p: [f32; 3]| ((p[0] - pose.x).powi(2) + (p[2] - pose.z).powi(2)).sqrt();
+        if let Some(f) = &mut self.frontier {
+            let d = dist(f.at);
+            if d <= WAYPOINT_REACHED_M || !self.memory.is_frontier(f.at[0], f.at[2]) {
+                self.frontier = None;
+            } else if d < f.best - PROGRESS_M {
+                (f.best, f.stalled) = (d, 0);
+            } else {
+                f.stalled += 1;
+                if f.stalled >= DEADLOCK_STEPS {
+                    self.given_up.push(f.at);
+                    self.frontier = None;
+                }
+            }
+        }
+        if self.frontier.is_none() {
+            let given_up = &self.given_up;
+            let skip = |x: f32, z: f32| given_up.iter().any(|g| ((g[0] - x).powi(2) + (g[2] - z).powi(2)).sqrt() < FRONTIER_GIVEN_UP_M);
+            self.frontier = self.memory.frontier(pose, FRONTIER_MIN_M, skip).map(|(x, z)| {
+                let at = [x, 0.0, z];
+                Frontier { at, best: dist(at), stalled: 0 }
+            });
+        }
     }
 
     /// Records the action chosen from this step's inputs: the next step's inputs say
@@ -225,14 +302,21 @@ impl Navigator {
         }
         let dist = |p: &[f32; 3]| ((p[0] - here[0]).powi(2) + (p[2] - here[2]).powi(2)).sqrt();
         let before = self.waypoints.len();
-        self.waypoints.retain(|(_, p)| dist(p) > WAYPOINT_REACHED_M);
+        let (explore, visited) = (self.explore, &mut self.visited);
+        self.waypoints.retain(|(_, p, group)| {
+            let keep = dist(p) > WAYPOINT_REACHED_M;
+            if !keep && explore {
+                visited.extend(*group);
+            }
+            keep
+        });
         if self.waypoints.len() < before {
             self.best = f32::INFINITY;
             self.stalled = 0;
             return Some(Trigger::Reached);
         }
         match self.waypoints.first() {
-            Some((_, p)) if dist(p) < self.best - PROGRESS_M => {
+            Some((_, p, _)) if dist(p) < self.best - PROGRESS_M => {
                 self.best = dist(p);
                 self.stalled = 0;
             }
@@ -264,7 +348,8 @@ impl Navigator {
             error: None,
         });
         let nodes = subgraph.nodes.iter().map(|n| (n.node.id, n.node.embedding.clone())).collect();
-        let job = PlanJob { target: self.target, target_embedding: self.q.clone(), subgraph, agent, visited: BTreeSet::new() };
+        let visited = if self.explore { self.visited.clone() } else { BTreeSet::new() };
+        let job = PlanJob { target: self.target, target_embedding: self.q.clone(), subgraph, agent, visited };
         self.pending = Some(match &self.timing {
             Timing::Steps(k) => {
                 let reply = job.run(planner);
@@ -317,11 +402,15 @@ impl Navigator {
                     }
                 }
                 let emb = |node: Option<u64>| node.and_then(|id| nodes.get(&id)).cloned();
+                // The waypoints are a seen target's (if any), then one per region in order.
+                let first_region = plan.waypoints.len().saturating_sub(plan.regions.len());
+                let group = |i: usize| i.checked_sub(first_region).and_then(|r| plan.regions.get(r).copied().flatten());
                 self.waypoints = plan
                     .waypoints
                     .iter()
-                    .filter(|w| !(self.without.unseen && w.is_virtual))
-                    .map(|w| (if w.is_virtual { self.q.to_vec() } else { emb(w.node).unwrap_or_else(|| self.q.to_vec()) }, w.position))
+                    .enumerate()
+                    .filter(|(_, w)| !(self.without.unseen && w.is_virtual))
+                    .map(|(i, w)| (if w.is_virtual { self.q.to_vec() } else { emb(w.node).unwrap_or_else(|| self.q.to_vec()) }, w.position, group(i)))
                     .collect();
                 rec.waypoints = self.waypoints.len();
                 rec.planned = plan.waypoints.iter().filter(|w| !(self.without.unseen && w.is_virtual)).map(|w| (w.label.clone(), w.position)).collect();

@@ -207,6 +207,7 @@ impl PlanWorker {
         std::thread::Builder::new()
             .name("sagenav-planner".into())
             .spawn(move || {
+                planner::priority::yield_to_loop();
                 for (job, wanted, reply, trace) in rx {
                     let _trace = domain::trace::enter(trace);
                     // Skipped if withdrawn while queued; abandoned if withdrawn mid-plan.

@@ -69,6 +69,8 @@ pub struct Harness<'a> {
     pub planner: &'a Planner,
     /// The variant's switches (H-GP and unseen-target reasoning act on the inputs).
     pub without: Without,
+    /// The navigator's exploration ([`crate::Navigator::with_exploration`]).
+    pub explore: bool,
 }
 
 /// Who labels the states DAgger visits.
@@ -178,7 +180,7 @@ impl<'a> EpisodeEnv<'a> {
         let scene = h.sim.scenes_store().get(&ep.scene)?;
         let field = scene.field(ep.target);
         let s = scene.state(&ep.start)?;
-        let nav = Navigator::new(h.encoder.clone(), ep.target, NoiseConfig::default_level(), sim::fnv1a(ep.id.as_bytes()), h.without, Timing::default())?;
+        let nav = Navigator::new(h.encoder.clone(), ep.target, NoiseConfig::default_level(), sim::fnv1a(ep.id.as_bytes()), h.without, Timing::default())?.with_exploration(h.explore);
         Ok(EpisodeEnv { sim: h.sim, planner: h.planner, ep, scene, field, s, nav, teacher: Teacher::Oracle, seen: false, turns_unseen: 0, toward: None, t: 0, done: false, success: false })
     }
 

@@ -1,5 +1,6 @@
-//! The planner over gRPC: validate, convert, plan on the blocking pool (an embedded LLM
-//! is CPU-bound), convert back. Health, reflection, size limits, deadlines and graceful
+//! The planner over gRPC: validate, convert, plan on the server's own planning threads
+//! (an embedded LLM is CPU-bound; they run at the planner's lower priority,
+//! [`crate::priority`]), convert back. Health, reflection, size limits, deadlines and graceful
 //! shutdown as every SageNav server.
 
 use std::collections::BTreeSet;
@@ -27,16 +28,62 @@ fn invalid(field: impl Into<String>, msg: impl Into<String>) -> Status {
 /// The service.
 pub struct PlannerGrpc {
     planner: Arc<Planner>,
+    threads: PlanThreads,
 }
 
 impl PlannerGrpc {
     pub fn new(planner: Arc<Planner>) -> Self {
-        PlannerGrpc { planner }
+        let n = std::thread::available_parallelism().map_or(1, |n| n.get());
+        PlannerGrpc { planner, threads: PlanThreads::spawn(n) }
     }
 }
 
-fn blocking_err(e: tokio::task::JoinError) -> Status {
-    Status::internal(format!("planner task failed: {e}"))
+type Job = Box<dyn FnOnce() + Send>;
+
+/// The threads plans and summaries are computed on, one per core, each lowered to the
+/// planner's priority when it starts. Not the runtime's blocking pool: in one process
+/// with the simulator (`sagenav up`), a pooled thread lowered for a plan could later
+/// render an observation the control loop waits for.
+struct PlanThreads {
+    tx: std::sync::mpsc::Sender<Job>,
+}
+
+impl PlanThreads {
+    fn spawn(n: usize) -> Self {
+        let (tx, rx) = std::sync::mpsc::channel::<Job>();
+        let rx = Arc::new(std::sync::Mutex::new(rx));
+        for i in 0..n {
+            let rx = rx.clone();
+            std::thread::Builder::new()
+                .name(format!("sagenav-plan-{i}"))
+                .spawn(move || {
+                    crate::priority::yield_to_loop();
+                    loop {
+                        // The lock is held only while waiting for a job, not while running one.
+                        let job = rx.lock().expect("plan queue lock").recv();
+                        match job {
+                            // A job that panics drops its reply (the caller gets an
+                            // error); the thread goes on serving.
+                            Ok(job) => drop(std::panic::catch_unwind(std::panic::AssertUnwindSafe(job))),
+                            Err(_) => break,
+                        }
+                    }
+                })
+                .expect("spawning a planning thread");
+        }
+        PlanThreads { tx }
+    }
+
+    /// Runs `f` on a planning thread and waits for it without blocking the runtime.
+    async fn run<T: Send + 'static>(&self, f: impl FnOnce() -> T + Send + 'static) -> Result<T, Status> {
+        let (tx, rx) = tokio::sync::oneshot::channel();
+        self.tx
+            .send(Box::new(move || {
+                let _ = tx.send(f());
+            }))
+            .map_err(|_| Status::unavailable("the planning threads have stopped"))?;
+        rx.await.map_err(|_| Status::internal("the planning thread failed"))
+    }
 }
 
 #[tonic::async_trait]
@@ -57,7 +104,7 @@ impl PlannerRpc for PlannerGrpc {
         // The plan then stops at its next LLM call instead of computing for nobody.
         let gone = Arc::new(AtomicBool::new(false));
         let _on_drop = SetOnDrop(gone.clone());
-        let (plan, acct) = tokio::task::spawn_blocking(move || {
+        let (plan, acct) = self.threads.run(move || {
             let _span = tracing::info_span!("plan", episode = %episode, target = %target).entered();
             let q = planner.encoder().embed(target.name()).map_err(|e| Status::internal(format!("embedding the target: {e}")))?;
             let req = PlanRequest { target, target_embedding: &q, subgraph: &sub, agent, visited: &visited };
@@ -66,8 +113,7 @@ impl PlannerRpc for PlannerGrpc {
                 Status::cancelled("the caller went away")
             })
         })
-        .await
-        .map_err(blocking_err)??;
+        .await??;
         tracing::info!(target = %target, backend = %plan.backend, waypoints = plan.waypoints.len(), llm_invocations = plan.llm_invocations, "planned");
         Ok(Response::new(plan_to_wire(&plan, &acct)))
     }
@@ -85,12 +131,13 @@ impl PlannerRpc for PlannerGrpc {
             return Err(invalid("member_labels", "no label has a letter or digit"));
         }
         let planner = self.planner.clone();
-        let (summary, acct) = tokio::task::spawn_blocking(move || {
-            let mut acct = Accounting::default();
-            (planner.summarize_members(&m, &mut acct), acct)
-        })
-        .await
-        .map_err(blocking_err)?;
+        let (summary, acct) = self
+            .threads
+            .run(move || {
+                let mut acct = Accounting::default();
+                (planner.summarize_members(&m, &mut acct), acct)
+            })
+            .await?;
         let backend = if acct.fallback.is_some() { "heuristic" } else { self.planner.backend_name() };
         Ok(Response::new(pb::SummarizeResponse { summary, backend: backend.into(), cache_hit: acct.cache_hits > 0 }))
     }

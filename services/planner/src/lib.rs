@@ -8,6 +8,7 @@ pub mod grpc;
 pub mod llm;
 pub mod plan;
 pub mod planner;
+pub mod priority;
 pub mod tspp;
 
 pub use cache::LlmCache;

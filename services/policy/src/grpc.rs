@@ -295,6 +295,7 @@ impl PolicyRpc for PolicyGrpc {
             actions: Action::ALL.iter().map(|a| a.name().to_string()).collect(),
             last_action: self.net.config.last_action,
             ego_map: self.net.config.ego_map,
+            explore: self.net.config.explore,
         }))
     }
 

@@ -319,6 +319,9 @@ pub struct SpatialMemory {
     cells: rustc_hash::FxHashMap<(i32, i32), u8>,
 }
 
+/// The four cells beside one ([`SpatialMemory::frontier`] walks through them).
+const NEIGHBOURS: [(i32, i32); 4] = [(1, 0), (-1, 0), (0, 1), (0, -1)];
+
 fn grid_key(x: f32, z: f32) -> (i32, i32) {
     ((x / domain::GRID_STEP).round() as i32, (z / domain::GRID_STEP).round() as i32)
 }
@@ -346,6 +349,59 @@ impl SpatialMemory {
             let key = (here.0 + s.round() as i32, here.1 + c.round() as i32);
             *self.cells.entry(key).or_insert(0) |= BLOCKED;
         }
+    }
+
+    /// The nearest frontier of the map: a cell whose floor was seen free (no wall, no
+    /// failed move), next to an unknown cell that is not a lone gap between two scan
+    /// rays, at least `min_m` from `pose`, reached by a breadth-first walk over free
+    /// cells from the agent's own. Cells for which `skip` holds are passed over. `None`
+    /// when the known free space has no such edge left. World coordinates `(x, z)`.
+    pub fn frontier(&self, pose: &Pose, min_m: f32, skip: impl Fn(f32, f32) -> bool) -> Option<(f32, f32)> {
+        let start = grid_key(pose.x, pose.z);
+        let mut seen = rustc_hash::FxHashSet::default();
+        let mut queue = std::collections::VecDeque::from([start]);
+        seen.insert(start);
+        while let Some(k) = queue.pop_front() {
+            let (x, z) = (k.0 as f32 * domain::GRID_STEP, k.1 as f32 * domain::GRID_STEP);
+            let far = ((x - pose.x).powi(2) + (z - pose.z).powi(2)).sqrt() >= min_m;
+            if far && self.edge(k) && !skip(x, z) {
+                return Some((x, z));
+            }
+            for d in NEIGHBOURS {
+                let n = (k.0 + d.0, k.1 + d.1);
+                if self.free(n) && seen.insert(n) {
+                    queue.push_back(n);
+                }
+            }
+        }
+        None
+    }
+
+    /// Whether the cell at `(x, z)` is still a frontier ([`Self::frontier`]).
+    pub fn is_frontier(&self, x: f32, z: f32) -> bool {
+        let k = grid_key(x, z);
+        self.free(k) && self.edge(k)
+    }
+
+    fn get(&self, k: (i32, i32)) -> u8 {
+        self.cells.get(&k).copied().unwrap_or(0)
+    }
+
+    /// Floor seen free, with no wall seen and no failed move into it.
+    fn free(&self, k: (i32, i32)) -> bool {
+        let b = self.get(k);
+        b & SEEN_FREE != 0 && b & (SEEN_WALL | BLOCKED) == 0
+    }
+
+    fn unknown(&self, k: (i32, i32)) -> bool {
+        self.get(k) & (SEEN_FREE | SEEN_WALL | BLOCKED) == 0
+    }
+
+    /// Next to open unknown space: an unknown cell with at least three unknown cells
+    /// around it (fewer is a gap between two scan rays, not the map's edge).
+    fn edge(&self, k: (i32, i32)) -> bool {
+        let open = |u: (i32, i32)| self.unknown(u) && (-1..=1).flat_map(|di| (-1..=1).map(move |dj| (u.0 + di, u.1 + dj))).filter(|&n| n != u && self.unknown(n)).count() >= 3;
+        NEIGHBOURS.iter().any(|d| open((k.0 + d.0, k.1 + d.1)))
     }
 
     /// The crop around `pose`, rotated into its heading (nearest cell).
@@ -377,6 +433,50 @@ mod tests {
 
     fn at(map: &EgoMap, ahead: i32, right: i32) -> EgoCell {
         map.at(ahead, right).expect("inside the crop")
+    }
+
+    /// A corridor 3 m long along +x, walled at z = ±0.75, seen from its start.
+    fn corridor() -> SpatialMemory {
+        let mut m = SpatialMemory::new();
+        let floor = (-2..=2).map(|j| [3.0, j as f32 * 0.25]).collect();
+        let walls = (0..=12).flat_map(|i| [[i as f32 * 0.25, 0.75], [i as f32 * 0.25, -0.75]]).collect();
+        m.observe(&pose(0.0, 0.0, 90), &FloorScan { floor, walls }, false);
+        m
+    }
+
+    #[test]
+    fn the_frontier_is_the_nearest_open_edge_of_the_seen_floor_beyond_the_minimum() {
+        let m = corridor();
+        let here = pose(0.0, 0.0, 90);
+        let (x, z) = m.frontier(&here, 2.0, |_, _| false).expect("the corridor's open end");
+        assert_eq!(x, 3.0, "the far end of the seen floor");
+        assert!(z.abs() <= 0.5, "inside the corridor: {z}");
+        assert!(m.is_frontier(x, z));
+        // Nearer edges (beside the agent) are inside the minimum; a skipped end leaves none.
+        assert_eq!(m.frontier(&here, 2.0, |x, _| x > 2.5), None);
+        assert!(m.frontier(&here, 0.0, |_, _| false).is_some_and(|(x, _)| x < 1.0), "without a minimum the nearest edge is beside the agent");
+        // Walls seen across the open end close it.
+        let mut closed = m.clone();
+        let wall = (-3..=3).map(|j| [3.25, j as f32 * 0.25]).collect();
+        closed.observe(&pose(2.0, 0.0, 90), &FloorScan { floor: vec![], walls: wall }, false);
+        assert!(!closed.is_frontier(x, z), "a wall beyond it");
+    }
+
+    #[test]
+    fn a_gap_between_scan_rays_is_not_a_frontier() {
+        let mut m = SpatialMemory::new();
+        let p = pose(0.0, 0.0, 90);
+        // Free floor all around (0, 0), 2 m each way, except the single cell (1.0, 0.0).
+        for i in -8..=8 {
+            for j in -8..=8 {
+                if (i, j) != (4, 0) {
+                    m.cells.insert((i, j), SEEN_FREE);
+                }
+            }
+        }
+        assert!(!m.is_frontier(0.75, 0.0), "beside the one unknown cell");
+        assert!(m.is_frontier(2.0, 0.0), "the square's edge");
+        assert_eq!(m.frontier(&p, 0.5, |_, _| false).map(|(x, z)| x.abs().max(z.abs())), Some(2.0), "the gap is passed over for the edge");
     }
 
     #[test]

@@ -87,6 +87,12 @@ pub struct PolicyConfig {
     /// as `last_action`.
     #[serde(default)]
     pub ego_map: bool,
+    /// Whether the network was trained with the navigator's exploration (`train
+    /// --explore`: frontier waypoints once the plan runs out, visited groups not planned
+    /// again). Not a change of shape: it says which waypoints the network learned to
+    /// follow, so evaluation turns the same exploration on. Off by default, as `last_action`.
+    #[serde(default)]
+    pub explore: bool,
 }
 
 /// Width of the ego map's code in the LSTM's input.
@@ -94,7 +100,7 @@ pub const EGO_MAP_CODE: usize = 64;
 
 impl Default for PolicyConfig {
     fn default() -> Self {
-        PolicyConfig { embed_dim: 384, hidden: 128, rgcn_layers: 3, e_w_dim: 64, fusion_width: 128, fused_dim: 64, lstm_dim: 256, dropout: 0.1, eta: 0.5, kappa: 2.0, without: Without::default(), reach: true, last_action: false, ego_map: false }
+        PolicyConfig { embed_dim: 384, hidden: 128, rgcn_layers: 3, e_w_dim: 64, fusion_width: 128, fused_dim: 64, lstm_dim: 256, dropout: 0.1, eta: 0.5, kappa: 2.0, without: Without::default(), reach: true, last_action: false, ego_map: false, explore: false }
     }
 }
 

@@ -82,7 +82,7 @@ pub fn policy_bench(a: PolicyBenchArgs) -> anyhow::Result<()> {
     let sim = sim::SimulatorService::default();
     let enc: Arc<dyn Embedder> = Arc::new(TextEncoder::load_default().context("loading MiniLM (run `sagenav models fetch`)")?);
     let planner = Planner::new(None, enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
-    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: net.config.without };
+    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: net.config.without, explore: net.config.explore };
     let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED)?;
     let mut inputs = Vec::new();
     for ep in eps.iter().step_by(7) {

@@ -48,7 +48,7 @@ pub fn train_bench(a: TrainBenchArgs) -> anyhow::Result<()> {
     let sim = sim::SimulatorService::default();
     let enc: Arc<dyn Embedder> = Arc::new(TextEncoder::load_default().context("loading MiniLM (run `sagenav models fetch`)")?);
     let planner = Planner::new(None, enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
-    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: config.without };
+    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: config.without, explore: config.explore };
     let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Train, 1)?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     let mut records = Vec::new();

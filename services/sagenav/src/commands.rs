@@ -107,6 +107,25 @@ pub enum AgentKind {
     SageNav,
 }
 
+/// `eval --explore`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Explore {
+    Auto,
+    On,
+    Off,
+}
+
+impl Explore {
+    /// On or off, given what the network was trained with.
+    pub fn resolve(self, trained: bool) -> bool {
+        match self {
+            Explore::Auto => trained,
+            Explore::On => true,
+            Explore::Off => false,
+        }
+    }
+}
+
 #[derive(Args, Clone)]
 pub struct EvalArgs {
     #[arg(long, default_value = "ithor")]
@@ -143,6 +162,11 @@ pub struct EvalArgs {
     /// deterministic). Breaks the greedy policy's cycles; 0: purely greedy.
     #[arg(long, default_value_t = orchestrator::DEFAULT_ESCAPE_AFTER)]
     pub escape_after: u32,
+    /// sage-nav: the navigator's exploration (frontier waypoints once the plan has none
+    /// left and the target is unseen; reached groups not planned again): `auto` (as the
+    /// checkpoint was trained, its config's `explore`), `on` or `off`.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub explore: Explore,
     /// sage-nav: detector noise, `off` or `default`.
     #[arg(long, default_value = "default")]
     pub noise: String,
@@ -241,7 +265,7 @@ pub fn run_eval(a: &EvalArgs, progress: bool) -> anyhow::Result<orchestrator::Ev
                 Some(addr) => Arc::new(orchestrator::remote::RemotePlanner::connect(addr, deadline)?),
                 None => Arc::new(a.planner.planner(enc.clone())?),
             };
-            let (net, checkpoint, sha256) = match &a.remote.policy_addr {
+            let (net, checkpoint, sha256, explore) = match &a.remote.policy_addr {
                 Some(addr) => {
                     let mut remote = orchestrator::remote::RemotePolicy::new(addr, deadline);
                     let info = tokio::runtime::Builder::new_current_thread().enable_all().build()?.block_on(remote.info()).with_context(|| format!("--policy-addr {addr}"))?;
@@ -249,7 +273,7 @@ pub fn run_eval(a: &EvalArgs, progress: bool) -> anyhow::Result<orchestrator::Ev
                     if served.hsge != without.hsge || served.gafn != without.gafn {
                         bail!("--without {}: the policy at {addr} serves {}", without.tag(), info.variant);
                     }
-                    (orchestrator::PolicyHandle::Remote(orchestrator::remote::RemotePolicy::new(addr, deadline)), addr.clone(), info.checkpoint_sha256)
+                    (orchestrator::PolicyHandle::Remote(orchestrator::remote::RemotePolicy::new(addr, deadline)), addr.clone(), info.checkpoint_sha256, a.explore.resolve(info.explore))
                 }
                 None => {
                     let dir = a.checkpoint.clone().unwrap_or_else(|| policy::checkpoint::dir_in(&a.policies, a.benchmark.name(), without, zero_shot));
@@ -257,7 +281,8 @@ pub fn run_eval(a: &EvalArgs, progress: bool) -> anyhow::Result<orchestrator::Ev
                     if ck.policy.config.without.hsge != without.hsge || ck.policy.config.without.gafn != without.gafn {
                         bail!("--without {}: checkpoint {} was trained as {}", without.tag(), dir.display(), ck.policy.config.without.tag());
                     }
-                    (orchestrator::PolicyHandle::Local(Arc::new(ck.policy)), dir.display().to_string(), ck.sha256)
+                    let explore = a.explore.resolve(ck.policy.config.explore);
+                    (orchestrator::PolicyHandle::Local(Arc::new(ck.policy)), dir.display().to_string(), ck.sha256, explore)
                 }
             };
             let mut provenance = serde_json::json!({
@@ -275,8 +300,12 @@ pub fn run_eval(a: &EvalArgs, progress: bool) -> anyhow::Result<orchestrator::Ev
                 // Only when set, so runs from before the option keep their identity.
                 provenance["escape_after"] = a.escape_after.into();
             }
+            if explore {
+                // As escape_after: runs without it keep their identity.
+                provenance["explore"] = true.into();
+            }
             let timing = orchestrator::Timing::Steps(a.plan_latency_steps);
-            let mut agent = SageNavAgent::with_policy(net, enc, planner, timing, without, noise_cfg, a.sample, seed).with_stop_gate(a.stop_gate).with_escape(a.escape_after);
+            let mut agent = SageNavAgent::with_policy(net, enc, planner, timing, without, noise_cfg, a.sample, seed).with_stop_gate(a.stop_gate).with_escape(a.escape_after).with_exploration(explore);
             if let Some(addr) = &a.remote.scene_graph_addr {
                 agent = agent.with_graph_server(orchestrator::remote::GraphServer::new(addr, deadline));
             }

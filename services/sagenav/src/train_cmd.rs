@@ -78,6 +78,14 @@ pub struct TrainArgs {
     /// starts from exactly the old network.
     #[arg(long)]
     pub ego_map: bool,
+    /// Train with the navigator's exploration (`eval --explore`): once the plan has no
+    /// waypoint left and the target is unseen, the waypoint is the nearest frontier of
+    /// the agent's map, and reached groups are not planned again. With `--teacher
+    /// waypoint` the teacher heads for it. Saved in the checkpoint's config, so `eval`
+    /// explores with it by default.
+    #[arg(long)]
+    #[serde(default)]
+    pub explore: bool,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// How the policy's own rollouts and validation take its Done, as `eval --stop-gate`:
@@ -128,7 +136,7 @@ pub fn train(mut a: TrainArgs) -> anyhow::Result<()> {
     let sim = SimulatorService::default();
     let enc: Arc<dyn Embedder> = Arc::new(TextEncoder::load_default().context("loading MiniLM (run `sagenav models fetch`)")?);
     let planner = Planner::new(None, enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
-    let config = PolicyConfig { embed_dim: enc.dim(), without, last_action: a.last_action, ego_map: a.ego_map, ..PolicyConfig::default() };
+    let config = PolicyConfig { embed_dim: enc.dim(), without, last_action: a.last_action, ego_map: a.ego_map, explore: a.explore, ..PolicyConfig::default() };
     let dev = candle::Device::Cpu;
     let (net, vars) = policy::fresh(config.clone(), &dev, a.seed)?;
     let dir = a.out.clone().unwrap_or_else(|| policy::checkpoint::default_dir(a.benchmark.name(), without, a.zero_shot));
@@ -178,7 +186,7 @@ pub fn train(mut a: TrainArgs) -> anyhow::Result<()> {
         seed: a.seed,
         ..DaggerConfig::default()
     };
-    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without };
+    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without, explore: a.explore };
     let t0 = Instant::now();
     eprintln!("{} {}: imitation for up to {} episodes or {:.0} min; validating on {} val episodes every {}", a.benchmark, without.tag(), a.episodes, a.minutes, val_eps.len(), a.validate_every);
     let resumed_at = resume.as_ref().map(|r| r.progress.resumed_at.iter().copied().chain([r.progress.episodes]).collect::<Vec<_>>()).unwrap_or_default();

@@ -118,7 +118,7 @@ pub fn up(a: UpArgs) -> anyhow::Result<()> {
                     let seed = orchestrator::DEFAULT_SEED;
                     let without = policy::Without::default();
                     let agent = match &site {
-                        PolicySite::Local(net) => SageNavAgent::new(net.clone(), enc.clone(), p.clone(), timing, net.config.without, noise, false, seed).with_stop_gate(policy::StopGate::REACH).with_escape(orchestrator::DEFAULT_ESCAPE_AFTER),
+                        PolicySite::Local(net) => SageNavAgent::new(net.clone(), enc.clone(), p.clone(), timing, net.config.without, noise, false, seed).with_stop_gate(policy::StopGate::REACH).with_escape(orchestrator::DEFAULT_ESCAPE_AFTER).with_exploration(net.config.explore),
                         // One replica per episode (its recurrent state lives there), picked
                         // when the episode first acts. Refused now if none is up.
                         PolicySite::Remote(r) => {

@@ -72,7 +72,7 @@ async fn the_sage_nav_agent_acts_as_the_training_loop_does() {
     vm.data().lock().unwrap()["pi.bias"].set(&bias).unwrap();
     let net = Arc::new(net);
     let eps = stratified_subset(&load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), 4);
-    let h = orchestrator::train::Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default() };
+    let h = orchestrator::train::Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default(), explore: false };
     let mut runs = Vec::new();
     for gate in [policy::StopGate::Off, policy::StopGate::REACH] {
         let trained = orchestrator::train::evaluate_policy(h, &net, &eps, gate, DEFAULT_SEED).unwrap();

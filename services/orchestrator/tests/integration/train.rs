@@ -28,7 +28,7 @@ fn imitation_lowers_the_loss_against_the_expert() {
     let ep = eps.iter().find(|e| e.optimal_actions >= 4 && e.optimal_actions <= 10).unwrap().clone();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let mut rec = EpisodeRecord { goal: Arc::from(Vec::new()), steps: Vec::new() };
-    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default() };
+    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default(), explore: false };
     let o = run_episode(h, &net, &ep, orchestrator::train::Teacher::Oracle, 1.0, policy::StopGate::Off, &mut rng, Some(&mut rec)).unwrap();
     assert!(o.success, "the expert succeeds");
     assert_eq!(rec.steps.len() as u32, o.steps);
@@ -56,7 +56,7 @@ fn a_stopped_run_resumes_from_its_last_save() {
     use std::sync::atomic::{AtomicUsize, Ordering};
     let (sim, enc, planner) = parts();
     let cfg = crate::small_policy(enc.dim());
-    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default() };
+    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default(), explore: false };
     let all = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
     let eps: Vec<_> = all.iter().filter(|e| e.optimal_actions >= 4 && e.optimal_actions <= 10).take(3).cloned().collect();
     let dc = DaggerConfig { max_episodes: 6, seconds: 300.0, beta_half_life: 2.0, lr: 3e-3, batch_episodes: 1, replay: 2.0, learners: 1, validate_every: 2, teacher: orchestrator::train::Teacher::Oracle, ..DaggerConfig::default() };
@@ -123,7 +123,7 @@ fn the_scan_teacher_turns_until_the_target_is_in_the_graph_then_takes_the_shorte
     use domain::Action;
     use orchestrator::train::{Teacher, SCAN_TURNS};
     let (sim, enc, planner) = parts();
-    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default() };
+    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default(), explore: false };
     let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
     let mut found_mid_scan = 0;
     for ep in eps.iter().filter(|e| e.optimal_actions >= 3).take(12) {
@@ -157,7 +157,7 @@ fn the_waypoint_teacher_heads_for_the_active_waypoint_until_the_target_is_in_the
     use orchestrator::train::Teacher;
     use sim::oracle::{transition, DistanceField};
     let (sim, enc, planner) = parts();
-    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default() };
+    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default(), explore: false };
     let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
     let (mut toward, mut waiting, mut after, mut successes, mut episodes) = (0, 0, 0, 0, 0);
     for ep in eps.iter().filter(|e| e.optimal_actions >= 6).take(12) {
@@ -191,13 +191,47 @@ fn the_waypoint_teacher_heads_for_the_active_waypoint_until_the_target_is_in_the
     assert!(successes * 4 >= episodes * 3, "the teacher succeeds on most episodes: {successes} of {episodes}");
 }
 
+/// The navigator's exploration: in RoboTHOR's apartments the plan names only groups
+/// already seen, so without it a teacher that follows the agent's waypoints runs out of
+/// places to go in the first room. With it, once the plan has nothing left and the
+/// target is unseen, the waypoint is the nearest frontier of the agent's map: the
+/// teacher heads there, sees more of the scene and finds more targets.
+#[test]
+fn exploration_gives_the_waypoint_teacher_frontiers_and_it_finds_more_targets() {
+    use orchestrator::train::Teacher;
+    let (sim, enc, planner) = parts();
+    let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Robothor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
+    let far: Vec<_> = eps.iter().filter(|e| e.optimal_actions >= 30).take(8).collect();
+    let run = |explore: bool| {
+        let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default(), explore };
+        // Episodes whose target got into the graph; steps with somewhere to go before.
+        let (mut seen_eps, mut frontier_steps) = (0, 0);
+        for ep in &far {
+            let mut env = EpisodeEnv::new(h, ep).unwrap().with_teacher(Teacher::Waypoint);
+            let mut seen = false;
+            while !env.done && !seen {
+                let s = env.observe().unwrap();
+                seen = s.target_seen;
+                frontier_steps += usize::from(!seen && env.waypoint().is_some());
+                env.step(s.expert);
+            }
+            seen_eps += usize::from(seen);
+        }
+        (seen_eps, frontier_steps)
+    };
+    let (off, off_guided) = run(false);
+    let (on, on_guided) = run(true);
+    assert!(on_guided > off_guided, "exploration gives the unseen target's search a waypoint more often: {on_guided} steps against {off_guided}");
+    assert!(on > off, "with frontiers the teacher sees the target in more of {} far episodes: {on} against {off}", far.len());
+}
+
 #[test]
 fn the_reward_pays_for_progress_and_success_and_charges_for_time() {
     let (sim, enc, planner) = parts();
     let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
     let ep = eps.iter().find(|e| e.optimal_actions >= 4).unwrap();
     // The expert: every step pays at least the time penalty back; Done pays 5.
-    let mut env = EpisodeEnv::new(Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default() }, ep).unwrap();
+    let mut env = EpisodeEnv::new(Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default(), explore: false }, ep).unwrap();
     let mut total = 0.0;
     while !env.done {
         let seen = env.observe().unwrap();
@@ -206,12 +240,12 @@ fn the_reward_pays_for_progress_and_success_and_charges_for_time() {
     assert!(env.success);
     assert!(total > 5.0 - 0.01 * ep.optimal_actions as f32, "{total}");
     // Done away from the target ends the episode with the time penalty only.
-    let mut env = EpisodeEnv::new(Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default() }, ep).unwrap();
+    let mut env = EpisodeEnv::new(Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default(), explore: false }, ep).unwrap();
     env.observe().unwrap();
     assert_eq!(env.step(domain::Action::Done), -0.01);
     assert!(env.done && !env.success);
     // Turning in place earns nothing but the penalty.
-    let mut env = EpisodeEnv::new(Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default() }, ep).unwrap();
+    let mut env = EpisodeEnv::new(Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default(), explore: false }, ep).unwrap();
     env.observe().unwrap();
     assert!((env.step(domain::Action::RotateLeft) + 0.01).abs() < 1e-6);
 }
@@ -224,7 +258,7 @@ fn a3c_workers_update_the_shared_network() {
     let before: Vec<f32> = vars.data().lock().unwrap()["pi.weight"].as_tensor().flatten_all().unwrap().to_vec1().unwrap();
     let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
     let a3c = orchestrator::train::A3cConfig { workers: 2, seconds: 3.0, lr: 1e-3, ..Default::default() };
-    let r = orchestrator::train::a3c(Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default() }, &net, &vars, &eps[..4], &a3c).unwrap();
+    let r = orchestrator::train::a3c(Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default(), explore: false }, &net, &vars, &eps[..4], &a3c).unwrap();
     assert!(r.updates >= 2 && r.steps >= r.updates, "{r:?}");
     let after: Vec<f32> = vars.data().lock().unwrap()["pi.weight"].as_tensor().flatten_all().unwrap().to_vec1().unwrap();
     assert_ne!(before, after, "the shared weights moved");
@@ -240,7 +274,7 @@ fn windows_carry_the_state_and_cut_only_the_gradient() {
     let (net, vars) = policy::fresh(cfg, &Device::Cpu, 3).unwrap();
     let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
     let ep = eps.iter().find(|e| e.optimal_actions >= 8 && e.optimal_actions <= 14).unwrap().clone();
-    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default() };
+    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default(), explore: false };
     let mut rec = EpisodeRecord { goal: Arc::from(Vec::new()), steps: Vec::new() };
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     run_episode(h, &net, &ep, orchestrator::train::Teacher::Oracle, 1.0, policy::StopGate::Off, &mut rng, Some(&mut rec)).unwrap();
@@ -269,7 +303,7 @@ fn each_step_sees_the_last_action_and_whether_it_moved_the_agent() {
     use domain::Action;
     use policy::LastAction;
     let (sim, enc, planner) = parts();
-    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default() };
+    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default(), explore: false };
     let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
     let mut blocked = 0;
     for ep in eps.iter().take(6) {
