@@ -192,37 +192,38 @@ fn the_waypoint_teacher_heads_for_the_active_waypoint_until_the_target_is_in_the
 }
 
 /// The navigator's exploration: in RoboTHOR's apartments the plan names only groups
-/// already seen, so without it a teacher that follows the agent's waypoints runs out of
-/// places to go in the first room. With it, once the plan has nothing left and the
-/// target is unseen, the waypoint is the nearest frontier of the agent's map: the
-/// teacher heads there, sees more of the scene and finds more targets.
+/// already seen, so without it a teacher that follows the agent's waypoints is sent
+/// round the first room's groups. With it, reached groups are not planned again, and
+/// once the plan has nothing left and the target is unseen, the waypoint is the nearest
+/// frontier of the agent's map: the teacher sees more targets, and sooner.
 #[test]
-fn exploration_gives_the_waypoint_teacher_frontiers_and_it_finds_more_targets() {
+fn exploration_lets_the_waypoint_teacher_find_more_targets_sooner() {
     use orchestrator::train::Teacher;
     let (sim, enc, planner) = parts();
     let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Robothor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
     let far: Vec<_> = eps.iter().filter(|e| e.optimal_actions >= 30).take(8).collect();
+    // Episodes whose target got into the graph, and the steps searched before (all of
+    // an episode's where it never did).
     let run = |explore: bool| {
         let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default(), explore };
-        // Episodes whose target got into the graph; steps with somewhere to go before.
-        let (mut seen_eps, mut frontier_steps) = (0, 0);
+        let (mut found, mut searched) = (0, 0);
         for ep in &far {
             let mut env = EpisodeEnv::new(h, ep).unwrap().with_teacher(Teacher::Waypoint);
             let mut seen = false;
             while !env.done && !seen {
                 let s = env.observe().unwrap();
                 seen = s.target_seen;
-                frontier_steps += usize::from(!seen && env.waypoint().is_some());
+                searched += usize::from(!seen);
                 env.step(s.expert);
             }
-            seen_eps += usize::from(seen);
+            found += usize::from(seen);
         }
-        (seen_eps, frontier_steps)
+        (found, searched)
     };
-    let (off, off_guided) = run(false);
-    let (on, on_guided) = run(true);
-    assert!(on_guided > off_guided, "exploration gives the unseen target's search a waypoint more often: {on_guided} steps against {off_guided}");
-    assert!(on > off, "with frontiers the teacher sees the target in more of {} far episodes: {on} against {off}", far.len());
+    let (off, off_steps) = run(false);
+    let (on, on_steps) = run(true);
+    assert!(on > off, "with exploration the teacher sees the target in more of {} far episodes: {on} against {off}", far.len());
+    assert!(on_steps < off_steps, "and searches less: {on_steps} steps against {off_steps}");
 }
 
 #[test]
