@@ -197,6 +197,11 @@ pub struct EvalArgs {
     /// --paper: only these tables, comma-separated (`I`, `II`, `III`, `IV`); default all.
     #[arg(long, default_value = "I,II,III,IV")]
     pub tables: String,
+    /// --paper: where Table IV's checkpoints are looked up instead of --policies. Its
+    /// rows compare networks, so they come from one set trained with equal budgets (e.g.
+    /// `models/policy/equal-800`); the other tables' rows use the headline checkpoints.
+    #[arg(long)]
+    pub ablations: Option<PathBuf>,
     /// --paper: where tables.md and tables.json go.
     #[arg(long, default_value = "results")]
     pub out: PathBuf,

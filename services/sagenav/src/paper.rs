@@ -159,9 +159,14 @@ pub fn paper(base: &EvalArgs, a: &PaperArgs) -> anyhow::Result<()> {
             AgentKind::Oracle => "oracle",
             AgentKind::SageNav => "sage-nav",
         };
-        let key = format!("{}/{agent}/{}/{}/{backend}", r.benchmark, r.without, r.zero_shot);
+        let root = match (&base.ablations, r.table) {
+            (Some(set), "IV") => set,
+            _ => &base.policies,
+        };
         let without = policy::Without::parse(r.without).map_err(anyhow::Error::msg)?;
-        let dir = policy::checkpoint::dir_in(&base.policies, r.benchmark.name(), without, r.zero_shot);
+        let dir = policy::checkpoint::dir_in(root, r.benchmark.name(), without, r.zero_shot);
+        // Rows of different tables share a run only when they share the checkpoint too.
+        let key = format!("{}/{agent}/{}/{}/{backend}/{}", r.benchmark, r.without, r.zero_shot, dir.display());
         let needs_checkpoint = matches!(r.agent, AgentKind::SageNav);
         let missing = needs_checkpoint && !(dir.join("config.json").is_file() && dir.join("policy.safetensors").is_file());
         let ours = if missing {
@@ -177,6 +182,7 @@ pub fn paper(base: &EvalArgs, a: &PaperArgs) -> anyhow::Result<()> {
             args.without = r.without.into();
             args.zero_shot = r.zero_shot;
             args.planner.backend = backend.clone();
+            args.policies = root.clone();
             let report = run_eval(&args, true).with_context(|| format!("Table {} row {:?}", r.table, r.label))?;
             let j = report.to_json();
             done.insert(key.clone(), j.clone());
@@ -202,7 +208,7 @@ pub fn paper(base: &EvalArgs, a: &PaperArgs) -> anyhow::Result<()> {
         }));
     }
     let command = std::env::args().skip(1).collect::<Vec<_>>().join(" ");
-    let doc = json!({ "commit": COMMIT, "command": format!("sagenav {command}"), "episodes_per_row": base.episodes, "policies": shown(&base.policies), "rows": out_rows });
+    let doc = json!({ "commit": COMMIT, "command": format!("sagenav {command}"), "episodes_per_row": base.episodes, "policies": shown(&base.policies), "ablations": base.ablations.as_deref().map(shown), "rows": out_rows });
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     std::fs::write(a.out.join("tables.json"), serde_json::to_string_pretty(&doc)?)?;
     let md = markdown(&doc);
@@ -215,11 +221,12 @@ pub fn paper(base: &EvalArgs, a: &PaperArgs) -> anyhow::Result<()> {
 fn markdown(doc: &Value) -> String {
     let rows = doc["rows"].as_array().expect("rows");
     let mut s = format!(
-        "# The paper's tables on our benchmark\n\nCommit `{}`, command `{}`{}, checkpoints from `{}`. Ours are measured on our simulator, not AI2-THOR; the paper's figures are printed beside them, marked *paper*. — means not run (see the notes) or not reported.\n",
+        "# The paper's tables on our benchmark\n\nCommit `{}`, command `{}`{}, checkpoints from `{}`{}. Ours are measured on our simulator, not AI2-THOR; the paper's figures are printed beside them, marked *paper*. — means not run (see the notes) or not reported.\n",
         doc["commit"].as_str().unwrap_or(""),
         doc["command"].as_str().unwrap_or(""),
         doc["episodes_per_row"].as_u64().map(|n| format!(", a stratified subset of {n} test episodes per row")).unwrap_or_default(),
         doc["policies"].as_str().unwrap_or("models/policy"),
+        doc["ablations"].as_str().map(|a| format!(" (Table IV's from `{a}`)")).unwrap_or_default(),
     );
     let mut notes = Vec::new();
     let fig = |r: &Value, bucket: &str, key: &str| r["ours"][bucket][key].as_f64();

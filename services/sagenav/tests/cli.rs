@@ -281,7 +281,8 @@ fn eval_paper_writes_four_tables_and_a_second_run_agrees() {
 
 /// `eval --paper --tables IV --policies DIR`: only Table IV's rows, each checkpoint looked
 /// up in DIR. The full network's (rows 4 and 7) is there and measured; the others are
-/// reported missing, with a train command that writes into DIR.
+/// reported missing, with a train command that writes into DIR. `--ablations DIR` moves
+/// only Table IV there.
 #[test]
 fn eval_paper_takes_its_checkpoints_from_policies_and_runs_only_the_tables_named() {
     let dir = std::env::temp_dir().join(format!("sagenav-paper-policies-{}", std::process::id()));
@@ -312,6 +313,20 @@ fn eval_paper_takes_its_checkpoints_from_policies_and_runs_only_the_tables_named
     }
     let md = std::fs::read_to_string(out.join("tables.md")).unwrap();
     assert!(md.contains("Table IV ") && !md.contains("Table I ") && !md.contains("Table II "), "{md}");
+    // With --ablations, Table IV reads that set and the other tables keep --policies:
+    // the same full network is two runs, one per checkpoint.
+    let run = sagenav(&["eval", "--paper", "--tables", "i,iv", "--ablations", p, "--episodes", "2", "--backend", "heuristic", "--out", o, "--db", db.to_str().unwrap()]);
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let doc: Value = serde_json::from_str(&std::fs::read_to_string(out.join("tables.json")).unwrap()).unwrap();
+    let checkpoint = |table: &str, row: &str| -> String {
+        let r = doc["rows"].as_array().unwrap().iter().find(|r| r["table"] == table && r["row"] == row && r["benchmark"] == "ithor").unwrap_or_else(|| panic!("Table {table} {row}"));
+        r["ours"]["provenance"]["policy"]["checkpoint"].as_str().unwrap_or_else(|| panic!("{r}")).to_string()
+    };
+    assert!(checkpoint("IV", "7 (full)").starts_with(p), "Table IV from --ablations");
+    let headline = checkpoint("I", "SAGE-Nav");
+    assert!(!headline.starts_with(p) && headline.ends_with("models/policy/ithor-full"), "Table I from --policies: {headline}");
+    let md = std::fs::read_to_string(out.join("tables.md")).unwrap();
+    assert!(md.contains(&format!("(Table IV's from `{p}`)")), "{md}");
     let bad = sagenav(&["eval", "--paper", "--tables", "I,V", "--out", o, "--no-db"]);
     assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("--tables: \"V\""), "{}", String::from_utf8_lossy(&bad.stderr));
 }
