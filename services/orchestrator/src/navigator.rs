@@ -180,6 +180,11 @@ impl Navigator {
         }
     }
 
+    /// The modules this navigator runs without.
+    pub fn without(&self) -> Without {
+        self.without
+    }
+
     /// The active waypoint's position: the plan's next, or the frontier being explored.
     pub fn waypoint(&self) -> Option<[f32; 3]> {
         if self.without.hgp {

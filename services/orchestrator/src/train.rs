@@ -91,6 +91,7 @@ pub enum Teacher {
     /// sees, in its own frame), turning in place while there is none; once the target is
     /// in the graph, the shortest path to it; Done where the task counts success. Its
     /// labels follow from the agent's inputs everywhere, not only for the first turn.
+    /// Without H-GP (`--without hgp`) there is no waypoint, so it scans as `Scan` does.
     Waypoint,
 }
 
@@ -203,6 +204,8 @@ impl<'a> EpisodeEnv<'a> {
             Teacher::Scan if oracle == Action::Done || self.seen || self.turns_unseen >= SCAN_TURNS => oracle,
             Teacher::Scan => Action::RotateLeft,
             Teacher::Waypoint if oracle == Action::Done || self.seen => oracle,
+            // Without H-GP there is never a waypoint: the teacher scans, as `Scan` does.
+            Teacher::Waypoint if self.nav.without().hgp && self.turns_unseen >= SCAN_TURNS => oracle,
             Teacher::Waypoint => self.toward_waypoint(),
         };
         Ok(Seen { visual, cells, reach, stop, graph, waypoint, memory, expert, oracle, target_seen: self.seen })

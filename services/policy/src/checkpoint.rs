@@ -41,7 +41,9 @@ pub fn models_dir() -> PathBuf {
 }
 
 /// Where a variant's checkpoint lives: `models/policy/<benchmark>[-zeroshot]-<tag>`.
-/// Variants that share the full model's network (`hgp`, `unseen`) share its weights.
+/// Every variant but `unseen` (a planner switch) has its own ([`Without::own_checkpoint`]):
+/// without H-GP the network is trained on the target's embedding in place of waypoints,
+/// as the paper trains each of its Table IV rows.
 pub fn default_dir(benchmark: &str, without: Without, zero_shot: bool) -> PathBuf {
     dir_in(&models_dir().join("policy"), benchmark, without, zero_shot)
 }
@@ -49,7 +51,7 @@ pub fn default_dir(benchmark: &str, without: Without, zero_shot: bool) -> PathBu
 /// A variant's checkpoint in a directory laid out as `models/policy/` is:
 /// `<root>/<benchmark>[-zeroshot]-<tag>`.
 pub fn dir_in(root: &Path, benchmark: &str, without: Without, zero_shot: bool) -> PathBuf {
-    let net = Without { hgp: false, unseen: false, ..without };
+    let net = Without { unseen: false, ..without };
     let split = if zero_shot { "-zeroshot" } else { "" };
     root.join(format!("{benchmark}{split}-{}", net.tag()))
 }

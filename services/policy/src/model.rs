@@ -42,9 +42,12 @@ impl Without {
         Ok(w)
     }
 
-    /// Whether this variant's network differs from the full model's (its own checkpoint).
-    pub fn changes_network(&self) -> bool {
-        self.hsge || self.gafn
+    /// Whether this variant has its own checkpoint: a different network (without HSGE or
+    /// GAFN) or the same one trained differently (without H-GP, on the target's embedding
+    /// in place of waypoints). Only `unseen`, a switch of the planner, shares the full
+    /// model's weights.
+    pub fn own_checkpoint(&self) -> bool {
+        self.hgp || self.hsge || self.gafn
     }
 
     /// The checkpoint name suffix: `full`, `no-hsge`, `no-hsge-gafn`, …

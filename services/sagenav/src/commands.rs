@@ -197,9 +197,10 @@ pub struct EvalArgs {
     /// --paper: only these tables, comma-separated (`I`, `II`, `III`, `IV`); default all.
     #[arg(long, default_value = "I,II,III,IV")]
     pub tables: String,
-    /// --paper: where Table IV's checkpoints are looked up instead of --policies. Its
-    /// rows compare networks, so they come from one set trained with equal budgets (e.g.
-    /// `models/policy/equal-800`); the other tables' rows use the headline checkpoints.
+    /// --paper: where Table IV's checkpoints (and Table I's baseline, Table IV's ID 1) are
+    /// looked up instead of --policies. Its rows compare networks, so they come from one
+    /// set trained with equal budgets (e.g. `models/policy/equal-800`); the other rows
+    /// use the headline checkpoints.
     #[arg(long)]
     pub ablations: Option<PathBuf>,
     /// --paper: where tables.md and tables.json go.
@@ -282,7 +283,10 @@ pub fn run_eval(a: &EvalArgs, progress: bool) -> anyhow::Result<orchestrator::Ev
                 }
                 None => {
                     let dir = a.checkpoint.clone().unwrap_or_else(|| policy::checkpoint::dir_in(&a.policies, a.benchmark.name(), without, zero_shot));
-                    let ck = policy::checkpoint::load(&dir, &candle::Device::Cpu)?;
+                    let ck = policy::checkpoint::load(&dir, &candle::Device::Cpu).with_context(|| {
+                        let flag = if a.without.is_empty() { String::new() } else { format!(" --without {}", a.without) };
+                        format!("the {} variant's checkpoint: train it with `sagenav train --benchmark {}{flag}`, or name another with --checkpoint", without.tag(), a.benchmark.name())
+                    })?;
                     if ck.policy.config.without.hsge != without.hsge || ck.policy.config.without.gafn != without.gafn {
                         bail!("--without {}: checkpoint {} was trained as {}", without.tag(), dir.display(), ck.policy.config.without.tag());
                     }

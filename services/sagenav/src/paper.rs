@@ -83,8 +83,8 @@ fn parse_tables(list: &str) -> anyhow::Result<Vec<&'static str>> {
 /// command for the same benchmark and split, else the bare command.
 fn train_command(r: &Row, dir: &std::path::Path) -> String {
     let without = policy::Without::parse(r.without).unwrap_or_default();
-    let net = policy::Without { hgp: false, unseen: false, ..without };
-    let variant = [(net.hsge, "hsge"), (net.gafn, "gafn")].iter().filter(|x| x.0).map(|x| x.1).collect::<Vec<_>>().join(",");
+    let net = policy::Without { unseen: false, ..without };
+    let variant = [(net.hgp, "hgp"), (net.hsge, "hsge"), (net.gafn, "gafn")].iter().filter(|x| x.0).map(|x| x.1).collect::<Vec<_>>().join(",");
     if let Some(c) = recipe_of_set(r, dir, &variant) {
         return c;
     }
@@ -159,8 +159,9 @@ pub fn paper(base: &EvalArgs, a: &PaperArgs) -> anyhow::Result<()> {
             AgentKind::Oracle => "oracle",
             AgentKind::SageNav => "sage-nav",
         };
-        let root = match (&base.ablations, r.table) {
-            (Some(set), "IV") => set,
+        // Table I's baseline is Table IV's ID 1, so it comes from the same set.
+        let root = match &base.ablations {
+            Some(set) if r.table == "IV" || r.label.starts_with("Baseline (ID 1") => set,
             _ => &base.policies,
         };
         let without = policy::Without::parse(r.without).map_err(anyhow::Error::msg)?;
@@ -226,7 +227,7 @@ fn markdown(doc: &Value) -> String {
         doc["command"].as_str().unwrap_or(""),
         doc["episodes_per_row"].as_u64().map(|n| format!(", a stratified subset of {n} test episodes per row")).unwrap_or_default(),
         doc["policies"].as_str().unwrap_or("models/policy"),
-        doc["ablations"].as_str().map(|a| format!(" (Table IV's from `{a}`)")).unwrap_or_default(),
+        doc["ablations"].as_str().map(|a| format!(" (Table IV's and Table I's baseline from `{a}`)")).unwrap_or_default(),
     );
     let mut notes = Vec::new();
     let fig = |r: &Value, bucket: &str, key: &str| r["ours"][bucket][key].as_f64();
@@ -327,6 +328,11 @@ mod tests {
         let recipe = format!("train --benchmark ithor --without  --episodes 1500 --teacher waypoint --seed 1 --out {}", set.join("ithor-full").display());
         write(&recipe, false);
         assert_eq!(train_command(id5, &missing), format!("sagenav train --benchmark ithor --episodes 1500 --teacher waypoint --seed 1 --without hsge --out {}", missing.display()));
+        // Without H-GP is a network of its own, trained without waypoints.
+        let id1 = rows.iter().find(|r| r.table == "IV" && r.without == "hgp,hsge,gafn").unwrap();
+        let id1_dir = policy::checkpoint::dir_in(&set, "ithor", policy::Without::parse(id1.without).unwrap(), false);
+        assert_eq!(id1_dir, set.join("ithor-no-hgp-hsge-gafn"));
+        assert_eq!(train_command(id1, &id1_dir), format!("sagenav train --benchmark ithor --episodes 1500 --teacher waypoint --seed 1 --without hgp,hsge,gafn --out {}", id1_dir.display()));
         // The recipe is for the other split, or is several stages, or starts from weights.
         let zs_missing = set.join("ithor-zeroshot-no-gafn");
         assert_eq!(train_command(zero_shot, &zs_missing), format!("sagenav train --benchmark ithor --without gafn --zero-shot --out {}", zs_missing.display()));

@@ -302,7 +302,8 @@ fn eval_paper_takes_its_checkpoints_from_policies_and_runs_only_the_tables_named
     assert_eq!(rows.len(), 7, "Table IV's seven rows and no others");
     for r in rows {
         assert_eq!(r["table"], "IV");
-        let full_net = r["without"] == "" || r["without"] == "hgp";
+        // Only the full row: w/o H-GP (row 4) is the same network trained without waypoints.
+        let full_net = r["without"] == "";
         if full_net {
             assert_eq!(r["ours"]["episodes"], 2, "{r}");
             assert!(r["ours"]["provenance"]["policy"]["checkpoint"].as_str().unwrap().starts_with(p), "{r}");
@@ -325,8 +326,10 @@ fn eval_paper_takes_its_checkpoints_from_policies_and_runs_only_the_tables_named
     assert!(checkpoint("IV", "7 (full)").starts_with(p), "Table IV from --ablations");
     let headline = checkpoint("I", "SAGE-Nav");
     assert!(!headline.starts_with(p) && headline.ends_with("models/policy/ithor-full"), "Table I from --policies: {headline}");
+    let baseline = doc["rows"].as_array().unwrap().iter().find(|r| r["table"] == "I" && r["benchmark"] == "ithor" && r["row"].as_str().unwrap().starts_with("Baseline")).unwrap();
+    assert!(baseline["missing"].as_str().unwrap().contains(&format!("no checkpoint at {p}/ithor-no-hgp-hsge-gafn")), "Table I's baseline is Table IV's ID 1, from --ablations: {baseline}");
     let md = std::fs::read_to_string(out.join("tables.md")).unwrap();
-    assert!(md.contains(&format!("(Table IV's from `{p}`)")), "{md}");
+    assert!(md.contains(&format!("(Table IV's and Table I's baseline from `{p}`)")), "{md}");
     let bad = sagenav(&["eval", "--paper", "--tables", "I,V", "--out", o, "--no-db"]);
     assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("--tables: \"V\""), "{}", String::from_utf8_lossy(&bad.stderr));
 }

@@ -117,34 +117,37 @@ fn a_stopped_run_resumes_from_its_last_save() {
 
 /// The scan teacher says what the agent can know: it turns left in place until the
 /// target is in the agent's graph (a full turn at most), then follows the shortest
-/// path, and ends in success.
+/// path, and ends in success. So does the waypoint teacher without H-GP, which never
+/// has a waypoint to head for.
 #[test]
 fn the_scan_teacher_turns_until_the_target_is_in_the_graph_then_takes_the_shortest_path() {
     use domain::Action;
     use orchestrator::train::{Teacher, SCAN_TURNS};
     let (sim, enc, planner) = parts();
-    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default(), explore: false };
     let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
-    let mut found_mid_scan = 0;
-    for ep in eps.iter().filter(|e| e.optimal_actions >= 3).take(12) {
-        let mut env = EpisodeEnv::new(h, ep).unwrap().with_teacher(Teacher::Scan);
-        let mut turns_before = 0;
-        let mut found = false;
-        while !env.done {
-            let seen = env.observe().unwrap();
-            if seen.target_seen || seen.oracle == Action::Done || turns_before >= SCAN_TURNS {
-                assert_eq!(seen.expert, seen.oracle, "{}: after the scan, the shortest path", ep.id);
-                found |= seen.target_seen && turns_before < SCAN_TURNS;
-            } else {
-                assert_eq!(seen.expert, Action::RotateLeft, "{}: before the target is seen, a turn", ep.id);
-                turns_before += 1;
+    for (teacher, without) in [(Teacher::Scan, policy::Without::default()), (Teacher::Waypoint, policy::Without::parse("hgp").unwrap())] {
+        let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without, explore: false };
+        let mut found_mid_scan = 0;
+        for ep in eps.iter().filter(|e| e.optimal_actions >= 3).take(12) {
+            let mut env = EpisodeEnv::new(h, ep).unwrap().with_teacher(teacher);
+            let mut turns_before = 0;
+            let mut found = false;
+            while !env.done {
+                let seen = env.observe().unwrap();
+                if seen.target_seen || seen.oracle == Action::Done || turns_before >= SCAN_TURNS {
+                    assert_eq!(seen.expert, seen.oracle, "{}: after the scan, the shortest path", ep.id);
+                    found |= seen.target_seen && turns_before < SCAN_TURNS;
+                } else {
+                    assert_eq!(seen.expert, Action::RotateLeft, "{}: before the target is seen, a turn", ep.id);
+                    turns_before += 1;
+                }
+                env.step(seen.expert);
             }
-            env.step(seen.expert);
+            assert!(env.success, "{}: the scan teacher reaches the target", ep.id);
+            found_mid_scan += usize::from(found);
         }
-        assert!(env.success, "{}: the scan teacher reaches the target", ep.id);
-        found_mid_scan += usize::from(found);
+        assert!(found_mid_scan > 0, "{teacher:?}: some target was found before a full turn");
     }
-    assert!(found_mid_scan > 0, "some target was found before a full turn");
 }
 
 /// The waypoint teacher follows the plan the agent is given: before the target is in

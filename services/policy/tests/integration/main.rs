@@ -57,7 +57,11 @@ fn every_table_iv_variant_steps_to_six_finite_logits_and_a_value() {
     }
     assert_eq!(Without::parse("hgp,hsge,gafn").unwrap().tag(), "no-hgp-hsge-gafn");
     assert!(Without::parse("hgp,lstm").unwrap_err().contains("\"lstm\""));
-    assert!(!Without::parse("hgp,unseen").unwrap().changes_network());
+    assert!(!Without::parse("unseen").unwrap().own_checkpoint());
+    assert!(Without::parse("hgp,unseen").unwrap().own_checkpoint(), "w/o H-GP is trained without waypoints");
+    let root = std::path::Path::new("/m");
+    assert_eq!(policy::checkpoint::dir_in(root, "ithor", Without::parse("hgp,unseen").unwrap(), false), root.join("ithor-no-hgp"));
+    assert_eq!(policy::checkpoint::dir_in(root, "ithor", Without::parse("unseen").unwrap(), true), root.join("ithor-zeroshot-full"));
 }
 
 #[test]
