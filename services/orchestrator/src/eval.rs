@@ -191,9 +191,11 @@ pub async fn evaluate_stored(
     // The scenes, generated here as the simulator generates them, tell the failure modes.
     let scenes = sim::SceneStore::new();
     for (k, ep) in episodes.iter().enumerate() {
-        if let Some((m, t)) = finished.remove(&ep.id) {
-            metrics.push(m);
-            traces.push(t);
+        if let Some(done) = finished.remove(&ep.id) {
+            // Its latencies as measured when it ran: a resumed run reports every step's.
+            lat.extend(done.step_ms);
+            metrics.push(done.metrics);
+            traces.push(done.trace);
             resumed += 1;
             progress(k + 1, episodes.len());
             continue;

@@ -119,6 +119,14 @@ pub struct EpisodeRecord {
     pub error: Option<String>,
 }
 
+/// A finished episode as a resumed run reads it back.
+pub struct Finished {
+    pub metrics: EpisodeMetrics,
+    pub trace: Option<Trace>,
+    /// Its steps' latencies as they were measured when it ran.
+    pub step_ms: Vec<f64>,
+}
+
 /// `GET /api/episodes` filters; `None` matches everything.
 #[derive(Debug, Clone, Default, Deserialize)]
 pub struct Filter {
@@ -224,16 +232,17 @@ impl Store {
     }
 
     /// The finished (status `done`) episodes of a run, by benchmark episode id.
-    pub fn finished(&self, run: &str) -> Result<BTreeMap<String, (EpisodeMetrics, Option<Trace>)>> {
+    pub fn finished(&self, run: &str) -> Result<BTreeMap<String, Finished>> {
         let conn = self.conn();
-        let mut st = conn.prepare("SELECT episode_id, metrics, trace FROM episodes WHERE run_key = ?1 AND status = 'done'").map_err(|e| self.sql(e))?;
-        let rows = st.query_map([run], |r| Ok((r.get::<_, String>(0)?, r.get::<_, String>(1)?, r.get::<_, Option<String>>(2)?))).map_err(|e| self.sql(e))?;
+        let mut st = conn.prepare("SELECT episode_id, metrics, trace, step_ms FROM episodes WHERE run_key = ?1 AND status = 'done'").map_err(|e| self.sql(e))?;
+        let rows = st.query_map([run], |r| Ok((r.get::<_, String>(0)?, r.get::<_, String>(1)?, r.get::<_, Option<String>>(2)?, r.get::<_, String>(3)?))).map_err(|e| self.sql(e))?;
         let mut out = BTreeMap::new();
         for row in rows {
-            let (id, m, t) = row.map_err(|e| self.sql(e))?;
-            let m: EpisodeMetrics = serde_json::from_str(&m).map_err(|e| self.corrupt("metrics", e))?;
-            let t: Option<Trace> = t.map(|t| serde_json::from_str(&t)).transpose().map_err(|e| self.corrupt("trace", e))?;
-            out.insert(id, (m, t));
+            let (id, m, t, ms) = row.map_err(|e| self.sql(e))?;
+            let metrics = serde_json::from_str(&m).map_err(|e| self.corrupt("metrics", e))?;
+            let trace = t.map(|t| serde_json::from_str(&t)).transpose().map_err(|e| self.corrupt("trace", e))?;
+            let step_ms = serde_json::from_str(&ms).map_err(|e| self.corrupt("step_ms", e))?;
+            out.insert(id, Finished { metrics, trace, step_ms });
         }
         Ok(out)
     }

@@ -48,6 +48,9 @@ fn a_second_eval_resumes_from_the_database() {
     assert!(String::from_utf8_lossy(&second.stderr).contains("12 of 12 episodes were already in"), "{}", String::from_utf8_lossy(&second.stderr));
     let (a, b): (Value, Value) = (serde_json::from_slice(&first.stdout).unwrap(), serde_json::from_slice(&second.stdout).unwrap());
     assert_eq!(b["timing"]["resumed_episodes"], 12);
+    // The steps' latencies are stored with the episodes, so a read-back reports them.
+    assert!(a["timing"]["step_latency_ms"]["p99"].as_f64().unwrap() > 0.0, "{}", a["timing"]);
+    assert_eq!(b["timing"]["step_latency_ms"], a["timing"]["step_latency_ms"], "the latencies the episodes were measured with");
     assert_eq!(without_timing(a), without_timing(b), "resumed results are the same results");
     // --no-db neither reads nor writes it.
     let mut fresh = args.to_vec();
