@@ -56,7 +56,8 @@ pub struct UpArgs {
 /// Where the sage-nav agent's policy runs.
 enum PolicySite {
     Local(Arc<policy::Policy>),
-    Remote(Arc<orchestrator::balance::Replicas>),
+    /// The replicas, and whether the served checkpoint was trained with exploration.
+    Remote(Arc<orchestrator::balance::Replicas>, bool),
     Missing,
 }
 
@@ -77,7 +78,20 @@ pub fn up(a: UpArgs) -> anyhow::Result<()> {
     // The policy: required when the continuous episodes are sage-nav's; otherwise
     // posted sage-nav episodes fail with the reason.
     let (site, checkpoint, sha256) = match &a.remote.policy_addr {
-        Some(addr) => (PolicySite::Remote(Arc::new(orchestrator::balance::Replicas::new(addr, "policy_addr")?)), addr.clone(), String::new()),
+        Some(addr) => {
+            let replicas = Arc::new(orchestrator::balance::Replicas::new(addr, "policy_addr")?);
+            // The served checkpoint: its digest for the provenance, and whether it was
+            // trained with exploration, which the navigator follows as `eval` does. A
+            // server not up yet is no error: each episode finds a replica when it starts.
+            let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+            match rt.block_on(orchestrator::remote::RemotePolicy::new(addr, deadline).info()) {
+                Ok(info) => (PolicySite::Remote(replicas, info.explore), addr.clone(), info.checkpoint_sha256),
+                Err(e) => {
+                    tracing::warn!(%addr, "policy Info: {e}; episodes run without exploration and without the checkpoint's digest");
+                    (PolicySite::Remote(replicas, false), addr.clone(), String::new())
+                }
+            }
+        }
         None => match policy::checkpoint::load(&dir, &candle::Device::Cpu) {
             Ok(ck) => (PolicySite::Local(Arc::new(ck.policy)), dir.display().to_string(), ck.sha256),
             Err(e) if a.agent != "sage-nav" => {
@@ -86,6 +100,11 @@ pub fn up(a: UpArgs) -> anyhow::Result<()> {
             }
             Err(e) => return Err(anyhow::Error::new(e).context("the sage-nav agent needs a policy checkpoint (train one with `sagenav train --benchmark ithor`, or run `up --agent oracle`)")),
         },
+    };
+    let explore = match &site {
+        PolicySite::Local(net) => net.config.explore,
+        PolicySite::Remote(_, explore) => *explore,
+        PolicySite::Missing => false,
     };
     let graphs = a.remote.scene_graph_addr.as_deref().map(|g| orchestrator::balance::Replicas::new(g, "scene_graph_addr").map(Arc::new)).transpose()?;
     let heuristic = Arc::new(planner::Planner::new(None, enc.clone(), Arc::new(planner::LlmCache::memory()), planner::PlannerConfig::default()));
@@ -121,10 +140,10 @@ pub fn up(a: UpArgs) -> anyhow::Result<()> {
                         PolicySite::Local(net) => SageNavAgent::new(net.clone(), enc.clone(), p.clone(), timing, net.config.without, noise, false, seed).with_stop_gate(policy::StopGate::REACH).with_escape(orchestrator::DEFAULT_ESCAPE_AFTER).with_exploration(net.config.explore),
                         // One replica per episode (its recurrent state lives there), picked
                         // when the episode first acts. Refused now if none is up.
-                        PolicySite::Remote(r) => {
+                        PolicySite::Remote(r, explore) => {
                             r.resolve()?;
                             let handle = orchestrator::PolicyHandle::Remote(orchestrator::remote::RemotePolicy::balanced(r.clone(), deadline));
-                            SageNavAgent::with_policy(handle, enc.clone(), p.clone(), timing, without, noise, false, seed).with_stop_gate(policy::StopGate::REACH).with_escape(orchestrator::DEFAULT_ESCAPE_AFTER)
+                            SageNavAgent::with_policy(handle, enc.clone(), p.clone(), timing, without, noise, false, seed).with_stop_gate(policy::StopGate::REACH).with_escape(orchestrator::DEFAULT_ESCAPE_AFTER).with_exploration(*explore)
                         }
                         PolicySite::Missing => return Err(ServiceError::invalid("agent", "sage-nav needs a policy checkpoint, and this process has none")),
                     };
@@ -148,7 +167,11 @@ pub fn up(a: UpArgs) -> anyhow::Result<()> {
         tracing::warn!("{stale} episodes left unfinished by an earlier run were marked failed");
     }
     let sim = Arc::new(sim::SimulatorService::default());
-    let provenance = json!({ "commit": COMMIT, "checkpoint": checkpoint, "sha256": sha256, "noise": "default", "timing": "async" });
+    let mut provenance = json!({ "commit": COMMIT, "checkpoint": checkpoint, "sha256": sha256, "noise": "default", "timing": "async" });
+    // As `eval` records it: only when on.
+    if explore {
+        provenance["explore"] = true.into();
+    }
     let remote_sim = a.remote.sim.as_deref().map(|s| orchestrator::balance::Replicas::new(s, "sim")).transpose()?;
     let runner = Runner::with_remote_sim(store, sim.clone(), remote_sim, factory, provenance);
     runner.check_agent(&a.agent, &backend)?;

@@ -337,6 +337,57 @@ fn eval_paper_takes_its_checkpoints_from_policies_and_runs_only_the_tables_named
     assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("--tables: \"V\""), "{}", String::from_utf8_lossy(&bad.stderr));
 }
 
+/// `sagenav up --policy-addr`: the policy server's `Info` says how its checkpoint was
+/// trained, so with RoboTHOR's (trained with exploration) the episodes explore, as
+/// `eval` does, and record it with the checkpoint's digest.
+#[test]
+fn up_with_a_remote_policy_follows_its_checkpoints_exploration() {
+    let dir = std::env::temp_dir().join(format!("sagenav-up-remote-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let free = || std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let (policy_port, http_port) = (free(), free());
+    let checkpoint = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/policy/robothor-full");
+    let mut server = Command::new(env!("CARGO_BIN_EXE_sagenav"))
+        .args(["serve", "policy", "--checkpoint", checkpoint.to_str().unwrap(), "--addr", &format!("127.0.0.1:{policy_port}")])
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    while std::net::TcpStream::connect(("127.0.0.1", policy_port)).is_err() {
+        assert!(t0.elapsed().as_secs() < 60, "the policy server did not listen within a minute");
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    let db = dir.join("up.sqlite");
+    let mut up = Command::new(env!("CARGO_BIN_EXE_sagenav"))
+        .args(["up", "--http", &format!("127.0.0.1:{http_port}"), "--benchmark", "robothor", "--agent", "sage-nav", "--backend", "heuristic"])
+        .args(["--policy-addr", &format!("grpc://127.0.0.1:{policy_port}"), "--db", db.to_str().unwrap()])
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let c = reqwest::blocking::Client::builder().timeout(std::time::Duration::from_secs(10)).build().unwrap();
+    let base = format!("http://127.0.0.1:{http_port}");
+    let t0 = std::time::Instant::now();
+    let id = loop {
+        if let Ok(page) = c.get(format!("{base}/api/episodes?status=done&agent=sage-nav")).send().and_then(|r| r.json::<Value>()) {
+            if let Some(id) = page["episodes"][0]["id"].as_i64() {
+                break id;
+            }
+        }
+        assert!(t0.elapsed().as_secs() < 180, "no sage-nav episode finished within 3 minutes");
+        std::thread::sleep(std::time::Duration::from_millis(300));
+    };
+    let ep = c.get(format!("{base}/api/episodes/{id}")).send().unwrap().json::<Value>().unwrap();
+    let config: Value = serde_json::from_str(&std::fs::read_to_string(checkpoint.join("config.json")).unwrap()).unwrap();
+    assert_eq!(config["policy"]["explore"], true, "the checkpoint was trained with exploration");
+    assert_eq!(ep["provenance"]["explore"], true, "{}", ep["provenance"]);
+    assert_eq!(ep["provenance"]["sha256"].as_str().map(str::len), Some(64), "the served checkpoint's digest: {}", ep["provenance"]);
+    for child in [&mut up, &mut server] {
+        child.kill().unwrap();
+        child.wait().unwrap();
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// `sagenav up` as a user starts it: it serves the dashboard and the API, and episodes
 /// run and are stored without anyone posting them; a restart keeps them.
 #[test]
