@@ -56,8 +56,7 @@ pub struct UpArgs {
 /// Where the sage-nav agent's policy runs.
 enum PolicySite {
     Local(Arc<policy::Policy>),
-    /// The replicas, and whether the served checkpoint was trained with exploration.
-    Remote(Arc<orchestrator::balance::Replicas>, bool),
+    Remote(Arc<orchestrator::balance::Replicas>),
     Missing,
 }
 
@@ -77,34 +76,33 @@ pub fn up(a: UpArgs) -> anyhow::Result<()> {
     let dir = a.checkpoint.clone().unwrap_or_else(|| policy::checkpoint::default_dir(a.benchmark.name(), policy::Without::default(), false));
     // The policy: required when the continuous episodes are sage-nav's; otherwise
     // posted sage-nav episodes fail with the reason.
-    let (site, checkpoint, sha256) = match &a.remote.policy_addr {
+    // `explore`: whether the checkpoint was trained with exploration, which the
+    // navigator follows, as in `eval`.
+    let (site, checkpoint, sha256, explore) = match &a.remote.policy_addr {
         Some(addr) => {
             let replicas = Arc::new(orchestrator::balance::Replicas::new(addr, "policy_addr")?);
-            // The served checkpoint: its digest for the provenance, and whether it was
-            // trained with exploration, which the navigator follows as `eval` does. A
-            // server not up yet is no error: each episode finds a replica when it starts.
+            // The served checkpoint's digest and training, from its Info. A server not
+            // up yet is no error: each episode finds a replica when it starts.
             let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
             match rt.block_on(orchestrator::remote::RemotePolicy::new(addr, deadline).info()) {
-                Ok(info) => (PolicySite::Remote(replicas, info.explore), addr.clone(), info.checkpoint_sha256),
+                Ok(info) => (PolicySite::Remote(replicas), addr.clone(), info.checkpoint_sha256, info.explore),
                 Err(e) => {
                     tracing::warn!(%addr, "policy Info: {e}; episodes run without exploration and without the checkpoint's digest");
-                    (PolicySite::Remote(replicas, false), addr.clone(), String::new())
+                    (PolicySite::Remote(replicas), addr.clone(), String::new(), false)
                 }
             }
         }
         None => match policy::checkpoint::load(&dir, &candle::Device::Cpu) {
-            Ok(ck) => (PolicySite::Local(Arc::new(ck.policy)), dir.display().to_string(), ck.sha256),
+            Ok(ck) => {
+                let explore = ck.policy.config.explore;
+                (PolicySite::Local(Arc::new(ck.policy)), dir.display().to_string(), ck.sha256, explore)
+            }
             Err(e) if a.agent != "sage-nav" => {
                 tracing::warn!("{e}: sage-nav episodes are unavailable");
-                (PolicySite::Missing, String::new(), String::new())
+                (PolicySite::Missing, String::new(), String::new(), false)
             }
             Err(e) => return Err(anyhow::Error::new(e).context("the sage-nav agent needs a policy checkpoint (train one with `sagenav train --benchmark ithor`, or run `up --agent oracle`)")),
         },
-    };
-    let explore = match &site {
-        PolicySite::Local(net) => net.config.explore,
-        PolicySite::Remote(_, explore) => *explore,
-        PolicySite::Missing => false,
     };
     let graphs = a.remote.scene_graph_addr.as_deref().map(|g| orchestrator::balance::Replicas::new(g, "scene_graph_addr").map(Arc::new)).transpose()?;
     let heuristic = Arc::new(planner::Planner::new(None, enc.clone(), Arc::new(planner::LlmCache::memory()), planner::PlannerConfig::default()));
@@ -137,13 +135,13 @@ pub fn up(a: UpArgs) -> anyhow::Result<()> {
                     let seed = orchestrator::DEFAULT_SEED;
                     let without = policy::Without::default();
                     let agent = match &site {
-                        PolicySite::Local(net) => SageNavAgent::new(net.clone(), enc.clone(), p.clone(), timing, net.config.without, noise, false, seed).with_stop_gate(policy::StopGate::REACH).with_escape(orchestrator::DEFAULT_ESCAPE_AFTER).with_exploration(net.config.explore),
+                        PolicySite::Local(net) => SageNavAgent::new(net.clone(), enc.clone(), p.clone(), timing, net.config.without, noise, false, seed).with_stop_gate(policy::StopGate::REACH).with_escape(orchestrator::DEFAULT_ESCAPE_AFTER).with_exploration(explore),
                         // One replica per episode (its recurrent state lives there), picked
                         // when the episode first acts. Refused now if none is up.
-                        PolicySite::Remote(r, explore) => {
+                        PolicySite::Remote(r) => {
                             r.resolve()?;
                             let handle = orchestrator::PolicyHandle::Remote(orchestrator::remote::RemotePolicy::balanced(r.clone(), deadline));
-                            SageNavAgent::with_policy(handle, enc.clone(), p.clone(), timing, without, noise, false, seed).with_stop_gate(policy::StopGate::REACH).with_escape(orchestrator::DEFAULT_ESCAPE_AFTER).with_exploration(*explore)
+                            SageNavAgent::with_policy(handle, enc.clone(), p.clone(), timing, without, noise, false, seed).with_stop_gate(policy::StopGate::REACH).with_escape(orchestrator::DEFAULT_ESCAPE_AFTER).with_exploration(explore)
                         }
                         PolicySite::Missing => return Err(ServiceError::invalid("agent", "sage-nav needs a policy checkpoint, and this process has none")),
                     };

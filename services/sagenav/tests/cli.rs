@@ -285,7 +285,7 @@ fn eval_paper_writes_four_tables_and_a_second_run_agrees() {
 /// `eval --paper --tables IV --policies DIR`: only Table IV's rows, each checkpoint looked
 /// up in DIR. The full network's (rows 4 and 7) is there and measured; the others are
 /// reported missing, with a train command that writes into DIR. `--ablations DIR` moves
-/// only Table IV there.
+/// only Table IV, and Table I's baseline (Table IV's ID 1), there.
 #[test]
 fn eval_paper_takes_its_checkpoints_from_policies_and_runs_only_the_tables_named() {
     let dir = std::env::temp_dir().join(format!("sagenav-paper-policies-{}", std::process::id()));
@@ -305,7 +305,7 @@ fn eval_paper_takes_its_checkpoints_from_policies_and_runs_only_the_tables_named
     assert_eq!(rows.len(), 7, "Table IV's seven rows and no others");
     for r in rows {
         assert_eq!(r["table"], "IV");
-        // Only the full row: w/o H-GP (row 4) is the same network trained without waypoints.
+        // Only row 7: row 4 (w/o H-GP) is a network of its own, trained without waypoints.
         let full_net = r["without"] == "";
         if full_net {
             assert_eq!(r["ours"]["episodes"], 2, "{r}");
