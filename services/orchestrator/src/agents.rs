@@ -124,6 +124,17 @@ pub struct SageNavAgent {
     explore: bool,
     /// This episode's poses and how often the agent has stood in each.
     visits: std::collections::HashMap<(i32, i32, u16, i16), u32>,
+    /// Never repeat a MoveAhead that had no effect ([`SageNavAgent::with_blocked_memory`]).
+    blocked_memory: bool,
+    /// This episode's cells and headings from which a MoveAhead had no effect.
+    blocked: std::collections::HashSet<(i32, i32, u16)>,
+    /// Where the last MoveAhead was taken from, until the next observation shows
+    /// whether it moved the agent.
+    moved_from: Option<(i32, i32, u16)>,
+    /// Never turn straight back ([`SageNavAgent::with_held_turns`]).
+    hold_turns: bool,
+    /// The action this episode's previous step took.
+    last: Option<usize>,
     seed: u64,
     rng: ChaCha8Rng,
     /// The episode's navigator and, for a local network, its recurrent state.
@@ -154,7 +165,7 @@ impl SageNavAgent {
 
     #[allow(clippy::too_many_arguments)]
     pub fn with_policy(net: PolicyHandle, encoder: Arc<dyn Embedder>, planner: Arc<dyn PlanSource>, timing: Timing, without: Without, noise: NoiseConfig, sample: bool, seed: u64) -> Self {
-        SageNavAgent { net, encoder, planner, timing, without, noise, sample, stop_gate: StopGate::Off, vetoed: 0, escape_after: 0, explore: false, visits: Default::default(), seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), graph_server: None, stages: None }
+        SageNavAgent { net, encoder, planner, timing, without, noise, sample, stop_gate: StopGate::Off, vetoed: 0, escape_after: 0, explore: false, visits: Default::default(), blocked_memory: false, blocked: Default::default(), moved_from: None, hold_turns: false, last: None, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), graph_server: None, stages: None }
     }
 
     /// Runs every episode's navigator with its exploration ([`Navigator::with_exploration`]).
@@ -184,6 +195,22 @@ impl SageNavAgent {
         self
     }
 
+    /// Remembers, per episode, each cell and heading from which a MoveAhead had no effect
+    /// and never takes MoveAhead there again: the policy's next choice among the other
+    /// actions is taken instead. The world is static, so that move would fail again.
+    pub fn with_blocked_memory(mut self, on: bool) -> Self {
+        self.blocked_memory = on;
+        self
+    }
+
+    /// Never undoes the previous step's turn: right after a RotateLeft the policy's
+    /// RotateRight is replaced by its next choice, and the other way round. A greedy
+    /// policy otherwise dithers between two headings, two steps at a time.
+    pub fn with_held_turns(mut self, on: bool) -> Self {
+        self.hold_turns = on;
+        self
+    }
+
     /// How many times the stop gate has turned a Done into another action.
     pub fn vetoed_dones(&self) -> u64 {
         self.vetoed
@@ -205,10 +232,48 @@ impl SageNavAgent {
 /// at a pose stood in more than this many times. Chosen on iTHOR val (README, *Results*).
 pub const DEFAULT_ESCAPE_AFTER: u32 = 3;
 
+/// Whether the CLI, `up` and `bench loop` keep the blocked-move memory
+/// ([`SageNavAgent::with_blocked_memory`]). Chosen on iTHOR val (README, *Results*).
+pub const DEFAULT_BLOCKED_MEMORY: bool = true;
+
+/// Whether the CLI, `up` and `bench loop` hold turns ([`SageNavAgent::with_held_turns`]).
+/// Chosen on iTHOR val, together with the blocked-move memory (README, *Results*).
+pub const DEFAULT_HOLD_TURNS: bool = true;
+
+/// Where a MoveAhead starts from: the cell and the heading (the pitch does not change it).
+fn move_key(p: &domain::Pose) -> (i32, i32, u16) {
+    let (i, j) = p.grid();
+    (i, j, p.yaw)
+}
+
 /// A grid pose as a key: the cell (0.25 m) and the heading.
 fn pose_key(p: &domain::Pose) -> (i32, i32, u16, i16) {
     let (i, j) = p.grid();
     (i, j, p.yaw, p.pitch)
+}
+
+const MOVE_AHEAD: usize = 0;
+const ROTATE_LEFT: usize = 1;
+const ROTATE_RIGHT: usize = 2;
+const _: () = assert!(matches!(Action::ALL[MOVE_AHEAD], Action::MoveAhead) && matches!(Action::ALL[ROTATE_LEFT], Action::RotateLeft) && matches!(Action::ALL[ROTATE_RIGHT], Action::RotateRight));
+
+/// The turn that would undo action `a`, if `a` is a turn.
+fn undo_of(a: usize) -> Option<usize> {
+    match a {
+        ROTATE_LEFT => Some(ROTATE_RIGHT),
+        ROTATE_RIGHT => Some(ROTATE_LEFT),
+        _ => None,
+    }
+}
+
+/// Removes action `a` from `probs` and rescales the rest to sum to one (left as it is
+/// if nothing else has any probability).
+fn forbid(probs: &mut [f32], a: usize) {
+    let rest: f32 = probs.iter().enumerate().filter(|&(i, _)| i != a).map(|(_, p)| p).sum();
+    if rest > 0.0 {
+        probs[a] = 0.0;
+        probs.iter_mut().for_each(|p| *p /= rest);
+    }
 }
 
 fn internal(e: impl std::fmt::Display) -> ServiceError {
@@ -226,11 +291,18 @@ impl Agent for SageNavAgent {
         self.episode = None;
         self.step_plans.clear();
         self.visits.clear();
+        self.blocked.clear();
+        self.moved_from = None;
+        self.last = None;
     }
     async fn act(&mut self, sim: &dyn Simulator, session: SessionId, episode: &Episode) -> Result<Action> {
         let t0 = Instant::now();
         let obs = sim.observe(session, ObserveOptions { resolution: 64, frame: false }).await?;
         let t1 = Instant::now();
+        let here = move_key(&obs.pose);
+        if self.moved_from.take() == Some(here) {
+            self.blocked.insert(here);
+        }
         if self.episode.is_none() {
             let seed = sim::fnv1a(episode.id.as_bytes());
             let mut nav = Navigator::new(self.encoder.clone(), episode.target, self.noise.clone(), seed, self.without, self.timing.clone())?.with_exploration(self.explore);
@@ -259,14 +331,11 @@ impl Agent for SageNavAgent {
         let trapped = self.escape_after > 0 && *stood > self.escape_after;
         let sample = self.sample || trapped;
         let u = sample.then(|| self.rng.random::<f32>());
-        let i = match (&mut self.net, state) {
+        let mut probs = match (&mut self.net, state) {
             (PolicyHandle::Local(net), Some(state)) => {
                 let out = net.step((&inputs.visual, &inputs.graph, &inputs.waypoint, inputs.memory), state, false).map_err(internal)?;
                 *state = out.state;
-                let probs = policy::probabilities(&out.logits).map_err(internal)?;
-                let choice = self.stop_gate.choose(&probs, &inputs.stop, u);
-                self.vetoed += choice.vetoed as u64;
-                choice.action
+                policy::probabilities(&out.logits).map_err(internal)?
             }
             (PolicyHandle::Remote(r), _) => {
                 // The action is chosen here from the server's probabilities, with this
@@ -275,12 +344,23 @@ impl Agent for SageNavAgent {
                 if probs.len() != Action::ALL.len() {
                     return Err(ServiceError::invalid("probabilities", format!("the policy server sent {} probabilities for {} actions", probs.len(), Action::ALL.len())));
                 }
-                let choice = self.stop_gate.choose(&probs, &inputs.stop, u);
-                self.vetoed += choice.vetoed as u64;
-                choice.action
+                probs
             }
             (PolicyHandle::Local(_), None) => return Err(internal("a local policy without its state")),
         };
+        if self.blocked_memory && self.blocked.contains(&here) {
+            forbid(&mut probs, MOVE_AHEAD);
+        }
+        if let Some(undo) = self.last.and_then(undo_of).filter(|_| self.hold_turns) {
+            forbid(&mut probs, undo);
+        }
+        let choice = self.stop_gate.choose(&probs, &inputs.stop, u);
+        self.vetoed += choice.vetoed as u64;
+        let i = choice.action;
+        self.last = Some(i);
+        if i == MOVE_AHEAD {
+            self.moved_from = Some(here);
+        }
         if let Some(stages) = &mut self.stages {
             let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1000.0;
             stages.push(StageTimes { observe_ms: ms(t0, t1), perceive_ms: ms(t1, t2), act_ms: ms(t2, Instant::now()) });

@@ -122,13 +122,35 @@ pub fn policy_bench(a: PolicyBenchArgs) -> anyhow::Result<()> {
         rows.push(row("inproc", b, lat));
     }
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build()?;
-    let grpc_rows: anyhow::Result<Vec<serde_json::Value>> = rt.block_on(async {
+    let grpc: anyhow::Result<(Vec<serde_json::Value>, serde_json::Value)> = rt.block_on(async {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
         let addr = listener.local_addr()?;
         let (tx, rx) = tokio::sync::oneshot::channel::<()>();
         let service = PolicyGrpc::new(net.clone(), String::new(), Duration::from_secs(600));
         let server = tokio::spawn(policy::grpc::serve(listener, service, async { let _ = rx.await; }));
         let mut client = pb::policy_client::PolicyClient::connect(format!("http://{addr}")).await?.max_decoding_message_size(policy::grpc::MAX_REQUEST_BYTES).max_encoding_message_size(policy::grpc::MAX_REQUEST_BYTES);
+        // What a call costs beyond the network: an empty round trip (Info), and
+        // encoding plus decoding one batch-1 request in memory.
+        let x = &inputs[0];
+        let one = pb::ActRequest { session_id: 1, input: Some(policy::grpc::input_to_wire(&x.0, &x.1, &x.2, x.3)), sample: false };
+        let mut empty = Vec::new();
+        let t0 = Instant::now();
+        while t0.elapsed().as_secs_f64() < a.seconds.min(1.0) || empty.len() < 5 {
+            let t = Instant::now();
+            client.info(pb::InfoRequest {}).await?;
+            empty.push(t.elapsed().as_secs_f64() * 1000.0);
+        }
+        let codec = measure(a.seconds.min(1.0), || {
+            let bytes = prost::Message::encode_to_vec(&one);
+            let back = <pb::ActRequest as prost::Message>::decode(bytes.as_slice())?;
+            anyhow::ensure!(back.session_id == one.session_id, "the request did not survive a round trip");
+            Ok(())
+        })?;
+        let overhead = json!({
+            "request_bytes": prost::Message::encoded_len(&one),
+            "empty_call_ms": { "p50": (pct(&mut empty, 0.5) * 1000.0).round() / 1000.0, "p99": (pct(&mut empty, 0.99) * 1000.0).round() / 1000.0 },
+            "encode_decode_ms": { "p50": (pct(&mut codec.clone(), 0.5) * 1000.0).round() / 1000.0 },
+        });
         let mut out = Vec::new();
         for &b in &a.batches {
             let mut ids = Vec::new();
@@ -163,13 +185,14 @@ pub fn policy_bench(a: PolicyBenchArgs) -> anyhow::Result<()> {
         }
         let _ = tx.send(());
         server.await??;
-        Ok(out)
+        Ok((out, overhead))
     });
-    rows.extend(grpc_rows?);
+    let (grpc_rows, overhead) = grpc?;
+    rows.extend(grpc_rows);
     if a.json {
-        println!("{}", serde_json::to_string(&json!({ "dimensions": dims, "results": rows }))?);
+        println!("{}", serde_json::to_string(&json!({ "dimensions": dims, "grpc_overhead": overhead, "results": rows }))?);
     } else {
-        println!("policy act: {}\n", dims);
+        println!("policy act: {dims}\ngRPC overhead: {overhead}\n");
         println!("| transport | batch | p50 ms | p99 ms | steps/s |\n|---|---|---|---|---|");
         for r in &rows {
             println!("| {} | {} | {} | {} | {} |", r["transport"].as_str().unwrap_or(""), r["batch"], r["p50_ms"], r["p99_ms"], r["steps_per_sec"]);

@@ -162,6 +162,15 @@ pub struct EvalArgs {
     /// deterministic). Breaks the greedy policy's cycles; 0: purely greedy.
     #[arg(long, default_value_t = orchestrator::DEFAULT_ESCAPE_AFTER)]
     pub escape_after: u32,
+    /// sage-nav: never repeat a MoveAhead from a cell and heading where one already had
+    /// no effect this episode (the policy's next choice is taken); `false` turns it off.
+    #[arg(long, default_value_t = orchestrator::DEFAULT_BLOCKED_MEMORY, action = clap::ArgAction::Set)]
+    pub blocked_memory: bool,
+    /// sage-nav: never turn straight back: right after a RotateLeft the policy's
+    /// RotateRight is replaced by its next choice, and the other way round; `false`
+    /// turns it off.
+    #[arg(long, default_value_t = orchestrator::DEFAULT_HOLD_TURNS, action = clap::ArgAction::Set)]
+    pub hold_turns: bool,
     /// sage-nav: the navigator's exploration (frontier waypoints once the plan has none
     /// left and the target is unseen; reached groups not planned again): `auto` (as the
     /// checkpoint was trained, its config's `explore`), `on` or `off`.
@@ -313,8 +322,14 @@ pub fn run_eval(a: &EvalArgs, progress: bool) -> anyhow::Result<orchestrator::Ev
                 // As escape_after: runs without it keep their identity.
                 provenance["explore"] = true.into();
             }
+            if a.blocked_memory {
+                provenance["blocked_memory"] = true.into();
+            }
+            if a.hold_turns {
+                provenance["hold_turns"] = true.into();
+            }
             let timing = orchestrator::Timing::Steps(a.plan_latency_steps);
-            let mut agent = SageNavAgent::with_policy(net, enc, planner, timing, without, noise_cfg, a.sample, seed).with_stop_gate(a.stop_gate).with_escape(a.escape_after).with_exploration(explore);
+            let mut agent = SageNavAgent::with_policy(net, enc, planner, timing, without, noise_cfg, a.sample, seed).with_stop_gate(a.stop_gate).with_escape(a.escape_after).with_blocked_memory(a.blocked_memory).with_held_turns(a.hold_turns).with_exploration(explore);
             if let Some(addr) = &a.remote.scene_graph_addr {
                 agent = agent.with_graph_server(orchestrator::remote::GraphServer::new(addr, deadline));
             }

@@ -125,3 +125,55 @@ async fn the_escape_breaks_a_greedy_cycle_and_stays_deterministic() {
     assert!(escaped.iter().any(|m| m.path_m > 0.0), "the draws at revisited poses moved it somewhere: {escaped:?}");
     assert_eq!(escaped, run(1).await, "seeded draws: the same episodes end the same way");
 }
+
+/// The shipped iTHOR checkpoint, greedy, repeats a MoveAhead that just failed and turns
+/// straight back after a turn. With the blocked-move memory and held turns it does
+/// neither, on the same episodes.
+#[tokio::test]
+async fn the_agent_neither_repeats_a_failed_move_nor_undoes_a_turn() {
+    use domain::Action;
+    use orchestrator::Agent;
+    use std::sync::Arc;
+    let sim = SimulatorService::default();
+    let enc: Arc<dyn scenegraph::Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
+    let planner = Arc::new(planner::Planner::new(None, enc.clone(), Arc::new(planner::LlmCache::memory()), planner::PlannerConfig::default()));
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/policy/ithor-full");
+    let net = Arc::new(policy::checkpoint::load(&dir, &candle::Device::Cpu).unwrap().policy);
+    let eps = stratified_subset(&load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), 12);
+    // (MoveAheads from a cell and heading where one had already failed, turns undone).
+    let count = |on: bool| {
+        let (sim, eps, net, enc, planner) = (&sim, &eps, net.clone(), enc.clone(), planner.clone());
+        async move {
+            let mut agent = orchestrator::SageNavAgent::new(net, enc, planner, orchestrator::Timing::default(), Default::default(), scenegraph::NoiseConfig::default_level(), false, DEFAULT_SEED)
+                .with_stop_gate(policy::StopGate::REACH)
+                .with_blocked_memory(on)
+                .with_held_turns(on);
+            let (mut repeats, mut undone) = (0, 0);
+            for ep in eps {
+                agent.reset(ep);
+                let mut task = orchestrator::Task::start(sim, ep.clone()).await.unwrap();
+                while !task.is_over() {
+                    let a = agent.act(sim, task.session(), ep).await.unwrap();
+                    task.step(a).await.unwrap();
+                }
+                let (_, actions, poses) = task.finish().await.unwrap();
+                let mut failed = std::collections::HashSet::new();
+                for (i, a) in actions.iter().enumerate() {
+                    let from = (poses[i].grid(), poses[i].yaw);
+                    if *a == Action::MoveAhead {
+                        repeats += failed.contains(&from) as u32;
+                        if poses[i + 1] == poses[i] {
+                            failed.insert(from);
+                        }
+                    }
+                    let undo = i > 0 && matches!((actions[i - 1], *a), (Action::RotateLeft, Action::RotateRight) | (Action::RotateRight, Action::RotateLeft));
+                    undone += undo as u32;
+                }
+            }
+            (repeats, undone)
+        }
+    };
+    let (repeats, undone) = count(false).await;
+    assert!(repeats > 0 && undone > 0, "without them the greedy policy does both: {repeats} repeated failed moves, {undone} turns undone");
+    assert_eq!(count(true).await, (0, 0), "with them, neither");
+}
