@@ -128,13 +128,10 @@ pub struct SageNavAgent {
     blocked_memory: bool,
     /// This episode's cells and headings from which a MoveAhead had no effect.
     blocked: std::collections::HashSet<(i32, i32, u16)>,
-    /// Where the last MoveAhead was taken from, until the next observation shows
-    /// whether it moved the agent.
-    moved_from: Option<(i32, i32, u16)>,
     /// Never turn straight back ([`SageNavAgent::with_held_turns`]).
     hold_turns: bool,
-    /// The action this episode's previous step took.
-    last: Option<usize>,
+    /// This episode's previous action and the cell and heading it was taken from.
+    last: Option<(usize, (i32, i32, u16))>,
     seed: u64,
     rng: ChaCha8Rng,
     /// The episode's navigator and, for a local network, its recurrent state.
@@ -165,7 +162,7 @@ impl SageNavAgent {
 
     #[allow(clippy::too_many_arguments)]
     pub fn with_policy(net: PolicyHandle, encoder: Arc<dyn Embedder>, planner: Arc<dyn PlanSource>, timing: Timing, without: Without, noise: NoiseConfig, sample: bool, seed: u64) -> Self {
-        SageNavAgent { net, encoder, planner, timing, without, noise, sample, stop_gate: StopGate::Off, vetoed: 0, escape_after: 0, explore: false, visits: Default::default(), blocked_memory: false, blocked: Default::default(), moved_from: None, hold_turns: false, last: None, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), graph_server: None, stages: None }
+        SageNavAgent { net, encoder, planner, timing, without, noise, sample, stop_gate: StopGate::Off, vetoed: 0, escape_after: 0, explore: false, visits: Default::default(), blocked_memory: false, blocked: Default::default(), hold_turns: false, last: None, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), graph_server: None, stages: None }
     }
 
     /// Runs every episode's navigator with its exploration ([`Navigator::with_exploration`]).
@@ -209,6 +206,13 @@ impl SageNavAgent {
     pub fn with_held_turns(mut self, on: bool) -> Self {
         self.hold_turns = on;
         self
+    }
+
+    /// The navigation `up`, `bench loop` and `eval`'s defaults use: the stop gate
+    /// [`StopGate::REACH`], the escape after [`DEFAULT_ESCAPE_AFTER`] visits, the
+    /// blocked-move memory and held turns as their defaults say.
+    pub fn with_default_navigation(self) -> Self {
+        self.with_stop_gate(StopGate::REACH).with_escape(DEFAULT_ESCAPE_AFTER).with_blocked_memory(DEFAULT_BLOCKED_MEMORY).with_held_turns(DEFAULT_HOLD_TURNS)
     }
 
     /// How many times the stop gate has turned a Done into another action.
@@ -292,7 +296,6 @@ impl Agent for SageNavAgent {
         self.step_plans.clear();
         self.visits.clear();
         self.blocked.clear();
-        self.moved_from = None;
         self.last = None;
     }
     async fn act(&mut self, sim: &dyn Simulator, session: SessionId, episode: &Episode) -> Result<Action> {
@@ -300,7 +303,8 @@ impl Agent for SageNavAgent {
         let obs = sim.observe(session, ObserveOptions { resolution: 64, frame: false }).await?;
         let t1 = Instant::now();
         let here = move_key(&obs.pose);
-        if self.moved_from.take() == Some(here) {
+        if self.last == Some((MOVE_AHEAD, here)) {
+            // The move left the agent where it was.
             self.blocked.insert(here);
         }
         if self.episode.is_none() {
@@ -351,16 +355,13 @@ impl Agent for SageNavAgent {
         if self.blocked_memory && self.blocked.contains(&here) {
             forbid(&mut probs, MOVE_AHEAD);
         }
-        if let Some(undo) = self.last.and_then(undo_of).filter(|_| self.hold_turns) {
+        if let Some(undo) = self.last.and_then(|(a, _)| undo_of(a)).filter(|_| self.hold_turns) {
             forbid(&mut probs, undo);
         }
         let choice = self.stop_gate.choose(&probs, &inputs.stop, u);
         self.vetoed += choice.vetoed as u64;
         let i = choice.action;
-        self.last = Some(i);
-        if i == MOVE_AHEAD {
-            self.moved_from = Some(here);
-        }
+        self.last = Some((i, here));
         if let Some(stages) = &mut self.stages {
             let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1000.0;
             stages.push(StageTimes { observe_ms: ms(t0, t1), perceive_ms: ms(t1, t2), act_ms: ms(t2, Instant::now()) });

@@ -48,7 +48,7 @@ pub fn loop_bench(a: LoopBenchArgs) -> anyhow::Result<()> {
         ("down", Arc::new(Down) as Arc<dyn PlanSource>),
     ] {
         eprintln!("bench loop: inproc, planner {name}, {} episodes", eps.len());
-        let agent = SageNavAgent::new(net.clone(), enc.clone(), planner.clone(), Timing::Async(PlanWorker::spawn(source)), net.config.without, NoiseConfig::default_level(), false, orchestrator::DEFAULT_SEED).with_stop_gate(policy::StopGate::REACH).with_escape(orchestrator::DEFAULT_ESCAPE_AFTER).with_blocked_memory(orchestrator::DEFAULT_BLOCKED_MEMORY).with_held_turns(orchestrator::DEFAULT_HOLD_TURNS).with_exploration(net.config.explore).with_stage_times();
+        let agent = SageNavAgent::new(net.clone(), enc.clone(), planner.clone(), Timing::Async(PlanWorker::spawn(source)), net.config.without, NoiseConfig::default_level(), false, orchestrator::DEFAULT_SEED).with_default_navigation().with_exploration(net.config.explore).with_stage_times();
         rows.push(run(&rt, &sim, agent, &eps, "inproc", name)?);
     }
     // Over loopback gRPC: the simulator, the scene graph (with perception), the planner
@@ -81,9 +81,7 @@ pub fn loop_bench(a: LoopBenchArgs) -> anyhow::Result<()> {
         let remote = RemotePlanner::connect(if name == "down" { format!("http://{dead}") } else { planner_addr.clone() }.as_str(), deadline)?;
         let source: Arc<dyn PlanSource> = if name == "slow" { Arc::new(Slow(remote, Duration::from_millis(a.slow_ms))) } else { Arc::new(remote) };
         let agent = SageNavAgent::with_policy(PolicyHandle::Remote(RemotePolicy::new(&policy_addr, deadline)), enc.clone(), planner.clone(), Timing::Async(PlanWorker::spawn(source)), net.config.without, NoiseConfig::default_level(), false, orchestrator::DEFAULT_SEED)
-            .with_stop_gate(policy::StopGate::REACH)
-            .with_escape(orchestrator::DEFAULT_ESCAPE_AFTER)
-            .with_blocked_memory(orchestrator::DEFAULT_BLOCKED_MEMORY).with_held_turns(orchestrator::DEFAULT_HOLD_TURNS)
+            .with_default_navigation()
             .with_exploration(net.config.explore)
             .with_graph_server(GraphServer::new(&graph_addr, deadline))
             .with_stage_times();

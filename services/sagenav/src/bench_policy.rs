@@ -140,7 +140,7 @@ pub fn policy_bench(a: PolicyBenchArgs) -> anyhow::Result<()> {
             client.info(pb::InfoRequest {}).await?;
             empty.push(t.elapsed().as_secs_f64() * 1000.0);
         }
-        let codec = measure(a.seconds.min(1.0), || {
+        let mut codec = measure(a.seconds.min(1.0), || {
             let bytes = prost::Message::encode_to_vec(&one);
             let back = <pb::ActRequest as prost::Message>::decode(bytes.as_slice())?;
             anyhow::ensure!(back.session_id == one.session_id, "the request did not survive a round trip");
@@ -149,7 +149,7 @@ pub fn policy_bench(a: PolicyBenchArgs) -> anyhow::Result<()> {
         let overhead = json!({
             "request_bytes": prost::Message::encoded_len(&one),
             "empty_call_ms": { "p50": (pct(&mut empty, 0.5) * 1000.0).round() / 1000.0, "p99": (pct(&mut empty, 0.99) * 1000.0).round() / 1000.0 },
-            "encode_decode_ms": { "p50": (pct(&mut codec.clone(), 0.5) * 1000.0).round() / 1000.0 },
+            "encode_decode_ms": { "p50": (pct(&mut codec, 0.5) * 1000.0).round() / 1000.0 },
         });
         let mut out = Vec::new();
         for &b in &a.batches {

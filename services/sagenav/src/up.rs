@@ -135,13 +135,13 @@ pub fn up(a: UpArgs) -> anyhow::Result<()> {
                     let seed = orchestrator::DEFAULT_SEED;
                     let without = policy::Without::default();
                     let agent = match &site {
-                        PolicySite::Local(net) => SageNavAgent::new(net.clone(), enc.clone(), p.clone(), timing, net.config.without, noise, false, seed).with_stop_gate(policy::StopGate::REACH).with_escape(orchestrator::DEFAULT_ESCAPE_AFTER).with_blocked_memory(orchestrator::DEFAULT_BLOCKED_MEMORY).with_held_turns(orchestrator::DEFAULT_HOLD_TURNS).with_exploration(explore),
+                        PolicySite::Local(net) => SageNavAgent::new(net.clone(), enc.clone(), p.clone(), timing, net.config.without, noise, false, seed).with_default_navigation().with_exploration(explore),
                         // One replica per episode (its recurrent state lives there), picked
                         // when the episode first acts. Refused now if none is up.
                         PolicySite::Remote(r) => {
                             r.resolve()?;
                             let handle = orchestrator::PolicyHandle::Remote(orchestrator::remote::RemotePolicy::balanced(r.clone(), deadline));
-                            SageNavAgent::with_policy(handle, enc.clone(), p.clone(), timing, without, noise, false, seed).with_stop_gate(policy::StopGate::REACH).with_escape(orchestrator::DEFAULT_ESCAPE_AFTER).with_blocked_memory(orchestrator::DEFAULT_BLOCKED_MEMORY).with_held_turns(orchestrator::DEFAULT_HOLD_TURNS).with_exploration(explore)
+                            SageNavAgent::with_policy(handle, enc.clone(), p.clone(), timing, without, noise, false, seed).with_default_navigation().with_exploration(explore)
                         }
                         PolicySite::Missing => return Err(ServiceError::invalid("agent", "sage-nav needs a policy checkpoint, and this process has none")),
                     };
