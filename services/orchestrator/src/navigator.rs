@@ -1,8 +1,10 @@
 //! The SAGE-Nav control loop's per-step perception and planning, shared by training and
 //! evaluation: detect → integrate into the scene graph built online → compact subgraph
 //! → the policy's inputs. Plans are asked for on the triggers of DESIGN §8 (episode
-//! start, waypoint reached, no progress for [`DEADLOCK_STEPS`], a drifted summary) and
-//! arrive by the episode's [`Timing`]; the step never waits for one.
+//! start, waypoint reached, no progress for [`DEADLOCK_STEPS`], a drifted summary), and
+//! when a plan that came back with no waypoint has a new place to plan for
+//! ([`Trigger::Grown`]). They arrive by the episode's [`Timing`]; the step never waits
+//! for one.
 //!
 //! The graph lives in this process ([`GraphHandle::Local`]) or on a scene-graph server
 //! ([`GraphHandle::Remote`], where perception runs too); everything after the subgraph
@@ -33,6 +35,11 @@ pub const FRONTIER_GIVEN_UP_M: f32 = 1.0;
 
 fn internal(e: impl std::fmt::Display) -> ServiceError {
     ServiceError::Internal(e.to_string())
+}
+
+/// The nodes of `sub` a plan can send the agent to: groups, rooms, and the target.
+fn places(sub: &Subgraph, target: Category) -> impl Iterator<Item = u64> + '_ {
+    sub.nodes.iter().filter(move |n| n.node.level != Level::Object || n.node.category == Some(target)).map(|n| n.node.id)
 }
 
 /// What the policy sees at one step.
@@ -102,6 +109,8 @@ pub struct Navigator {
     frontier: Option<Frontier>,
     given_up: Vec<[f32; 3]>,
     pending: Option<Pending>,
+    /// The places (groups, rooms, the target) of the subgraph the last plan was asked on.
+    asked_on: BTreeSet<u64>,
     /// Closest distance to the active waypoint so far, and steps since it last improved.
     best: f32,
     stalled: u32,
@@ -134,6 +143,7 @@ impl Navigator {
             frontier: None,
             given_up: Vec::new(),
             pending: None,
+            asked_on: BTreeSet::new(),
             best: f32::INFINITY,
             stalled: 0,
             history: Vec::new(),
@@ -320,6 +330,15 @@ impl Navigator {
             self.stalled = 0;
             return Some(Trigger::Reached);
         }
+        // A plan that came back empty is asked again as soon as the graph holds a place
+        // it was not asked on, not a deadlock window later. A failed plan is not: a
+        // planner that is down is asked once per window.
+        let empty = self.waypoints.is_empty() && self.pending.is_none() && self.history.last().is_some_and(|r| r.applied_at.is_some());
+        if empty && places(sub, self.target).any(|id| !self.asked_on.contains(&id)) {
+            self.best = f32::INFINITY;
+            self.stalled = 0;
+            return Some(Trigger::Grown);
+        }
         match self.waypoints.first() {
             Some((_, p, _)) if dist(p) < self.best - PROGRESS_M => {
                 self.best = dist(p);
@@ -338,6 +357,7 @@ impl Navigator {
 
     fn request(&mut self, trigger: Trigger, planner: &dyn PlanSource, subgraph: Subgraph, agent: [f32; 3]) {
         let id = self.history.len() as u32 + 1;
+        self.asked_on = places(&subgraph, self.target).collect();
         self.history.push(PlanRecord {
             id,
             trigger,

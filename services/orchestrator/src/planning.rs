@@ -138,6 +138,9 @@ pub enum Trigger {
     Deadlock,
     /// A summary the last plan wrote drifted from its cluster.
     Stale,
+    /// The last plan came back with no waypoint, and the graph now holds a place (a
+    /// group, a room or the target) it was not asked on.
+    Grown,
 }
 
 /// How plans reach the control loop; see the module docs.

@@ -255,3 +255,46 @@ async fn every_call_a_plan_made_is_counted_even_if_the_plan_is_never_used() {
         }
     }
 }
+
+/// A planner whose first plan comes back with no waypoint; its later plans are the
+/// real planner's.
+struct EmptyFirst {
+    inner: Arc<planner::Planner>,
+    calls: std::sync::atomic::AtomicU32,
+}
+
+impl PlanSource for EmptyFirst {
+    fn plan(&self, req: &planner::PlanRequest<'_>) -> Result<(planner::Plan, planner::Accounting), domain::ServiceError> {
+        let (mut p, a) = PlanSource::plan(self.inner.as_ref(), req)?;
+        if self.calls.fetch_add(1, std::sync::atomic::Ordering::SeqCst) == 0 {
+            p.waypoints.clear();
+            p.regions.clear();
+        }
+        Ok((p, a))
+    }
+}
+
+/// An empty plan is asked again once the graph holds a new place, not a deadlock window
+/// later; a plan with waypoints never triggers that.
+#[tokio::test]
+async fn an_empty_plan_is_asked_again_when_the_graph_gains_a_place() {
+    let s = setup();
+    let eps = stratified_subset(&load_episodes(s.sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), 3);
+    const K: u32 = 2;
+    let mut early = 0;
+    for ep in &eps {
+        let source = Arc::new(EmptyFirst { inner: s.planner.clone(), calls: Default::default() });
+        let mut agent = SageNavAgent::new(s.net.clone(), s.enc.clone(), source, Timing::Steps(K), Default::default(), scenegraph::NoiseConfig::default_level(), false, DEFAULT_SEED);
+        let r = evaluate(&s.sim, &mut agent, std::slice::from_ref(ep), options(Benchmark::Ithor), |_, _| {}).await.unwrap();
+        let plans = &r.traces[0].as_ref().unwrap().plans;
+        assert_eq!((plans[0].trigger, plans[0].waypoints, plans[0].applied_at), (Trigger::Start, 0, Some(K)), "{:?}", plans[0]);
+        for (before, p) in plans.iter().zip(&plans[1..]).filter(|(_, p)| p.trigger == Trigger::Grown) {
+            assert_eq!(before.waypoints, 0, "only an empty plan is asked again on a new place: {before:?} then {p:?}");
+            assert!(before.applied_at.is_some_and(|at| at <= p.requested_at), "{before:?} then {p:?}");
+        }
+        if plans.get(1).is_some_and(|p| p.trigger == Trigger::Grown && p.requested_at < orchestrator::navigator::DEADLOCK_STEPS) {
+            early += 1;
+        }
+    }
+    assert!(early > 0, "some episode re-planned on a new place before a deadlock window");
+}
