@@ -141,6 +141,10 @@ pub enum Trigger {
     /// The last plan came back with no waypoint, and the graph now holds a place (a
     /// group, a room or the target) it was not asked on.
     Grown,
+    /// The graph now holds an object of the target's category that the last plan was
+    /// not asked on: a plan puts a seen target first, so it is asked at once rather
+    /// than when the current waypoint is reached.
+    Sighted,
 }
 
 /// How plans reach the control loop; see the module docs.

@@ -298,3 +298,24 @@ async fn an_empty_plan_is_asked_again_when_the_graph_gains_a_place() {
     }
     assert!(early > 0, "some episode re-planned on a new place before a deadlock window");
 }
+
+/// A target the graph gains is planned for at once, not when the current waypoint is
+/// reached: the plan asked then heads to it.
+#[tokio::test]
+async fn a_newly_seen_target_is_planned_for_at_once() {
+    let s = setup();
+    const N: usize = 6;
+    let eps = stratified_subset(&load_episodes(s.sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), N);
+    let (_, traces) = run(&s, Timing::Steps(2), N).await;
+    let mut sighted = 0;
+    for (ep, t) in eps.iter().zip(&traces) {
+        for p in t.plans.iter().filter(|p| p.trigger == Trigger::Sighted) {
+            sighted += 1;
+            assert!(p.requested_at > 0, "{p:?}");
+            if p.applied_at.is_some() {
+                assert_eq!(p.planned.first().map(|w| w.0.as_str()), Some(ep.target.name()), "a plan asked on a sighting heads to the target: {p:?}");
+            }
+        }
+    }
+    assert!(sighted > 0, "some episode re-planned on a sighting");
+}
