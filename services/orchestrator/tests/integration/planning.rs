@@ -300,18 +300,25 @@ async fn an_empty_plan_is_asked_again_when_the_graph_gains_a_place() {
 }
 
 /// A target the graph gains is planned for at once, not when the current waypoint is
-/// reached: the plan asked then heads to it.
+/// reached: the plan asked then heads to it. Driven by the shipped iTHOR checkpoint,
+/// whose episodes walk between waypoints long enough to see targets on the way.
 #[tokio::test]
 async fn a_newly_seen_target_is_planned_for_at_once() {
     let s = setup();
-    const N: usize = 6;
-    let eps = stratified_subset(&load_episodes(s.sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), N);
-    let (_, traces) = run(&s, Timing::Steps(2), N).await;
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/policy/ithor-full");
+    let net = Arc::new(policy::checkpoint::load(&dir, &candle::Device::Cpu).unwrap().policy);
+    let eps = stratified_subset(&load_episodes(s.sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), 20);
+    let mut agent = SageNavAgent::new(net, s.enc.clone(), s.planner.clone(), Timing::Steps(2), Default::default(), scenegraph::NoiseConfig::default_level(), false, DEFAULT_SEED)
+        .with_stop_gate(policy::StopGate::REACH)
+        .with_blocked_memory(true)
+        .with_held_turns(true);
+    let r = evaluate(&s.sim, &mut agent, &eps, options(Benchmark::Ithor), |_, _| {}).await.unwrap();
     let mut sighted = 0;
-    for (ep, t) in eps.iter().zip(&traces) {
-        for p in t.plans.iter().filter(|p| p.trigger == Trigger::Sighted) {
+    for (ep, t) in eps.iter().zip(&r.traces) {
+        let plans = &t.as_ref().unwrap().plans;
+        for (i, p) in plans.iter().enumerate().filter(|(_, p)| p.trigger == Trigger::Sighted) {
             sighted += 1;
-            assert!(p.requested_at > 0, "{p:?}");
+            assert!(i > 0, "a sighting is news to an earlier plan: {p:?}");
             if p.applied_at.is_some() {
                 assert_eq!(p.planned.first().map(|w| w.0.as_str()), Some(ep.target.name()), "a plan asked on a sighting heads to the target: {p:?}");
             }
