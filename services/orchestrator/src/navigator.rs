@@ -340,9 +340,8 @@ impl Navigator {
             return Some(Trigger::Grown);
         }
         // A newly seen target is planned for at once (the plan puts it first).
-        let target = self.target;
-        let sighted = sub.nodes.iter().any(|n| n.node.level == Level::Object && n.node.category == Some(target) && !self.asked_on.contains(&n.node.id));
-        if sighted && self.pending.is_none() && !self.history.is_empty() {
+        let sighted = sub.nodes.iter().any(|n| n.node.level == Level::Object && n.node.category == Some(self.target) && !self.asked_on.contains(&n.node.id));
+        if sighted && self.pending.is_none() {
             self.best = f32::INFINITY;
             self.stalled = 0;
             return Some(Trigger::Sighted);

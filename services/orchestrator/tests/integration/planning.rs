@@ -316,9 +316,8 @@ async fn a_newly_seen_target_is_planned_for_at_once() {
     let mut sighted = 0;
     for (ep, t) in eps.iter().zip(&r.traces) {
         let plans = &t.as_ref().unwrap().plans;
-        for (i, p) in plans.iter().enumerate().filter(|(_, p)| p.trigger == Trigger::Sighted) {
+        for p in plans.iter().filter(|p| p.trigger == Trigger::Sighted) {
             sighted += 1;
-            assert!(i > 0, "a sighting is news to an earlier plan: {p:?}");
             if p.applied_at.is_some() {
                 assert_eq!(p.planned.first().map(|w| w.0.as_str()), Some(ep.target.name()), "a plan asked on a sighting heads to the target: {p:?}");
             }
