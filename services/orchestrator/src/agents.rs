@@ -117,6 +117,10 @@ pub struct SageNavAgent {
     stop_gate: StopGate,
     /// Done choices the gate turned into another action, over the agent's life.
     vetoed: u64,
+    /// Done taken unasked where this gate backs it ([`SageNavAgent::with_eager_stop`]).
+    eager_stop: Option<StopGate>,
+    /// Dones taken that way, over the agent's life.
+    eager: u64,
     /// Greedy, but an action drawn from the policy at a pose already stood in more than
     /// this many times this episode (0: never; [`SageNavAgent::with_escape`]).
     escape_after: u32,
@@ -162,7 +166,7 @@ impl SageNavAgent {
 
     #[allow(clippy::too_many_arguments)]
     pub fn with_policy(net: PolicyHandle, encoder: Arc<dyn Embedder>, planner: Arc<dyn PlanSource>, timing: Timing, without: Without, noise: NoiseConfig, sample: bool, seed: u64) -> Self {
-        SageNavAgent { net, encoder, planner, timing, without, noise, sample, stop_gate: StopGate::Off, vetoed: 0, escape_after: 0, explore: false, visits: Default::default(), blocked_memory: false, blocked: Default::default(), hold_turns: false, last: None, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), graph_server: None, stages: None }
+        SageNavAgent { net, encoder, planner, timing, without, noise, sample, stop_gate: StopGate::Off, vetoed: 0, eager_stop: None, eager: 0, escape_after: 0, explore: false, visits: Default::default(), blocked_memory: false, blocked: Default::default(), hold_turns: false, last: None, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), graph_server: None, stages: None }
     }
 
     /// Runs every episode's navigator with its exploration ([`Navigator::with_exploration`]).
@@ -181,6 +185,20 @@ impl SageNavAgent {
     pub fn with_stop_gate(mut self, gate: StopGate) -> Self {
         self.stop_gate = gate;
         self
+    }
+
+    /// Says Done as soon as `gate` backs it, whatever the policy chose. The policy's own
+    /// Done still goes through the stop gate; this only ends an episode the policy would
+    /// walk on in, with the target already seen within reach. [`StopGate::Off`] backs
+    /// every step, so it is refused here.
+    pub fn with_eager_stop(mut self, gate: Option<StopGate>) -> Self {
+        self.eager_stop = gate.filter(|g| *g != StopGate::Off);
+        self
+    }
+
+    /// How many Dones [`SageNavAgent::with_eager_stop`] took that the policy did not choose.
+    pub fn eager_dones(&self) -> u64 {
+        self.eager
     }
 
     /// Breaks the greedy policy's cycles: at a pose the agent has already stood in more
@@ -210,9 +228,9 @@ impl SageNavAgent {
 
     /// The navigation `up`, `bench loop` and `eval`'s defaults use: the stop gate
     /// [`StopGate::REACH`], the escape after [`DEFAULT_ESCAPE_AFTER`] visits, the
-    /// blocked-move memory and held turns as their defaults say.
+    /// blocked-move memory, held turns and the eager stop as their defaults say.
     pub fn with_default_navigation(self) -> Self {
-        self.with_stop_gate(StopGate::REACH).with_escape(DEFAULT_ESCAPE_AFTER).with_blocked_memory(DEFAULT_BLOCKED_MEMORY).with_held_turns(DEFAULT_HOLD_TURNS)
+        self.with_stop_gate(StopGate::REACH).with_escape(DEFAULT_ESCAPE_AFTER).with_blocked_memory(DEFAULT_BLOCKED_MEMORY).with_held_turns(DEFAULT_HOLD_TURNS).with_eager_stop(Some(DEFAULT_EAGER_STOP))
     }
 
     /// How many times the stop gate has turned a Done into another action.
@@ -243,6 +261,11 @@ pub const DEFAULT_BLOCKED_MEMORY: bool = true;
 /// Whether the CLI, `up` and `bench loop` hold turns ([`SageNavAgent::with_held_turns`]).
 /// Chosen on iTHOR val, together with the blocked-move memory (README, *Results*).
 pub const DEFAULT_HOLD_TURNS: bool = true;
+
+/// The eager stop the CLI, `up` and `bench loop` use ([`SageNavAgent::with_eager_stop`]):
+/// the stop gate's own test. Chosen on iTHOR val over 1.25–1.5 m and reach 0.3–0.7
+/// (README, *Results*).
+pub const DEFAULT_EAGER_STOP: StopGate = StopGate::REACH;
 
 /// Where a MoveAhead starts from: the cell and the heading (the pitch does not change it).
 fn move_key(p: &domain::Pose) -> (i32, i32, u16) {
@@ -360,7 +383,9 @@ impl Agent for SageNavAgent {
         }
         let choice = self.stop_gate.choose(&probs, &inputs.stop, u);
         self.vetoed += choice.vetoed as u64;
-        let i = choice.action;
+        let eager = choice.action != policy::stop::DONE && self.eager_stop.is_some_and(|g| g.allows_done(&inputs.stop));
+        self.eager += eager as u64;
+        let i = if eager { policy::stop::DONE } else { choice.action };
         self.last = Some((i, here));
         if let Some(stages) = &mut self.stages {
             let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1000.0;

@@ -184,6 +184,11 @@ pub struct EvalArgs {
     /// otherwise the best other action) or `off` (every Done, the paper's bare policy).
     #[arg(long, default_value = "reach", value_parser = policy::StopGate::parse)]
     pub stop_gate: policy::StopGate,
+    /// sage-nav: say Done, whatever the policy chose, as soon as the agent sees a
+    /// target-like detection this near (the stop gate's syntax: `reach[:v][@m]`, by
+    /// default the gate's own test); `off`: only the policy says Done.
+    #[arg(long, default_value = "reach", value_parser = policy::StopGate::parse)]
+    pub eager_stop: policy::StopGate,
     #[command(flatten)]
     pub planner: crate::plan_cmd::BackendArgs,
     #[command(flatten)]
@@ -328,8 +333,11 @@ pub fn run_eval(a: &EvalArgs, progress: bool) -> anyhow::Result<orchestrator::Ev
             if a.hold_turns {
                 provenance["hold_turns"] = true.into();
             }
+            if a.eager_stop != policy::StopGate::Off {
+                provenance["eager_stop"] = a.eager_stop.tag().into();
+            }
             let timing = orchestrator::Timing::Steps(a.plan_latency_steps);
-            let mut agent = SageNavAgent::with_policy(net, enc, planner, timing, without, noise_cfg, a.sample, seed).with_stop_gate(a.stop_gate).with_escape(a.escape_after).with_blocked_memory(a.blocked_memory).with_held_turns(a.hold_turns).with_exploration(explore);
+            let mut agent = SageNavAgent::with_policy(net, enc, planner, timing, without, noise_cfg, a.sample, seed).with_stop_gate(a.stop_gate).with_escape(a.escape_after).with_blocked_memory(a.blocked_memory).with_held_turns(a.hold_turns).with_eager_stop(Some(a.eager_stop)).with_exploration(explore);
             if let Some(addr) = &a.remote.scene_graph_addr {
                 agent = agent.with_graph_server(orchestrator::remote::GraphServer::new(addr, deadline));
             }

@@ -177,3 +177,39 @@ async fn the_agent_neither_repeats_a_failed_move_nor_undoes_a_turn() {
     assert!(repeats > 0 && undone > 0, "without them the greedy policy does both: {repeats} repeated failed moves, {undone} turns undone");
     assert_eq!(count(true).await, (0, 0), "with them, neither");
 }
+
+/// `with_eager_stop`: the shipped iTHOR checkpoint often walks on with the target in
+/// sight and within reach. Told to say Done there, the agent acts exactly as before up
+/// to that step and ends the episode at it, so no episode gets longer and some end sooner.
+#[tokio::test]
+async fn the_eager_stop_ends_an_episode_where_the_target_is_seen_within_reach() {
+    use std::sync::Arc;
+    let sim = SimulatorService::default();
+    let enc: Arc<dyn scenegraph::Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
+    let planner = Arc::new(planner::Planner::new(None, enc.clone(), Arc::new(planner::LlmCache::memory()), planner::PlannerConfig::default()));
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/policy/ithor-full");
+    let net = Arc::new(policy::checkpoint::load(&dir, &candle::Device::Cpu).unwrap().policy);
+    let eps = stratified_subset(&load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), 16);
+    let run = |eager: Option<policy::StopGate>| {
+        let (sim, eps, net, enc, planner) = (&sim, &eps, net.clone(), enc.clone(), planner.clone());
+        async move {
+            let mut agent = orchestrator::SageNavAgent::new(net, enc, planner, orchestrator::Timing::default(), Default::default(), scenegraph::NoiseConfig::default_level(), false, DEFAULT_SEED)
+                .with_default_navigation()
+                .with_eager_stop(eager);
+            let r = evaluate(sim, &mut agent, eps, options(Benchmark::Ithor), |_, _| {}).await.unwrap();
+            let steps: Vec<Vec<Option<u32>>> = r.traces.into_iter().map(|t| t.unwrap().step_plans).collect();
+            (steps, agent.eager_dones())
+        }
+    };
+    let (plain, none) = run(None).await;
+    assert_eq!(none, 0, "without the option the agent says Done only when the policy does");
+    assert_eq!(run(Some(policy::StopGate::Off)).await.1, 0, "`off` would back every step, so it is refused");
+    let (eager, dones) = run(Some(policy::StopGate::REACH)).await;
+    let mut shorter = 0;
+    for (i, (e, p)) in eager.iter().zip(&plain).enumerate() {
+        assert!(e.len() <= p.len() && p[..e.len()] == e[..], "episode {i}: the same steps up to the eager Done, none after it ({} vs {})", e.len(), p.len());
+        shorter += (e.len() < p.len()) as u64;
+    }
+    assert!(shorter > 0, "some episode ended sooner");
+    assert!(shorter <= dones && dones <= eps.len() as u64, "each sooner end is an eager Done: {shorter} sooner, {dones} eager");
+}
