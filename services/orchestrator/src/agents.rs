@@ -263,9 +263,10 @@ pub const DEFAULT_BLOCKED_MEMORY: bool = true;
 pub const DEFAULT_HOLD_TURNS: bool = true;
 
 /// The eager stop the CLI, `up` and `bench loop` use ([`SageNavAgent::with_eager_stop`]):
-/// the stop gate's own test. Chosen on iTHOR val over 1.25–1.5 m and reach 0.3–0.7
-/// (README, *Results*).
-pub const DEFAULT_EAGER_STOP: StopGate = StopGate::REACH;
+/// the stop gate's test, a grid step nearer than the gate's own 1.375 m. Chosen on iTHOR
+/// and RoboTHOR val over 1.0–1.5 m and reach 0.3–0.7 (README, *Results*): at 1.375 m it
+/// stops short of deep objects (a fridge) that the policy walks one step closer to.
+pub const DEFAULT_EAGER_STOP: StopGate = StopGate::Reach { min_reach: StopGate::DEFAULT_MIN_REACH, within_m: 1.25 };
 
 /// Where a MoveAhead starts from: the cell and the heading (the pitch does not change it).
 fn move_key(p: &domain::Pose) -> (i32, i32, u16) {

@@ -40,6 +40,13 @@ fn reach_m() -> f32 {
     REACH_M
 }
 
+/// [`StopGate::tag`], which [`StopGate::parse`] reads back (so a gate can be a CLI default).
+impl std::fmt::Display for StopGate {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.tag())
+    }
+}
+
 /// What the gate weighs at one step.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct StopEvidence {
@@ -75,7 +82,7 @@ impl StopGate {
     /// `@<metres, 0..1.5>`: `reach`, `reach:0.3`, `reach@1.25`, `reach:0.3@1.25`.
     pub fn parse(s: &str) -> Result<StopGate, String> {
         let s = s.trim();
-        let bad = || format!("--stop-gate: expected off or reach[:<min reach 0..1>][@<metres 0..{REACH_M}>], got {s:?}");
+        let bad = || format!("expected off or reach[:<min reach 0..1>][@<metres 0..{REACH_M}>], got {s:?}");
         if s == "off" {
             return Ok(StopGate::Off);
         }
@@ -240,12 +247,15 @@ mod tests {
     fn the_gate_parses_what_it_prints_and_names_the_flag_otherwise() {
         for s in ["off", "reach@1.375", "reach:0.3@1.375", "reach@1.25", "reach:0.3@1", "reach@1.5"] {
             assert_eq!(StopGate::parse(s).unwrap().tag(), s);
+            // Display prints the tag, so a gate can be a flag's default.
+            assert_eq!(StopGate::parse(&StopGate::parse(s).unwrap().to_string()).unwrap(), StopGate::parse(s).unwrap());
         }
         assert_eq!(StopGate::parse("reach").unwrap(), StopGate::REACH);
         assert_eq!(StopGate::parse("reach:0.5@1.375").unwrap(), StopGate::REACH);
         assert_eq!(StopGate::parse("reach:0.3").unwrap(), StopGate::Reach { min_reach: 0.3, within_m: 1.375 });
         for bad in ["on", "reach:", "reach:2", "reach:NaN", "reach@", "reach@2", "reach@-1", "reachy", "reach:0.3@x"] {
-            assert!(StopGate::parse(bad).unwrap_err().contains("--stop-gate"), "{bad}");
+            // clap puts the flag's name (--stop-gate, --eager-stop) before this.
+            assert!(StopGate::parse(bad).unwrap_err().starts_with("expected off or reach"), "{bad}");
         }
     }
 }

@@ -185,9 +185,9 @@ pub struct EvalArgs {
     #[arg(long, default_value = "reach", value_parser = policy::StopGate::parse)]
     pub stop_gate: policy::StopGate,
     /// sage-nav: say Done, whatever the policy chose, as soon as the agent sees a
-    /// target-like detection this near (the stop gate's syntax: `reach[:v][@m]`, by
-    /// default the gate's own test); `off`: only the policy says Done.
-    #[arg(long, default_value = "reach", value_parser = policy::StopGate::parse)]
+    /// target-like detection this near (the stop gate's syntax: `reach[:v][@m]`);
+    /// `off`: only the policy says Done.
+    #[arg(long, default_value_t = orchestrator::DEFAULT_EAGER_STOP, value_parser = policy::StopGate::parse)]
     pub eager_stop: policy::StopGate,
     #[command(flatten)]
     pub planner: crate::plan_cmd::BackendArgs,
