@@ -187,10 +187,10 @@ impl SageNavAgent {
         self
     }
 
-    /// Says Done as soon as `gate` backs it, whatever the policy chose. The policy's own
-    /// Done still goes through the stop gate; this only ends an episode the policy would
-    /// walk on in, with the target already seen within reach. [`StopGate::Off`] backs
-    /// every step, so it is refused here.
+    /// Says Done as soon as `gate` backs it, whatever the policy chose: the policy
+    /// sometimes walks on with the target already seen within reach. The policy's own
+    /// Done still goes through the stop gate. [`StopGate::Off`] would back every step,
+    /// so it is refused here (`None`: only the policy says Done).
     pub fn with_eager_stop(mut self, gate: Option<StopGate>) -> Self {
         self.eager_stop = gate.filter(|g| *g != StopGate::Off);
         self
