@@ -117,8 +117,9 @@ pub struct SageNavAgent {
     stop_gate: StopGate,
     /// Done choices the gate turned into another action, over the agent's life.
     vetoed: u64,
-    /// Done taken unasked where this gate backs it ([`SageNavAgent::with_eager_stop`]).
-    eager_stop: Option<StopGate>,
+    /// Done taken unasked where this gate backs it; never when [`StopGate::Off`]
+    /// ([`SageNavAgent::with_eager_stop`]).
+    eager_stop: StopGate,
     /// Dones taken that way, over the agent's life.
     eager: u64,
     /// Greedy, but an action drawn from the policy at a pose already stood in more than
@@ -166,7 +167,7 @@ impl SageNavAgent {
 
     #[allow(clippy::too_many_arguments)]
     pub fn with_policy(net: PolicyHandle, encoder: Arc<dyn Embedder>, planner: Arc<dyn PlanSource>, timing: Timing, without: Without, noise: NoiseConfig, sample: bool, seed: u64) -> Self {
-        SageNavAgent { net, encoder, planner, timing, without, noise, sample, stop_gate: StopGate::Off, vetoed: 0, eager_stop: None, eager: 0, escape_after: 0, explore: false, visits: Default::default(), blocked_memory: false, blocked: Default::default(), hold_turns: false, last: None, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), graph_server: None, stages: None }
+        SageNavAgent { net, encoder, planner, timing, without, noise, sample, stop_gate: StopGate::Off, vetoed: 0, eager_stop: StopGate::Off, eager: 0, escape_after: 0, explore: false, visits: Default::default(), blocked_memory: false, blocked: Default::default(), hold_turns: false, last: None, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), graph_server: None, stages: None }
     }
 
     /// Runs every episode's navigator with its exploration ([`Navigator::with_exploration`]).
@@ -189,10 +190,10 @@ impl SageNavAgent {
 
     /// Says Done as soon as `gate` backs it, whatever the policy chose: the policy
     /// sometimes walks on with the target already seen within reach. The policy's own
-    /// Done still goes through the stop gate. [`StopGate::Off`] would back every step,
-    /// so it is refused here (`None`: only the policy says Done).
-    pub fn with_eager_stop(mut self, gate: Option<StopGate>) -> Self {
-        self.eager_stop = gate.filter(|g| *g != StopGate::Off);
+    /// Done still goes through the stop gate. [`StopGate::Off`] (the default) turns it
+    /// off: only the policy says Done.
+    pub fn with_eager_stop(mut self, gate: StopGate) -> Self {
+        self.eager_stop = gate;
         self
     }
 
@@ -230,7 +231,7 @@ impl SageNavAgent {
     /// [`StopGate::REACH`], the escape after [`DEFAULT_ESCAPE_AFTER`] visits, the
     /// blocked-move memory, held turns and the eager stop as their defaults say.
     pub fn with_default_navigation(self) -> Self {
-        self.with_stop_gate(StopGate::REACH).with_escape(DEFAULT_ESCAPE_AFTER).with_blocked_memory(DEFAULT_BLOCKED_MEMORY).with_held_turns(DEFAULT_HOLD_TURNS).with_eager_stop(Some(DEFAULT_EAGER_STOP))
+        self.with_stop_gate(StopGate::REACH).with_escape(DEFAULT_ESCAPE_AFTER).with_blocked_memory(DEFAULT_BLOCKED_MEMORY).with_held_turns(DEFAULT_HOLD_TURNS).with_eager_stop(DEFAULT_EAGER_STOP)
     }
 
     /// How many times the stop gate has turned a Done into another action.
@@ -263,7 +264,7 @@ pub const DEFAULT_BLOCKED_MEMORY: bool = true;
 pub const DEFAULT_HOLD_TURNS: bool = true;
 
 /// The eager stop the CLI, `up` and `bench loop` use ([`SageNavAgent::with_eager_stop`]):
-/// the stop gate's test, a grid step nearer than the gate's own 1.375 m. Chosen on iTHOR
+/// the stop gate's test, half a grid step nearer than the gate's own 1.375 m. Chosen on iTHOR
 /// and RoboTHOR val over 1.0–1.5 m and reach 0.3–0.7 (README, *Results*): at 1.375 m it
 /// stops short of deep objects (a fridge) that the policy walks one step closer to.
 pub const DEFAULT_EAGER_STOP: StopGate = StopGate::Reach { min_reach: StopGate::DEFAULT_MIN_REACH, within_m: 1.25 };
@@ -384,7 +385,7 @@ impl Agent for SageNavAgent {
         }
         let choice = self.stop_gate.choose(&probs, &inputs.stop, u);
         self.vetoed += choice.vetoed as u64;
-        let eager = choice.action != policy::stop::DONE && self.eager_stop.is_some_and(|g| g.allows_done(&inputs.stop));
+        let eager = self.eager_stop != StopGate::Off && choice.action != policy::stop::DONE && self.eager_stop.allows_done(&inputs.stop);
         self.eager += eager as u64;
         let i = if eager { policy::stop::DONE } else { choice.action };
         self.last = Some((i, here));

@@ -337,7 +337,7 @@ pub fn run_eval(a: &EvalArgs, progress: bool) -> anyhow::Result<orchestrator::Ev
                 provenance["eager_stop"] = a.eager_stop.tag().into();
             }
             let timing = orchestrator::Timing::Steps(a.plan_latency_steps);
-            let mut agent = SageNavAgent::with_policy(net, enc, planner, timing, without, noise_cfg, a.sample, seed).with_stop_gate(a.stop_gate).with_escape(a.escape_after).with_blocked_memory(a.blocked_memory).with_held_turns(a.hold_turns).with_eager_stop(Some(a.eager_stop)).with_exploration(explore);
+            let mut agent = SageNavAgent::with_policy(net, enc, planner, timing, without, noise_cfg, a.sample, seed).with_stop_gate(a.stop_gate).with_escape(a.escape_after).with_blocked_memory(a.blocked_memory).with_held_turns(a.hold_turns).with_eager_stop(a.eager_stop).with_exploration(explore);
             if let Some(addr) = &a.remote.scene_graph_addr {
                 agent = agent.with_graph_server(orchestrator::remote::GraphServer::new(addr, deadline));
             }

@@ -137,8 +137,7 @@ async fn the_agent_neither_repeats_a_failed_move_nor_undoes_a_turn() {
     let sim = SimulatorService::default();
     let enc: Arc<dyn scenegraph::Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
     let planner = Arc::new(planner::Planner::new(None, enc.clone(), Arc::new(planner::LlmCache::memory()), planner::PlannerConfig::default()));
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/policy/ithor-full");
-    let net = Arc::new(policy::checkpoint::load(&dir, &candle::Device::Cpu).unwrap().policy);
+    let net = crate::shipped_ithor_policy();
     let eps = stratified_subset(&load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), 12);
     // (MoveAheads from a cell and heading where one had already failed, turns undone).
     let count = |on: bool| {
@@ -187,10 +186,9 @@ async fn the_eager_stop_ends_an_episode_where_the_target_is_seen_within_reach() 
     let sim = SimulatorService::default();
     let enc: Arc<dyn scenegraph::Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
     let planner = Arc::new(planner::Planner::new(None, enc.clone(), Arc::new(planner::LlmCache::memory()), planner::PlannerConfig::default()));
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/policy/ithor-full");
-    let net = Arc::new(policy::checkpoint::load(&dir, &candle::Device::Cpu).unwrap().policy);
+    let net = crate::shipped_ithor_policy();
     let eps = stratified_subset(&load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), 16);
-    let run = |eager: Option<policy::StopGate>| {
+    let run = |eager: policy::StopGate| {
         let (sim, eps, net, enc, planner) = (&sim, &eps, net.clone(), enc.clone(), planner.clone());
         async move {
             let mut agent = orchestrator::SageNavAgent::new(net, enc, planner, orchestrator::Timing::default(), Default::default(), scenegraph::NoiseConfig::default_level(), false, DEFAULT_SEED)
@@ -201,10 +199,9 @@ async fn the_eager_stop_ends_an_episode_where_the_target_is_seen_within_reach() 
             (steps, agent.eager_dones())
         }
     };
-    let (plain, none) = run(None).await;
-    assert_eq!(none, 0, "without the option the agent says Done only when the policy does");
-    assert_eq!(run(Some(policy::StopGate::Off)).await.1, 0, "`off` would back every step, so it is refused");
-    let (eager, dones) = run(Some(policy::StopGate::REACH)).await;
+    let (plain, none) = run(policy::StopGate::Off).await;
+    assert_eq!(none, 0, "off, the agent says Done only when the policy does");
+    let (eager, dones) = run(policy::StopGate::REACH).await;
     let mut shorter = 0;
     for (i, (e, p)) in eager.iter().zip(&plain).enumerate() {
         assert!(e.len() <= p.len() && p[..e.len()] == e[..], "episode {i}: the same steps up to the eager Done, none after it ({} vs {})", e.len(), p.len());

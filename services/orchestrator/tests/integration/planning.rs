@@ -305,8 +305,7 @@ async fn an_empty_plan_is_asked_again_when_the_graph_gains_a_place() {
 #[tokio::test]
 async fn a_newly_seen_target_is_planned_for_at_once() {
     let s = setup();
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/policy/ithor-full");
-    let net = Arc::new(policy::checkpoint::load(&dir, &candle::Device::Cpu).unwrap().policy);
+    let net = crate::shipped_ithor_policy();
     let eps = stratified_subset(&load_episodes(s.sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), 20);
     let mut agent = SageNavAgent::new(net, s.enc.clone(), s.planner.clone(), Timing::Steps(2), Default::default(), scenegraph::NoiseConfig::default_level(), false, DEFAULT_SEED)
         .with_stop_gate(policy::StopGate::REACH)
