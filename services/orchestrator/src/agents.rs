@@ -131,8 +131,8 @@ pub struct SageNavAgent {
     visits: std::collections::HashMap<(i32, i32, u16, i16), u32>,
     /// Never repeat a MoveAhead that had no effect ([`SageNavAgent::with_blocked_memory`]).
     blocked_memory: bool,
-    /// This episode's failed moves and the dead ends they close.
-    moves: MoveMemory,
+    /// This episode's cells and headings from which a MoveAhead had no effect.
+    blocked: std::collections::HashSet<(i32, i32, u16)>,
     /// Never turn straight back ([`SageNavAgent::with_held_turns`]).
     hold_turns: bool,
     /// This episode's previous action and the cell and heading it was taken from.
@@ -174,7 +174,7 @@ impl SageNavAgent {
 
     #[allow(clippy::too_many_arguments)]
     pub fn with_policy(net: PolicyHandle, encoder: Arc<dyn Embedder>, planner: Arc<dyn PlanSource>, timing: Timing, without: Without, noise: NoiseConfig, sample: bool, seed: u64) -> Self {
-        SageNavAgent { net, encoder, planner, timing, without, noise, sample, stop_gate: StopGate::Off, vetoed: 0, eager_stop: StopGate::Off, eager: 0, escape_after: 0, explore: false, visits: Default::default(), blocked_memory: false, moves: MoveMemory::default(), hold_turns: false, last: None, turn_cap: 0, stay: None, capped: 0, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), graph_server: None, stages: None }
+        SageNavAgent { net, encoder, planner, timing, without, noise, sample, stop_gate: StopGate::Off, vetoed: 0, eager_stop: StopGate::Off, eager: 0, escape_after: 0, explore: false, visits: Default::default(), blocked_memory: false, blocked: Default::default(), hold_turns: false, last: None, turn_cap: 0, stay: None, capped: 0, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), graph_server: None, stages: None }
     }
 
     /// Runs every episode's navigator with its exploration ([`Navigator::with_exploration`]).
@@ -226,16 +226,6 @@ impl SageNavAgent {
         self
     }
 
-    /// Fills in dead ends from the failed moves: a cell with at most one heading that is
-    /// not closed (a MoveAhead from it failed, or it leads into a dead end) is a dead end,
-    /// and the agent never moves into one: the policy's next choice is taken instead. A
-    /// pocket the agent has bumped around in is thus closed off, and the cells leading to
-    /// it one by one, so it leaves. Needs the blocked-move memory.
-    pub fn with_dead_ends(mut self, on: bool) -> Self {
-        self.moves.fill = on;
-        self
-    }
-
     /// Never undoes the previous step's turn: right after a RotateLeft the policy's
     /// RotateRight is replaced by its next choice, and the other way round. A greedy
     /// policy otherwise dithers between two headings, two steps at a time.
@@ -248,7 +238,7 @@ impl SageNavAgent {
     /// a cell, its turns are replaced by the policy's next choice, which moves it on,
     /// unless a MoveAhead from there is known to fail ([`SageNavAgent::with_blocked_memory`]).
     /// Seven turns of 45° have faced every heading; a greedy policy that has lost its way
-    /// otherwise spins in place until the step budget runs out. 0 (the default) turns it off.
+    /// otherwise spins in place until the step budget runs out. 0 turns it off.
     pub fn with_turn_cap(mut self, cap: u32) -> Self {
         self.turn_cap = cap;
         self
@@ -261,10 +251,9 @@ impl SageNavAgent {
 
     /// The navigation `up`, `bench loop` and `eval`'s defaults use: the stop gate
     /// [`StopGate::REACH`], the escape after [`DEFAULT_ESCAPE_AFTER`] visits, the
-    /// blocked-move memory, held turns, the eager stop, the turn cap and dead ends as their
-    /// defaults say.
+    /// blocked-move memory, held turns, the eager stop and the turn cap as their defaults say.
     pub fn with_default_navigation(self) -> Self {
-        self.with_stop_gate(StopGate::REACH).with_escape(DEFAULT_ESCAPE_AFTER).with_blocked_memory(DEFAULT_BLOCKED_MEMORY).with_held_turns(DEFAULT_HOLD_TURNS).with_eager_stop(DEFAULT_EAGER_STOP).with_turn_cap(DEFAULT_TURN_CAP).with_dead_ends(DEFAULT_DEAD_ENDS)
+        self.with_stop_gate(StopGate::REACH).with_escape(DEFAULT_ESCAPE_AFTER).with_blocked_memory(DEFAULT_BLOCKED_MEMORY).with_held_turns(DEFAULT_HOLD_TURNS).with_eager_stop(DEFAULT_EAGER_STOP).with_turn_cap(DEFAULT_TURN_CAP)
     }
 
     /// How many times the stop gate has turned a Done into another action.
@@ -302,58 +291,10 @@ pub const DEFAULT_HOLD_TURNS: bool = true;
 /// stops short of deep objects (a fridge) that the policy walks one step closer to.
 pub const DEFAULT_EAGER_STOP: StopGate = StopGate::Reach { min_reach: StopGate::DEFAULT_MIN_REACH, within_m: 1.25 };
 
-/// Whether the CLI, `up` and `bench loop` avoid dead ends ([`SageNavAgent::with_dead_ends`]).
-pub const DEFAULT_DEAD_ENDS: bool = false;
-
-/// The turn cap the CLI, `up` and `bench loop` use ([`SageNavAgent::with_turn_cap`]);
-/// 0: none.
-pub const DEFAULT_TURN_CAP: u32 = 0;
-
-/// The cell a MoveAhead from `cell` at heading `yaw` (degrees) leads to.
-fn ahead(cell: (i32, i32), yaw: u16) -> (i32, i32) {
-    let (di, dj) = sim::HEADING_DELTA[(yaw / 45) as usize % 8];
-    (cell.0 + di, cell.1 + dj)
-}
-
-/// What an episode's failed moves say about the grid: the cells and headings from which
-/// a MoveAhead had no effect and, when `fill` is on, the dead ends they close off.
-#[derive(Debug, Default)]
-struct MoveMemory {
-    fill: bool,
-    blocked: std::collections::HashSet<(i32, i32, u16)>,
-    /// Cells with at most one heading not [`MoveMemory::closed`].
-    dead: std::collections::HashSet<(i32, i32)>,
-}
-
-impl MoveMemory {
-    fn clear(&mut self) {
-        self.blocked.clear();
-        self.dead.clear();
-    }
-
-    /// A MoveAhead from `cell` at `yaw` had no effect; with `fill`, marks `cell` a dead
-    /// end if at most one of its headings is still open, and then its neighbours, whose
-    /// headings into it have just closed.
-    fn failed(&mut self, cell: (i32, i32), yaw: u16) {
-        self.blocked.insert((cell.0, cell.1, yaw));
-        if !self.fill {
-            return;
-        }
-        let mut todo = vec![cell];
-        while let Some(c) = todo.pop() {
-            if self.dead.contains(&c) || domain::YAWS.iter().filter(|&&y| !self.closed(c, y)).count() > 1 {
-                continue;
-            }
-            self.dead.insert(c);
-            todo.extend(domain::YAWS.iter().map(|&y| ahead(c, y)));
-        }
-    }
-
-    /// Whether a MoveAhead from `cell` at `yaw` is known to fail or to lead into a dead end.
-    fn closed(&self, cell: (i32, i32), yaw: u16) -> bool {
-        self.blocked.contains(&(cell.0, cell.1, yaw)) || self.dead.contains(&ahead(cell, yaw))
-    }
-}
+/// The turn cap the CLI, `up` and `bench loop` use ([`SageNavAgent::with_turn_cap`]):
+/// seven turns, by which every heading has been faced. Chosen on RoboTHOR val over 4–12
+/// and checked on iTHOR val (README, *Results*).
+pub const DEFAULT_TURN_CAP: u32 = 7;
 
 /// Where a MoveAhead starts from: the cell and the heading (the pitch does not change it).
 fn move_key(p: &domain::Pose) -> (i32, i32, u16) {
@@ -406,7 +347,7 @@ impl Agent for SageNavAgent {
         self.episode = None;
         self.step_plans.clear();
         self.visits.clear();
-        self.moves.clear();
+        self.blocked.clear();
         self.last = None;
         self.stay = None;
     }
@@ -417,7 +358,7 @@ impl Agent for SageNavAgent {
         let here = move_key(&obs.pose);
         if self.last == Some((MOVE_AHEAD, here)) {
             // The move left the agent where it was.
-            self.moves.failed((here.0, here.1), here.2);
+            self.blocked.insert(here);
         }
         if self.episode.is_none() {
             let seed = sim::fnv1a(episode.id.as_bytes());
@@ -464,19 +405,19 @@ impl Agent for SageNavAgent {
             }
             (PolicyHandle::Local(_), None) => return Err(internal("a local policy without its state")),
         };
-        let cell = (here.0, here.1);
-        let closed = self.moves.closed(cell, here.2);
-        if self.blocked_memory && closed {
+        let blocked = self.blocked.contains(&here);
+        if self.blocked_memory && blocked {
             forbid(&mut probs, MOVE_AHEAD);
         }
         if let Some(undo) = self.last.and_then(|(a, _)| undo_of(a)).filter(|_| self.hold_turns) {
             forbid(&mut probs, undo);
         }
+        let cell = (here.0, here.1);
         let stay = match self.stay {
             Some((c, turns)) if c == cell => turns,
             _ => 0,
         };
-        if self.turn_cap > 0 && stay >= self.turn_cap && !closed {
+        if self.turn_cap > 0 && stay >= self.turn_cap && !blocked {
             forbid(&mut probs, ROTATE_LEFT);
             forbid(&mut probs, ROTATE_RIGHT);
             self.capped += 1;
@@ -522,44 +463,5 @@ impl Agent for SageNavAgent {
     fn trace(&self) -> Option<Trace> {
         let plans = self.episode.as_ref().map(|(nav, _)| nav.history().to_vec()).unwrap_or_default();
         Some(Trace { plans, step_plans: self.step_plans.clone() })
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// Fails every MoveAhead from `cell` except those at the headings in `open`.
-    fn wall_in(m: &mut MoveMemory, cell: (i32, i32), open: &[u16]) {
-        for &y in domain::YAWS.iter().filter(|y| !open.contains(y)) {
-            m.failed(cell, y);
-        }
-    }
-
-    /// A pocket open only to the east (yaw 90 faces +x) at the end of a corridor running
-    /// east: the pocket is a dead end, then the corridor cell whose only other way leads
-    /// into it, and the cell past the corridor, with ways still untried, is not.
-    #[test]
-    fn dead_ends_fill_from_a_pocket_back_along_its_corridor() {
-        let mut m = MoveMemory { fill: true, ..Default::default() };
-        wall_in(&mut m, (1, 0), &[90, 270]);
-        assert!(m.dead.is_empty(), "the corridor has two ways open");
-        wall_in(&mut m, (0, 0), &[90, 0]);
-        assert!(m.dead.is_empty(), "the pocket still has two headings untried");
-        m.failed((0, 0), 0);
-        assert_eq!(m.dead, [(0, 0), (1, 0)].into_iter().collect(), "the pocket, then the corridor cell leading only into it");
-        assert!(m.closed((2, 0), 270), "from past the corridor, the way west leads into a dead end");
-        assert!(!m.closed((2, 0), 90) && !m.closed((2, 0), 0), "nothing else there is known");
-        assert!(m.closed((1, 0), 0) && !m.closed((1, 0), 90), "the way out of the corridor stays open");
-        m.clear();
-        assert!(m.dead.is_empty() && !m.closed((1, 0), 0));
-    }
-
-    #[test]
-    fn without_fill_only_the_failed_moves_are_closed() {
-        let mut m = MoveMemory::default();
-        wall_in(&mut m, (0, 0), &[90]);
-        assert!(m.dead.is_empty());
-        assert!(m.closed((0, 0), 0) && !m.closed((0, 0), 90) && !m.closed((1, 0), 270));
     }
 }

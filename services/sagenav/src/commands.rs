@@ -176,11 +176,6 @@ pub struct EvalArgs {
     /// the greedy policy spinning in place; 0: no cap.
     #[arg(long, default_value_t = orchestrator::DEFAULT_TURN_CAP)]
     pub turn_cap: u32,
-    /// sage-nav: never move into a dead end: a cell with at most one heading from which
-    /// a MoveAhead has not failed (or led into a dead end) this episode; `false` turns
-    /// it off. Works with the blocked-move memory.
-    #[arg(long, default_value_t = orchestrator::DEFAULT_DEAD_ENDS, action = clap::ArgAction::Set)]
-    pub dead_ends: bool,
     /// sage-nav: the navigator's exploration (frontier waypoints once the plan has none
     /// left and the target is unseen; reached groups not planned again): `auto` (as the
     /// checkpoint was trained, its config's `explore`), `on` or `off`.
@@ -346,14 +341,11 @@ pub fn run_eval(a: &EvalArgs, progress: bool) -> anyhow::Result<orchestrator::Ev
             if a.eager_stop != policy::StopGate::Off {
                 provenance["eager_stop"] = a.eager_stop.tag().into();
             }
-            if a.dead_ends {
-                provenance["dead_ends"] = true.into();
-            }
             if a.turn_cap > 0 {
                 provenance["turn_cap"] = a.turn_cap.into();
             }
             let timing = orchestrator::Timing::Steps(a.plan_latency_steps);
-            let mut agent = SageNavAgent::with_policy(net, enc, planner, timing, without, noise_cfg, a.sample, seed).with_stop_gate(a.stop_gate).with_escape(a.escape_after).with_blocked_memory(a.blocked_memory).with_held_turns(a.hold_turns).with_eager_stop(a.eager_stop).with_turn_cap(a.turn_cap).with_dead_ends(a.dead_ends).with_exploration(explore);
+            let mut agent = SageNavAgent::with_policy(net, enc, planner, timing, without, noise_cfg, a.sample, seed).with_stop_gate(a.stop_gate).with_escape(a.escape_after).with_blocked_memory(a.blocked_memory).with_held_turns(a.hold_turns).with_eager_stop(a.eager_stop).with_turn_cap(a.turn_cap).with_exploration(explore);
             if let Some(addr) = &a.remote.scene_graph_addr {
                 agent = agent.with_graph_server(orchestrator::remote::GraphServer::new(addr, deadline));
             }

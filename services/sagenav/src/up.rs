@@ -177,6 +177,9 @@ pub fn up(a: UpArgs) -> anyhow::Result<()> {
         provenance["hold_turns"] = true.into();
     }
     provenance["eager_stop"] = orchestrator::DEFAULT_EAGER_STOP.tag().into();
+    if orchestrator::DEFAULT_TURN_CAP > 0 {
+        provenance["turn_cap"] = orchestrator::DEFAULT_TURN_CAP.into();
+    }
     let remote_sim = a.remote.sim.as_deref().map(|s| orchestrator::balance::Replicas::new(s, "sim")).transpose()?;
     let runner = Runner::with_remote_sim(store, sim.clone(), remote_sim, factory, provenance);
     runner.check_agent(&a.agent, &backend)?;

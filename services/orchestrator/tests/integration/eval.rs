@@ -177,6 +177,61 @@ async fn the_agent_neither_repeats_a_failed_move_nor_undoes_a_turn() {
     assert_eq!(count(true).await, (0, 0), "with them, neither");
 }
 
+/// `with_turn_cap`: the shipped iTHOR checkpoint, greedy, sometimes turns in place past
+/// every heading. Capped at 7 turns in a stay at a cell, it turns there again only at a
+/// heading from which a MoveAhead has already failed.
+#[tokio::test]
+async fn the_turn_cap_moves_the_agent_on_after_it_has_faced_every_heading() {
+    use domain::Action;
+    use orchestrator::Agent;
+    use std::sync::Arc;
+    let sim = SimulatorService::default();
+    let enc: Arc<dyn scenegraph::Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
+    let planner = Arc::new(planner::Planner::new(None, enc.clone(), Arc::new(planner::LlmCache::memory()), planner::PlannerConfig::default()));
+    let net = crate::shipped_ithor_policy();
+    let eps = stratified_subset(&load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), 16);
+    const CAP: u32 = 7;
+    // (turns past the cap in a stay from a heading not known to be blocked, steps the cap ruled).
+    let count = |cap: u32| {
+        let (sim, eps, net, enc, planner) = (&sim, &eps, net.clone(), enc.clone(), planner.clone());
+        async move {
+            let mut agent = orchestrator::SageNavAgent::new(net, enc, planner, orchestrator::Timing::default(), Default::default(), scenegraph::NoiseConfig::default_level(), false, DEFAULT_SEED)
+                .with_default_navigation()
+                .with_turn_cap(cap);
+            let mut over = 0;
+            for ep in eps {
+                agent.reset(ep);
+                let mut task = orchestrator::Task::start(sim, ep.clone()).await.unwrap();
+                while !task.is_over() {
+                    let a = agent.act(sim, task.session(), ep).await.unwrap();
+                    task.step(a).await.unwrap();
+                }
+                let (_, actions, poses) = task.finish().await.unwrap();
+                let (mut failed, mut stay) = (std::collections::HashSet::new(), (poses[0].grid(), 0));
+                for (i, a) in actions.iter().enumerate() {
+                    let from = (poses[i].grid(), poses[i].yaw);
+                    if stay.0 != from.0 {
+                        stay = (from.0, 0);
+                    }
+                    if matches!(a, Action::RotateLeft | Action::RotateRight) {
+                        over += (stay.1 >= CAP && !failed.contains(&from)) as u32;
+                        stay.1 += 1;
+                    }
+                    if *a == Action::MoveAhead && poses[i + 1] == poses[i] {
+                        failed.insert(from);
+                    }
+                }
+            }
+            (over, agent.capped_turns())
+        }
+    };
+    let (over, capped) = count(0).await;
+    assert!(over > 0 && capped == 0, "uncapped, the greedy policy turns on past every heading: {over} such turns");
+    let (over, capped) = count(CAP).await;
+    assert_eq!(over, 0, "capped, it turns past the cap only where the move ahead failed");
+    assert!(capped > 0, "and the cap ruled some step");
+}
+
 /// `with_eager_stop`: the shipped iTHOR checkpoint often walks on with the target in
 /// sight and within reach. Told to say Done there, the agent acts exactly as before up
 /// to that step and ends the episode at it, so no episode gets longer and some end sooner.
