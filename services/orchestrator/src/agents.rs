@@ -428,7 +428,8 @@ impl Agent for SageNavAgent {
         self.eager += eager as u64;
         let i = if eager { policy::stop::DONE } else { choice.action };
         self.last = Some((i, here));
-        self.stay = Some((cell, stay + undo_of(i).is_some() as u32));
+        let turned = matches!(i, ROTATE_LEFT | ROTATE_RIGHT);
+        self.stay = Some((cell, stay + turned as u32));
         if let Some(stages) = &mut self.stages {
             let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1000.0;
             stages.push(StageTimes { observe_ms: ms(t0, t1), perceive_ms: ms(t1, t2), act_ms: ms(t2, Instant::now()) });
