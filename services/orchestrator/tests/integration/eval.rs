@@ -126,13 +126,29 @@ async fn the_escape_breaks_a_greedy_cycle_and_stays_deterministic() {
     assert_eq!(escaped, run(1).await, "seeded draws: the same episodes end the same way");
 }
 
+/// Runs `agent` through each episode's task and returns what it did: the actions and the
+/// pose before each of them, then the final one.
+async fn trajectories(sim: &SimulatorService, agent: &mut impl orchestrator::Agent, eps: &[domain::Episode]) -> Vec<(Vec<domain::Action>, Vec<domain::Pose>)> {
+    let mut out = Vec::new();
+    for ep in eps {
+        agent.reset(ep);
+        let mut task = orchestrator::Task::start(sim, ep.clone()).await.unwrap();
+        while !task.is_over() {
+            let a = agent.act(sim, task.session(), ep).await.unwrap();
+            task.step(a).await.unwrap();
+        }
+        let (_, actions, poses) = task.finish().await.unwrap();
+        out.push((actions, poses));
+    }
+    out
+}
+
 /// The shipped iTHOR checkpoint, greedy, repeats a MoveAhead that just failed and turns
 /// straight back after a turn. With the blocked-move memory and held turns it does
 /// neither, on the same episodes.
 #[tokio::test]
 async fn the_agent_neither_repeats_a_failed_move_nor_undoes_a_turn() {
     use domain::Action;
-    use orchestrator::Agent;
     use std::sync::Arc;
     let sim = SimulatorService::default();
     let enc: Arc<dyn scenegraph::Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
@@ -148,14 +164,7 @@ async fn the_agent_neither_repeats_a_failed_move_nor_undoes_a_turn() {
                 .with_blocked_memory(on)
                 .with_held_turns(on);
             let (mut repeats, mut undone) = (0, 0);
-            for ep in eps {
-                agent.reset(ep);
-                let mut task = orchestrator::Task::start(sim, ep.clone()).await.unwrap();
-                while !task.is_over() {
-                    let a = agent.act(sim, task.session(), ep).await.unwrap();
-                    task.step(a).await.unwrap();
-                }
-                let (_, actions, poses) = task.finish().await.unwrap();
+            for (actions, poses) in trajectories(sim, &mut agent, eps).await {
                 let mut failed = std::collections::HashSet::new();
                 for (i, a) in actions.iter().enumerate() {
                     let from = (poses[i].grid(), poses[i].yaw);
@@ -183,7 +192,6 @@ async fn the_agent_neither_repeats_a_failed_move_nor_undoes_a_turn() {
 #[tokio::test]
 async fn the_turn_cap_moves_the_agent_on_after_it_has_faced_every_heading() {
     use domain::Action;
-    use orchestrator::Agent;
     use std::sync::Arc;
     let sim = SimulatorService::default();
     let enc: Arc<dyn scenegraph::Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
@@ -199,14 +207,7 @@ async fn the_turn_cap_moves_the_agent_on_after_it_has_faced_every_heading() {
                 .with_default_navigation()
                 .with_turn_cap(cap);
             let mut over = 0;
-            for ep in eps {
-                agent.reset(ep);
-                let mut task = orchestrator::Task::start(sim, ep.clone()).await.unwrap();
-                while !task.is_over() {
-                    let a = agent.act(sim, task.session(), ep).await.unwrap();
-                    task.step(a).await.unwrap();
-                }
-                let (_, actions, poses) = task.finish().await.unwrap();
+            for (actions, poses) in trajectories(sim, &mut agent, eps).await {
                 let (mut failed, mut stay) = (std::collections::HashSet::new(), (poses[0].grid(), 0));
                 for (i, a) in actions.iter().enumerate() {
                     let from = (poses[i].grid(), poses[i].yaw);
