@@ -30,8 +30,14 @@ pub const DEADLOCK_STEPS: u32 = 20;
 pub const PROGRESS_M: f32 = 0.25;
 /// A frontier waypoint is at least this far (metres) from the agent when chosen.
 pub const FRONTIER_MIN_M: f32 = 2.0;
-/// Frontiers this close (metres) to one given up on are not chosen again.
+/// Frontiers this close (metres) to one given up on are not chosen again; so are a
+/// plan's waypoints this close to one given up on ([`Navigator::with_waypoint_give_up`]).
 pub const FRONTIER_GIVEN_UP_M: f32 = 1.0;
+
+/// Distance on the floor (x, z) between two positions.
+fn floor_distance(a: [f32; 3], b: [f32; 3]) -> f32 {
+    ((a[0] - b[0]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
 
 fn internal(e: impl std::fmt::Display) -> ServiceError {
     ServiceError::Internal(e.to_string())
@@ -81,6 +87,17 @@ struct Frontier {
     stalled: u32,
 }
 
+/// One of the active plan's waypoints.
+#[derive(Debug, Clone)]
+struct Waypoint {
+    embedding: Vec<f32>,
+    at: [f32; 3],
+    /// The group it grounds, for a region's waypoint.
+    group: Option<u64>,
+    /// Whether it is a seen target's (never given up on).
+    target: bool,
+}
+
 /// Where the episode's scene graph is built.
 pub enum GraphHandle {
     /// In this process: the detector and the graph.
@@ -98,10 +115,12 @@ pub struct Navigator {
     without: Without,
     timing: Timing,
     step: u32,
-    /// The active plan's id and its remaining waypoints (embedding, position, the group
-    /// it grounds).
+    /// The active plan's id and its remaining waypoints.
     active: Option<u32>,
-    waypoints: Vec<(Vec<f32>, [f32; 3], Option<u64>)>,
+    waypoints: Vec<Waypoint>,
+    /// [`Navigator::with_waypoint_give_up`], and the waypoints given up on.
+    give_up: bool,
+    given_up_waypoints: Vec<[f32; 3]>,
     /// [`Navigator::with_exploration`]: groups whose waypoint was reached, and the
     /// frontier being explored (with its own progress count) and those given up on.
     explore: bool,
@@ -138,6 +157,8 @@ impl Navigator {
             step: 0,
             active: None,
             waypoints: Vec::new(),
+            give_up: false,
+            given_up_waypoints: Vec::new(),
             explore: false,
             visited: BTreeSet::new(),
             frontier: None,
@@ -173,6 +194,19 @@ impl Navigator {
         self
     }
 
+    /// Gives up on a waypoint that brings no progress: once [`DEADLOCK_STEPS`] pass
+    /// without the agent coming [`PROGRESS_M`] closer to the active waypoint, that
+    /// waypoint is dropped and remembered, the next one (or the exploration's frontier)
+    /// takes over, and later plans' waypoints within [`FRONTIER_GIVEN_UP_M`] of it are
+    /// left out. A plan that keeps the same first waypoint (within that distance) keeps
+    /// its progress count, so replanning on a stale summary does not hide a deadlock. A
+    /// seen target's waypoint is never given up. Without it a waypoint behind a wall
+    /// holds the agent in a pocket: every replan names it again and restarts the count.
+    pub fn with_waypoint_give_up(mut self, on: bool) -> Self {
+        self.give_up = on;
+        self
+    }
+
     /// The target's embedding.
     pub fn goal(&self) -> Arc<[f32]> {
         self.q.clone()
@@ -200,7 +234,7 @@ impl Navigator {
         if self.without.hgp {
             return None;
         }
-        self.waypoints.first().map(|(_, p, _)| *p).or(self.frontier.map(|f| f.at))
+        self.waypoints.first().map(|w| w.at).or(self.frontier.map(|f| f.at))
     }
 
     /// Every plan asked for so far.
@@ -244,7 +278,7 @@ impl Navigator {
         }
         let waypoint = match (self.waypoints.first(), self.frontier) {
             _ if self.without.hgp => WaypointInput::target_only(&self.q),
-            (Some((e, p, _)), _) => WaypointInput::new(e, pose, *p),
+            (Some(w), _) => WaypointInput::new(&w.embedding, pose, w.at),
             (None, Some(f)) => WaypointInput::new(&self.q, pose, f.at),
             (None, None) => WaypointInput::target_only(&self.q),
         };
@@ -318,10 +352,10 @@ impl Navigator {
         let dist = |p: &[f32; 3]| ((p[0] - here[0]).powi(2) + (p[2] - here[2]).powi(2)).sqrt();
         let before = self.waypoints.len();
         let (explore, visited) = (self.explore, &mut self.visited);
-        self.waypoints.retain(|(_, p, group)| {
-            let keep = dist(p) > WAYPOINT_REACHED_M;
+        self.waypoints.retain(|w| {
+            let keep = dist(&w.at) > WAYPOINT_REACHED_M;
             if !keep && explore {
-                visited.extend(*group);
+                visited.extend(w.group);
             }
             keep
         });
@@ -347,8 +381,8 @@ impl Navigator {
             return Some(Trigger::Sighted);
         }
         match self.waypoints.first() {
-            Some((_, p, _)) if dist(p) < self.best - PROGRESS_M => {
-                self.best = dist(p);
+            Some(w) if dist(&w.at) < self.best - PROGRESS_M => {
+                self.best = dist(&w.at);
                 self.stalled = 0;
             }
             _ => self.stalled += 1,
@@ -356,6 +390,10 @@ impl Navigator {
         if self.stalled >= DEADLOCK_STEPS {
             self.best = f32::INFINITY;
             self.stalled = 0;
+            if self.give_up && self.waypoints.first().is_some_and(|w| !w.target) {
+                let w = self.waypoints.remove(0);
+                self.given_up_waypoints.push(w.at);
+            }
             return Some(Trigger::Deadlock);
         }
         let stale = sub.nodes.iter().any(|n| n.node.level != Level::Object && n.node.summary.is_some() && n.node.summary_stale);
@@ -437,18 +475,23 @@ impl Navigator {
                 // The waypoints are a seen target's (if any), then one per region in order.
                 let first_region = plan.waypoints.len().saturating_sub(plan.regions.len());
                 let group = |i: usize| i.checked_sub(first_region).and_then(|r| plan.regions.get(r).copied().flatten());
+                let given_up = |w: &planner::Waypoint, target: bool| !target && self.given_up_waypoints.iter().any(|&g| floor_distance(g, w.position) < FRONTIER_GIVEN_UP_M);
+                let before = self.waypoints.first().map(|w| w.at);
                 self.waypoints = plan
                     .waypoints
                     .iter()
                     .enumerate()
-                    .filter(|(_, w)| !(self.without.unseen && w.is_virtual))
-                    .map(|(i, w)| (if w.is_virtual { self.q.to_vec() } else { emb(w.node).unwrap_or_else(|| self.q.to_vec()) }, w.position, group(i)))
+                    .filter(|(i, w)| !(self.without.unseen && w.is_virtual) && !given_up(w, *i < first_region))
+                    .map(|(i, w)| Waypoint { embedding: if w.is_virtual { self.q.to_vec() } else { emb(w.node).unwrap_or_else(|| self.q.to_vec()) }, at: w.position, group: group(i), target: i < first_region })
                     .collect();
+                let kept = self.give_up && before.zip(self.waypoints.first().map(|w| w.at)).is_some_and(|(a, b)| floor_distance(a, b) < FRONTIER_GIVEN_UP_M);
                 rec.waypoints = self.waypoints.len();
                 rec.planned = plan.waypoints.iter().filter(|w| !(self.without.unseen && w.is_virtual)).map(|w| (w.label.clone(), w.position)).collect();
                 self.active = Some(id);
-                self.best = f32::INFINITY;
-                self.stalled = 0;
+                if !kept {
+                    self.best = f32::INFINITY;
+                    self.stalled = 0;
+                }
             }
         }
     }

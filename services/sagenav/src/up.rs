@@ -180,6 +180,9 @@ pub fn up(a: UpArgs) -> anyhow::Result<()> {
     if orchestrator::DEFAULT_TURN_CAP > 0 {
         provenance["turn_cap"] = orchestrator::DEFAULT_TURN_CAP.into();
     }
+    if orchestrator::DEFAULT_WAYPOINT_GIVE_UP {
+        provenance["give_up_waypoints"] = true.into();
+    }
     let remote_sim = a.remote.sim.as_deref().map(|s| orchestrator::balance::Replicas::new(s, "sim")).transpose()?;
     let runner = Runner::with_remote_sim(store, sim.clone(), remote_sim, factory, provenance);
     runner.check_agent(&a.agent, &backend)?;

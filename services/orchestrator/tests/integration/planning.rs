@@ -324,3 +324,60 @@ async fn a_newly_seen_target_is_planned_for_at_once() {
     }
     assert!(sighted > 0, "some episode re-planned on a sighting");
 }
+
+/// A planner that names one place in every plan, as each replan names a waypoint that
+/// lies behind a wall.
+struct Pinned {
+    inner: Arc<planner::Planner>,
+    at: [f32; 3],
+}
+
+impl PlanSource for Pinned {
+    fn plan(&self, req: &planner::PlanRequest<'_>) -> Result<(planner::Plan, planner::Accounting), domain::ServiceError> {
+        let (mut p, a) = PlanSource::plan(self.inner.as_ref(), req)?;
+        p.waypoints = vec![planner::Waypoint { node: None, position: self.at, label: "pinned".into(), is_virtual: true }];
+        p.regions = vec![None];
+        Ok((p, a))
+    }
+}
+
+/// An agent that comes no closer to its waypoint for a deadlock window gives that
+/// waypoint up, and the plans asked afterwards, which name it again, leave it out;
+/// without the give-up it keeps the waypoint for good. The agent stands still, 3 m
+/// from the waypoint, so no step brings progress.
+#[tokio::test]
+async fn a_waypoint_that_brings_no_progress_is_given_up_and_not_planned_again() {
+    use domain::Simulator;
+    use orchestrator::navigator::{Navigator, DEADLOCK_STEPS};
+    let s = setup();
+    let ep = load_episodes(s.sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap().remove(0);
+    let session = s.sim.open(&ep.scene, ep.start).await.unwrap();
+    let obs = s.sim.observe(session, domain::ObserveOptions { resolution: 64, frame: false }).await.unwrap();
+    let at = [obs.pose.x + 3.0, 0.0, obs.pose.z];
+    let source = Pinned { inner: s.planner.clone(), at };
+    let steps = 4 * DEADLOCK_STEPS as usize;
+    for give_up in [false, true] {
+        let mut nav = Navigator::new(s.enc.clone(), ep.target, scenegraph::NoiseConfig::off(), 0, Default::default(), Timing::Steps(0)).unwrap().with_waypoint_give_up(give_up);
+        let held: Vec<bool> = (0..steps)
+            .map(|_| {
+                nav.perceive(&source, &obs.features, &obs.pose).unwrap();
+                nav.waypoint() == Some(at)
+            })
+            .collect();
+        let plans = nav.history();
+        if !give_up {
+            assert!(held.iter().all(|&h| h), "without the give-up the waypoint is kept: {held:?}");
+            continue;
+        }
+        // Applied at step 0, its progress measured from step 1: it goes a deadlock window
+        // later at the earliest (another trigger, a sighting say, restarts the count).
+        let gone = held.iter().position(|&h| !h).expect("the waypoint is given up");
+        assert!(gone > DEADLOCK_STEPS as usize && held[gone..].iter().all(|&h| !h), "held, then given up for good: {held:?}");
+        let after: Vec<_> = plans.iter().filter(|p| p.requested_at >= gone as u32).collect();
+        assert!(after.len() >= 2 && after[0].trigger == Trigger::Deadlock, "{plans:?}");
+        for p in after {
+            assert_eq!((p.planned.len(), p.waypoints), (1, 0), "a later plan names the waypoint and it is left out: {p:?}");
+        }
+    }
+    s.sim.close(session).await.unwrap();
+}
