@@ -302,7 +302,7 @@ impl Navigator {
             self.frontier = None;
             return;
         }
-        let dist = |p: [f32; 3]| ((p[0] - pose.x).powi(2) + (p[2] - pose.z).powi(2)).sqrt();
+        let dist = |p: [f32; 3]| floor_distance(p, [pose.x, 0.0, pose.z]);
         if let Some(f) = &mut self.frontier {
             let d = dist(f.at);
             if d <= WAYPOINT_REACHED_M || !self.memory.is_frontier(f.at[0], f.at[2]) {
@@ -319,7 +319,7 @@ impl Navigator {
         }
         if self.frontier.is_none() {
             let given_up = &self.given_up;
-            let skip = |x: f32, z: f32| given_up.iter().any(|g| ((g[0] - x).powi(2) + (g[2] - z).powi(2)).sqrt() < FRONTIER_GIVEN_UP_M);
+            let skip = |x: f32, z: f32| given_up.iter().any(|&g| floor_distance(g, [x, 0.0, z]) < FRONTIER_GIVEN_UP_M);
             self.frontier = self.memory.frontier(pose, FRONTIER_MIN_M, skip).map(|(x, z)| {
                 let at = [x, 0.0, z];
                 Frontier { at, best: dist(at), stalled: 0 }
@@ -349,7 +349,7 @@ impl Navigator {
         if self.step == 0 {
             return Some(Trigger::Start);
         }
-        let dist = |p: &[f32; 3]| ((p[0] - here[0]).powi(2) + (p[2] - here[2]).powi(2)).sqrt();
+        let dist = |p: &[f32; 3]| floor_distance(*p, here);
         let before = self.waypoints.len();
         let (explore, visited) = (self.explore, &mut self.visited);
         self.waypoints.retain(|w| {
