@@ -142,6 +142,8 @@ pub struct SageNavAgent {
     turn_cap: u32,
     /// Run each episode's navigator with [`Navigator::with_waypoint_give_up`].
     give_up_waypoints: bool,
+    /// Run each episode's navigator with [`Navigator::with_retry`].
+    retry_given_up: bool,
     /// The cell the agent has stood in since its last move, and the turns taken there.
     stay: Option<((i32, i32), u32)>,
     /// Steps at which the cap forbade turning, over the agent's life.
@@ -176,7 +178,7 @@ impl SageNavAgent {
 
     #[allow(clippy::too_many_arguments)]
     pub fn with_policy(net: PolicyHandle, encoder: Arc<dyn Embedder>, planner: Arc<dyn PlanSource>, timing: Timing, without: Without, noise: NoiseConfig, sample: bool, seed: u64) -> Self {
-        SageNavAgent { net, encoder, planner, timing, without, noise, sample, stop_gate: StopGate::Off, vetoed: 0, eager_stop: StopGate::Off, eager: 0, escape_after: 0, explore: false, visits: Default::default(), blocked_memory: false, blocked: Default::default(), hold_turns: false, last: None, turn_cap: 0, give_up_waypoints: false, stay: None, capped: 0, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), graph_server: None, stages: None }
+        SageNavAgent { net, encoder, planner, timing, without, noise, sample, stop_gate: StopGate::Off, vetoed: 0, eager_stop: StopGate::Off, eager: 0, escape_after: 0, explore: false, visits: Default::default(), blocked_memory: false, blocked: Default::default(), hold_turns: false, last: None, turn_cap: 0, give_up_waypoints: false, retry_given_up: false, stay: None, capped: 0, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), graph_server: None, stages: None }
     }
 
     /// Runs every episode's navigator with its exploration ([`Navigator::with_exploration`]).
@@ -252,6 +254,12 @@ impl SageNavAgent {
         self
     }
 
+    /// Tries given-up places again once nothing is left ([`Navigator::with_retry`]).
+    pub fn with_retry_given_up(mut self, on: bool) -> Self {
+        self.retry_given_up = on;
+        self
+    }
+
     /// How many steps [`SageNavAgent::with_turn_cap`] has forbidden turning at.
     pub fn capped_turns(&self) -> u64 {
         self.capped
@@ -259,10 +267,10 @@ impl SageNavAgent {
 
     /// The navigation `up`, `bench loop` and `eval`'s defaults use: the stop gate
     /// [`StopGate::REACH`], the escape after [`DEFAULT_ESCAPE_AFTER`] visits, the
-    /// blocked-move memory, held turns, the eager stop, the turn cap and the waypoint
-    /// give-up as their defaults say.
+    /// blocked-move memory, held turns, the eager stop, the turn cap, the waypoint
+    /// give-up and the retry of what was given up as their defaults say.
     pub fn with_default_navigation(self) -> Self {
-        self.with_stop_gate(StopGate::REACH).with_escape(DEFAULT_ESCAPE_AFTER).with_blocked_memory(DEFAULT_BLOCKED_MEMORY).with_held_turns(DEFAULT_HOLD_TURNS).with_eager_stop(DEFAULT_EAGER_STOP).with_turn_cap(DEFAULT_TURN_CAP).with_waypoint_give_up(DEFAULT_WAYPOINT_GIVE_UP)
+        self.with_stop_gate(StopGate::REACH).with_escape(DEFAULT_ESCAPE_AFTER).with_blocked_memory(DEFAULT_BLOCKED_MEMORY).with_held_turns(DEFAULT_HOLD_TURNS).with_eager_stop(DEFAULT_EAGER_STOP).with_turn_cap(DEFAULT_TURN_CAP).with_waypoint_give_up(DEFAULT_WAYPOINT_GIVE_UP).with_retry_given_up(DEFAULT_RETRY_GIVEN_UP)
     }
 
     /// How many times the stop gate has turned a Done into another action.
@@ -304,6 +312,11 @@ pub const DEFAULT_EAGER_STOP: StopGate = StopGate::Reach { min_reach: StopGate::
 /// seven turns, by which every heading has been faced. Chosen on RoboTHOR val over 4–12
 /// and checked on iTHOR val (README, *Results*).
 pub const DEFAULT_TURN_CAP: u32 = 7;
+
+/// Whether the CLI, `up` and `bench loop` try given-up places again once nothing is
+/// left to head for ([`SageNavAgent::with_retry_given_up`]). Chosen on RoboTHOR val and
+/// checked on iTHOR val (README, *Results*).
+pub const DEFAULT_RETRY_GIVEN_UP: bool = true;
 
 /// Whether the CLI, `up` and `bench loop` give up on waypoints that bring no progress
 /// ([`SageNavAgent::with_waypoint_give_up`]). Chosen on RoboTHOR val and checked on iTHOR
@@ -376,7 +389,7 @@ impl Agent for SageNavAgent {
         }
         if self.episode.is_none() {
             let seed = sim::fnv1a(episode.id.as_bytes());
-            let mut nav = Navigator::new(self.encoder.clone(), episode.target, self.noise.clone(), seed, self.without, self.timing.clone())?.with_exploration(self.explore).with_waypoint_give_up(self.give_up_waypoints);
+            let mut nav = Navigator::new(self.encoder.clone(), episode.target, self.noise.clone(), seed, self.without, self.timing.clone())?.with_exploration(self.explore).with_waypoint_give_up(self.give_up_waypoints).with_retry(self.retry_given_up);
             if let Some(server) = &mut self.graph_server {
                 nav = nav.with_remote_graph(server.create(&self.noise, seed).await?);
             }

@@ -127,6 +127,9 @@ pub struct Navigator {
     visited: BTreeSet<u64>,
     frontier: Option<Frontier>,
     given_up: Vec<[f32; 3]>,
+    /// [`Navigator::with_retry`]: once nothing is left to head for, what was given up is
+    /// tried again.
+    retry: bool,
     pending: Option<Pending>,
     /// The places (groups, rooms, the target) of the subgraph the last plan was asked on.
     asked_on: BTreeSet<u64>,
@@ -163,6 +166,7 @@ impl Navigator {
             visited: BTreeSet::new(),
             frontier: None,
             given_up: Vec::new(),
+            retry: false,
             pending: None,
             asked_on: BTreeSet::new(),
             best: f32::INFINITY,
@@ -204,6 +208,17 @@ impl Navigator {
     /// holds the agent in a pocket: every replan names it again and restarts the count.
     pub fn with_waypoint_give_up(mut self, on: bool) -> Self {
         self.give_up = on;
+        self
+    }
+
+    /// Tries again what was given up once nothing is left to head for: when the target
+    /// is unseen, the plan has no waypoint and every frontier of the agent's map is one
+    /// given up on (or within [`FRONTIER_GIVEN_UP_M`] of one), the given-up frontiers and
+    /// plan waypoints are forgotten, so the nearest frontier is chosen again and the next
+    /// plan's waypoints are kept. Without it the agent has nowhere to go for the rest of
+    /// the episode, and the policy, with no waypoint, turns in place.
+    pub fn with_retry(mut self, on: bool) -> Self {
+        self.retry = on;
         self
     }
 
@@ -318,13 +333,24 @@ impl Navigator {
             }
         }
         if self.frontier.is_none() {
-            let given_up = &self.given_up;
-            let skip = |x: f32, z: f32| given_up.iter().any(|&g| floor_distance(g, [x, 0.0, z]) < FRONTIER_GIVEN_UP_M);
-            self.frontier = self.memory.frontier(pose, FRONTIER_MIN_M, skip).map(|(x, z)| {
-                let at = [x, 0.0, z];
-                Frontier { at, best: dist(at), stalled: 0 }
-            });
+            self.frontier = self.nearest_frontier(pose);
         }
+        let given_up = !self.given_up.is_empty() || !self.given_up_waypoints.is_empty();
+        if self.frontier.is_none() && self.retry && given_up {
+            self.given_up.clear();
+            self.given_up_waypoints.clear();
+            self.frontier = self.nearest_frontier(pose);
+        }
+    }
+
+    /// The nearest frontier not given up on ([`SpatialMemory::frontier`]).
+    fn nearest_frontier(&self, pose: &Pose) -> Option<Frontier> {
+        let given_up = &self.given_up;
+        let skip = |x: f32, z: f32| given_up.iter().any(|&g| floor_distance(g, [x, 0.0, z]) < FRONTIER_GIVEN_UP_M);
+        self.memory.frontier(pose, FRONTIER_MIN_M, skip).map(|(x, z)| {
+            let at = [x, 0.0, z];
+            Frontier { at, best: floor_distance(at, [pose.x, 0.0, pose.z]), stalled: 0 }
+        })
     }
 
     /// Records the action chosen from this step's inputs: the next step's inputs say

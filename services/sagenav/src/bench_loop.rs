@@ -88,7 +88,7 @@ pub fn loop_bench(a: LoopBenchArgs) -> anyhow::Result<()> {
         rows.push(run(&rt, &remote_sim, agent, &eps, "grpc", name)?);
     }
     let _ = stop.send(true);
-    let setup = json!({ "weights": weights, "backend": a.planner.backend, "episodes": eps.len(), "stop_gate": policy::StopGate::REACH.tag(), "eager_stop": orchestrator::DEFAULT_EAGER_STOP.tag(), "turn_cap": orchestrator::DEFAULT_TURN_CAP, "give_up_waypoints": orchestrator::DEFAULT_WAYPOINT_GIVE_UP, "slow_ms": a.slow_ms, "llm_threads": std::env::var("CANDLE_NUM_THREADS").unwrap_or_default(), "matmul_threads": std::env::var("RAYON_NUM_THREADS").unwrap_or_default(), "build": crate::bench::build_info() });
+    let setup = json!({ "weights": weights, "backend": a.planner.backend, "episodes": eps.len(), "stop_gate": policy::StopGate::REACH.tag(), "eager_stop": orchestrator::DEFAULT_EAGER_STOP.tag(), "turn_cap": orchestrator::DEFAULT_TURN_CAP, "give_up_waypoints": orchestrator::DEFAULT_WAYPOINT_GIVE_UP, "retry_given_up": orchestrator::DEFAULT_RETRY_GIVEN_UP, "slow_ms": a.slow_ms, "llm_threads": std::env::var("CANDLE_NUM_THREADS").unwrap_or_default(), "matmul_threads": std::env::var("RAYON_NUM_THREADS").unwrap_or_default(), "build": crate::bench::build_info() });
     if a.json {
         println!("{}", serde_json::to_string(&json!({ "setup": setup, "results": rows }))?);
     } else {

@@ -181,6 +181,11 @@ pub struct EvalArgs {
     /// the next waypoint or a frontier takes over; `false` turns it off.
     #[arg(long, default_value_t = orchestrator::DEFAULT_WAYPOINT_GIVE_UP, action = clap::ArgAction::Set)]
     pub give_up_waypoints: bool,
+    /// sage-nav: once the target is unseen, the plan has no waypoint and every frontier
+    /// left is one given up on, forget the given-up frontiers and waypoints and try them
+    /// again; `false` turns it off.
+    #[arg(long, default_value_t = orchestrator::DEFAULT_RETRY_GIVEN_UP, action = clap::ArgAction::Set)]
+    pub retry_given_up: bool,
     /// sage-nav: the navigator's exploration (frontier waypoints once the plan has none
     /// left and the target is unseen; reached groups not planned again): `auto` (as the
     /// checkpoint was trained, its config's `explore`), `on` or `off`.
@@ -352,8 +357,11 @@ pub fn run_eval(a: &EvalArgs, progress: bool) -> anyhow::Result<orchestrator::Ev
             if a.give_up_waypoints {
                 provenance["give_up_waypoints"] = true.into();
             }
+            if a.retry_given_up {
+                provenance["retry_given_up"] = true.into();
+            }
             let timing = orchestrator::Timing::Steps(a.plan_latency_steps);
-            let mut agent = SageNavAgent::with_policy(net, enc, planner, timing, without, noise_cfg, a.sample, seed).with_stop_gate(a.stop_gate).with_escape(a.escape_after).with_blocked_memory(a.blocked_memory).with_held_turns(a.hold_turns).with_eager_stop(a.eager_stop).with_turn_cap(a.turn_cap).with_waypoint_give_up(a.give_up_waypoints).with_exploration(explore);
+            let mut agent = SageNavAgent::with_policy(net, enc, planner, timing, without, noise_cfg, a.sample, seed).with_stop_gate(a.stop_gate).with_escape(a.escape_after).with_blocked_memory(a.blocked_memory).with_held_turns(a.hold_turns).with_eager_stop(a.eager_stop).with_turn_cap(a.turn_cap).with_waypoint_give_up(a.give_up_waypoints).with_retry_given_up(a.retry_given_up).with_exploration(explore);
             if let Some(addr) = &a.remote.scene_graph_addr {
                 agent = agent.with_graph_server(orchestrator::remote::GraphServer::new(addr, deadline));
             }

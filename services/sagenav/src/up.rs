@@ -183,6 +183,9 @@ pub fn up(a: UpArgs) -> anyhow::Result<()> {
     if orchestrator::DEFAULT_WAYPOINT_GIVE_UP {
         provenance["give_up_waypoints"] = true.into();
     }
+    if orchestrator::DEFAULT_RETRY_GIVEN_UP {
+        provenance["retry_given_up"] = true.into();
+    }
     let remote_sim = a.remote.sim.as_deref().map(|s| orchestrator::balance::Replicas::new(s, "sim")).transpose()?;
     let runner = Runner::with_remote_sim(store, sim.clone(), remote_sim, factory, provenance);
     runner.check_agent(&a.agent, &backend)?;

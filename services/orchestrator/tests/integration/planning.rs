@@ -381,3 +381,50 @@ async fn a_waypoint_that_brings_no_progress_is_given_up_and_not_planned_again() 
     }
     s.sim.close(session).await.unwrap();
 }
+
+/// Once the target is unseen, the plan's only waypoint has been given up and every
+/// frontier of the agent's map is one given up on, the agent has nowhere to head for;
+/// with the retry, what was given up is tried again. The agent stands still, 3 m from
+/// the waypoint, so nothing it heads for brings progress.
+#[tokio::test]
+async fn what_was_given_up_is_tried_again_once_nothing_is_left() {
+    use domain::Simulator;
+    use orchestrator::navigator::{Navigator, DEADLOCK_STEPS};
+    let s = setup();
+    let nav = |ep: &domain::Episode, retry: bool| Navigator::new(s.enc.clone(), ep.target, scenegraph::NoiseConfig::off(), 0, Default::default(), Timing::Steps(0)).unwrap().with_exploration(true).with_waypoint_give_up(true).with_retry(retry);
+    // An episode whose start does not show the target (the frontier is for unseen targets).
+    let mut found = None;
+    for ep in load_episodes(s.sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap() {
+        let session = s.sim.open(&ep.scene, ep.start).await.unwrap();
+        let obs = s.sim.observe(session, domain::ObserveOptions { resolution: 64, frame: false }).await.unwrap();
+        s.sim.close(session).await.unwrap();
+        let at = [obs.pose.x + 3.0, 0.0, obs.pose.z];
+        if !nav(&ep, false).perceive(&Pinned { inner: s.planner.clone(), at }, &obs.features, &obs.pose).unwrap().target_seen {
+            found = Some((ep, obs, at));
+            break;
+        }
+    }
+    let (ep, obs, at) = found.expect("a val episode that starts with the target out of view");
+    let source = Pinned { inner: s.planner.clone(), at };
+    let steps = 40 * DEADLOCK_STEPS as usize;
+    for retry in [false, true] {
+        let mut nav = nav(&ep, retry);
+        let ways: Vec<Option<[f32; 3]>> = (0..steps)
+            .map(|_| {
+                nav.perceive(&source, &obs.features, &obs.pose).unwrap();
+                nav.waypoint()
+            })
+            .collect();
+        // Each step as 'w' (the waypoint), 'f' (a frontier) or '-' (nowhere), for messages.
+        let seen: String = ways.iter().map(|w| if *w == Some(at) { 'w' } else if w.is_some() { 'f' } else { '-' }).collect();
+        let given_up = ways.iter().position(|w| *w != Some(at)).expect("the waypoint is given up");
+        assert!(ways[given_up..].iter().any(|w| w.is_some()), "a frontier takes over: {seen}");
+        if !retry {
+            let left = ways.iter().rposition(|w| w.is_some()).unwrap();
+            assert!(left + DEADLOCK_STEPS as usize <= steps && ways[given_up..].iter().all(|&w| w != Some(at)), "everything is given up for good, and nothing is left: {seen}");
+            continue;
+        }
+        assert!(ways.iter().all(|w| w.is_some()), "with the retry there is always somewhere to head for: {seen}");
+        assert!(ways[given_up..].contains(&Some(at)), "the given-up waypoint is tried again: {seen}");
+    }
+}
