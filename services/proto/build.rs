@@ -20,6 +20,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         println!("cargo:rerun-if-changed={}", p.display());
     }
     tonic_prost_build::configure()
+        // Decodes from one contiguous slice: packed floats read fast (src/codec.rs).
+        .codec_path("crate::codec::SliceCodec")
         .file_descriptor_set_path(out.join("sagenav_descriptor.bin"))
         .include_file("sagenav.rs")
         .compile_with_config(config, &paths, &[root, include])?;

@@ -105,7 +105,9 @@ fn finite(field: &str, xs: &[f32], len: usize) -> Result<(), Status> {
     if xs.len() != len {
         return Err(invalid(field, format!("has {} values, expected {len}", xs.len())));
     }
-    if let Some(i) = xs.iter().position(|x| !x.is_finite()) {
+    // A branch-free scan first (it vectorizes); the index only when something is wrong.
+    if xs.iter().fold(false, |bad, x| bad | !x.is_finite()) {
+        let i = xs.iter().position(|x| !x.is_finite()).unwrap_or(0);
         return Err(invalid(format!("{field}[{i}]"), "must be finite"));
     }
     Ok(())

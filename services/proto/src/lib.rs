@@ -3,6 +3,8 @@
 //! Generated code stays in a private module; this crate re-exports one module per
 //! service package, plus the file descriptor set that gRPC reflection serves.
 
+pub mod codec;
+
 mod generated {
     #![allow(clippy::all, clippy::pedantic, missing_docs)]
     include!(concat!(env!("OUT_DIR"), "/sagenav.rs"));

@@ -3,7 +3,8 @@
 //! the episode runner has one code path for both transports.
 
 use std::net::SocketAddr;
-use std::sync::Arc;
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use async_trait::async_trait;
@@ -216,6 +217,19 @@ impl SimulatorGrpc {
     pub fn new(inner: Arc<SimulatorService>) -> Self {
         SimulatorGrpc { inner }
     }
+
+    /// One observation on the wire; `resolution` 0 means the default.
+    async fn observe_wire(&self, session: SessionId, resolution: u32, include_frame: bool) -> Result<pb::ObserveResponse, Status> {
+        let resolution = if resolution == 0 { ObserveOptions::default().resolution } else { resolution };
+        // Rendering is CPU work (≈0.4 ms at 64², ≈100 ms at 1024²): keep it off the executor.
+        let inner = self.inner.clone();
+        let options = ObserveOptions { resolution, frame: include_frame };
+        let obs = tokio::task::spawn_blocking(move || inner.observe_session(session, options))
+            .await
+            .map_err(|e| to_status(ServiceError::Internal(format!("observe task: {e}"))))?
+            .map_err(to_status)?;
+        Ok(pb::ObserveResponse { pose: Some(pose_to_wire(obs.pose)), features: Some(features_to_wire(&obs.features)), frame: obs.frame.as_ref().map(frame_to_wire) })
+    }
 }
 
 #[tonic::async_trait]
@@ -255,24 +269,23 @@ impl SimulatorRpc for SimulatorGrpc {
         let r = r.into_inner();
         let action = action_from_wire(r.action).map_err(to_status)?;
         let s = self.inner.step(r.session_id, action).await.map_err(to_status)?;
-        Ok(Response::new(pb::StepResponse { pose: Some(pose_to_wire(s.pose)), action_succeeded: s.action_succeeded }))
+        // The step has happened: an observation that fails is left out, not the step's error.
+        let observation = match r.observe {
+            Some(o) => match self.observe_wire(r.session_id, o.resolution, o.include_frame).await {
+                Ok(obs) => Some(obs),
+                Err(e) => {
+                    tracing::warn!(session = r.session_id, error = %e.message(), "the observation after a step failed");
+                    None
+                }
+            },
+            None => None,
+        };
+        Ok(Response::new(pb::StepResponse { pose: Some(pose_to_wire(s.pose)), action_succeeded: s.action_succeeded, observation }))
     }
 
     async fn observe(&self, r: Request<pb::ObserveRequest>) -> Result<Response<pb::ObserveResponse>, Status> {
         let r = r.into_inner();
-        let resolution = if r.resolution == 0 { ObserveOptions::default().resolution } else { r.resolution };
-        // Rendering is CPU work (≈0.4 ms at 64², ≈100 ms at 1024²): keep it off the executor.
-        let inner = self.inner.clone();
-        let options = ObserveOptions { resolution, frame: r.include_frame };
-        let obs = tokio::task::spawn_blocking(move || inner.observe_session(r.session_id, options))
-            .await
-            .map_err(|e| to_status(ServiceError::Internal(format!("observe task: {e}"))))?
-            .map_err(to_status)?;
-        Ok(Response::new(pb::ObserveResponse {
-            pose: Some(pose_to_wire(obs.pose)),
-            features: Some(features_to_wire(&obs.features)),
-            frame: obs.frame.as_ref().map(frame_to_wire),
-        }))
+        Ok(Response::new(self.observe_wire(r.session_id, r.resolution, r.include_frame).await?))
     }
 
     async fn shortest_path(&self, r: Request<pb::ShortestPathRequest>) -> Result<Response<pb::ShortestPathResponse>, Status> {
@@ -362,12 +375,34 @@ pub fn incoming(listener: tokio::net::TcpListener) -> impl tokio_stream::Stream<
 // ------------------------------------------------------------------ client
 
 /// A remote simulator; every call carries a deadline.
+///
+/// **One round trip per control step saved.** Once a session has been observed, each
+/// `step` asks the server for the observation after the action too, with the options of
+/// that session's last `observe`, and keeps it; the next `observe` with the same
+/// options returns it without a call. The world is static and an observation a
+/// function of the pose, so it is the observation a separate call would return.
+/// `reset` and `close` drop what is kept.
 #[derive(Clone)]
 pub struct SimulatorClient {
     inner: RawClient<Channel>,
     deadline: Duration,
     /// Where it is, for the errors that are about reaching it.
     addr: Arc<str>,
+    ahead: Arc<Mutex<Ahead>>,
+}
+
+/// Per session: the options of its last observation, and an observation a step brought.
+#[derive(Default)]
+struct Ahead {
+    options: HashMap<SessionId, ObserveOptions>,
+    ready: HashMap<SessionId, (ObserveOptions, Observation)>,
+}
+
+impl Ahead {
+    fn forget(&mut self, session: SessionId) {
+        self.options.remove(&session);
+        self.ready.remove(&session);
+    }
 }
 
 impl SimulatorClient {
@@ -380,7 +415,7 @@ impl SimulatorClient {
             .tcp_nodelay(true);
         let channel = endpoint.connect().await.map_err(|e| ServiceError::Unavailable(format!("simulator at {addr}: {e}")))?;
         let inner = RawClient::new(channel).max_decoding_message_size(MAX_RESPONSE_BYTES);
-        Ok(SimulatorClient { inner, deadline, addr: addr.into() })
+        Ok(SimulatorClient { inner, deadline, addr: addr.into(), ahead: Arc::default() })
     }
 
     /// Connects to a server listening on `addr`.
@@ -395,6 +430,18 @@ impl SimulatorClient {
     fn req<T>(&self, msg: T) -> Request<T> {
         traced(msg, self.deadline)
     }
+
+    fn ahead(&self) -> std::sync::MutexGuard<'_, Ahead> {
+        self.ahead.lock().unwrap_or_else(|e| e.into_inner())
+    }
+}
+
+fn observation_from_wire(r: pb::ObserveResponse) -> Result<Observation> {
+    Ok(Observation {
+        pose: pose_from_wire(r.pose, "pose")?,
+        features: Arc::new(features_from_wire(r.features.ok_or_else(|| ServiceError::invalid("features", "missing"))?)?),
+        frame: r.frame.map(frame_from_wire).transpose()?,
+    })
 }
 
 #[async_trait]
@@ -428,6 +475,7 @@ impl Simulator for SimulatorClient {
     }
 
     async fn reset(&self, session: SessionId, scene: &str, pose: Pose) -> Result<()> {
+        self.ahead().forget(session);
         self.inner
             .clone()
             .reset(self.req(pb::ResetRequest { session_id: session, scene: scene.to_string(), pose: Some(pose_to_wire(pose)) }))
@@ -437,17 +485,39 @@ impl Simulator for SimulatorClient {
     }
 
     async fn step(&self, session: SessionId, action: Action) -> Result<StepResult> {
+        let want = {
+            let mut ahead = self.ahead();
+            ahead.ready.remove(&session);
+            ahead.options.get(&session).copied()
+        };
+        let observe = want.map(|o| pb::ObserveOptions { resolution: o.resolution, include_frame: o.frame });
         let r = self
             .inner
             .clone()
-            .step(self.req(pb::StepRequest { session_id: session, action: action_to_wire(action) as i32 }))
+            .step(self.req(pb::StepRequest { session_id: session, action: action_to_wire(action) as i32, observe }))
             .await
             .map_err(|s| self.err(s))?
             .into_inner();
-        Ok(StepResult { pose: pose_from_wire(r.pose, "pose")?, action_succeeded: r.action_succeeded })
+        let step = StepResult { pose: pose_from_wire(r.pose, "pose")?, action_succeeded: r.action_succeeded };
+        if let (Some(options), Some(obs)) = (want, r.observation) {
+            // One that does not parse is dropped: the next observe asks for it again.
+            if let Ok(obs) = observation_from_wire(obs) {
+                self.ahead().ready.insert(session, (options, obs));
+            }
+        }
+        Ok(step)
     }
 
     async fn observe(&self, session: SessionId, options: ObserveOptions) -> Result<Observation> {
+        {
+            let mut ahead = self.ahead();
+            if let Some((o, obs)) = ahead.ready.remove(&session) {
+                if o == options {
+                    return Ok(obs);
+                }
+            }
+            ahead.options.insert(session, options);
+        }
         let r = self
             .inner
             .clone()
@@ -455,11 +525,7 @@ impl Simulator for SimulatorClient {
             .await
             .map_err(|s| self.err(s))?
             .into_inner();
-        Ok(Observation {
-            pose: pose_from_wire(r.pose, "pose")?,
-            features: Arc::new(features_from_wire(r.features.ok_or_else(|| ServiceError::invalid("features", "missing"))?)?),
-            frame: r.frame.map(frame_from_wire).transpose()?,
-        })
+        observation_from_wire(r)
     }
 
     async fn shortest_path(&self, session: SessionId, target: Category) -> Result<PathInfo> {
@@ -481,6 +547,7 @@ impl Simulator for SimulatorClient {
     }
 
     async fn close(&self, session: SessionId) -> Result<()> {
+        self.ahead().forget(session);
         self.inner.clone().close_session(self.req(pb::CloseSessionRequest { session_id: session })).await.map_err(|s| self.err(s))?;
         Ok(())
     }

@@ -70,6 +70,46 @@ async fn a_remote_episode_matches_the_in_process_one() {
     server.shutdown().await;
 }
 
+/// A loop that observes every step gets, from the observation each step carries, what
+/// the in-process simulator observes; a changed option, a reset and the raw wire agree.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_observing_loop_gets_each_observation_with_its_step() {
+    let server = start().await;
+    let client = SimulatorClient::connect_addr(server.addr).await.unwrap();
+    let local = SimulatorService::default();
+    let pose = start_pose(&local, "FloorPlan27");
+    let (r, l) = (client.open("FloorPlan27", pose).await.unwrap(), local.open("FloorPlan27", pose).await.unwrap());
+    let small = ObserveOptions { resolution: 32, frame: false };
+    for (i, a) in [Action::MoveAhead, Action::RotateRight, Action::MoveAhead, Action::RotateLeft, Action::LookDown, Action::MoveAhead].into_iter().enumerate() {
+        // Every third step asks for a frame too, so the kept observation (rendered
+        // without one) must not be what it gets.
+        let opts = if i % 3 == 2 { ObserveOptions { resolution: 48, frame: true } } else { small };
+        let (ro, lo) = (client.observe(r, opts).await.unwrap(), local.observe(l, opts).await.unwrap());
+        assert_eq!((ro.pose, &*ro.features, &ro.frame), (lo.pose, &*lo.features, &lo.frame), "step {i}");
+        assert_eq!(client.step(r, a).await.unwrap(), local.step(l, a).await.unwrap());
+    }
+    // A reset drops what the last step brought: the pose observed is the reset's.
+    client.reset(r, "FloorPlan27", pose).await.unwrap();
+    local.reset(l, "FloorPlan27", pose).await.unwrap();
+    let (ro, lo) = (client.observe(r, small).await.unwrap(), local.observe(l, small).await.unwrap());
+    assert_eq!((ro.pose, &*ro.features), (lo.pose, &*lo.features));
+    assert_eq!(ro.pose, pose);
+
+    // On the wire: a step asked to observe returns what Observe returns after it.
+    let mut raw = pb::simulator_client::SimulatorClient::connect(format!("http://{}", server.addr)).await.unwrap();
+    let id = raw.open_session(pb::OpenSessionRequest { scene: "FloorPlan27".into(), pose: Some(sim::grpc::pose_to_wire(pose)) }).await.unwrap().into_inner().session_id;
+    let observe = Some(pb::ObserveOptions { resolution: 32, include_frame: false });
+    let stepped = raw.step(pb::StepRequest { session_id: id, action: pb::Action::MoveAhead as i32, observe }).await.unwrap().into_inner();
+    let carried = stepped.observation.expect("the step's observation");
+    let asked = raw.observe(pb::ObserveRequest { session_id: id, resolution: 32, include_frame: false }).await.unwrap().into_inner();
+    assert_eq!(carried, asked);
+    assert_eq!(carried.pose, stepped.pose);
+    // Not asked for, none comes back.
+    let plain = raw.step(pb::StepRequest { session_id: id, action: pb::Action::RotateLeft as i32, observe: None }).await.unwrap().into_inner();
+    assert!(plain.observation.is_none());
+    server.shutdown().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn concurrent_clients_have_independent_sessions() {
     let server = start().await;
@@ -110,7 +150,7 @@ async fn malformed_requests_get_invalid_argument_naming_the_field() {
     let pose = start_pose(&server.service, "FloorPlan1");
     let id = raw.open_session(pb::OpenSessionRequest { scene: "FloorPlan1".into(), pose: Some(pb::Pose { x: pose.x, z: pose.z, yaw: 0, pitch: 0 }) }).await.unwrap().into_inner().session_id;
     for bad in [0, 42, -1] {
-        let e = raw.step(pb::StepRequest { session_id: id, action: bad }).await.unwrap_err();
+        let e = raw.step(pb::StepRequest { session_id: id, action: bad, observe: None }).await.unwrap_err();
         assert!(e.code() == tonic::Code::InvalidArgument && e.message().contains("`action`"), "{}", e.message());
     }
     let e = raw.shortest_path(pb::ShortestPathRequest { session_id: id, target: "Unicorn".into() }).await.unwrap_err();
