@@ -93,12 +93,12 @@ pub fn loop_bench(a: LoopBenchArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string(&json!({ "setup": setup, "results": rows }))?);
     } else {
         println!("control loop, one step = observe + perceive + act + simulate: {setup}\n");
-        println!("| transport | planner | p50 ms | p99 ms | observe / perceive / act / simulate p50 ms | steps | steps with a plan | plans applied / failed | LLM calls |\n|---|---|---|---|---|---|---|---|---|");
+        println!("| transport | planner | p50 ms | p99 ms | observe / perceive / act / simulate p50 ms | CPU ms per step | steps | steps with a plan | plans applied / failed | LLM calls |\n|---|---|---|---|---|---|---|---|---|---|");
         for r in &rows {
             let st = |k: &str| r["stages"][k]["p50_ms"].to_string();
             println!(
-                "| {} | {} | {} | {} | {} / {} / {} / {} | {} | {} | {} / {} | {} |",
-                r["transport"].as_str().unwrap_or(""), r["planner"].as_str().unwrap_or(""), r["p50_ms"], r["p99_ms"], st("observe"), st("perceive"), st("act"), st("simulate"), r["steps"], r["steps_with_a_plan"], r["plans_applied"], r["plans_failed"], r["llm_invocations"]
+                "| {} | {} | {} | {} | {} / {} / {} / {} | {} | {} | {} | {} / {} | {} |",
+                r["transport"].as_str().unwrap_or(""), r["planner"].as_str().unwrap_or(""), r["p50_ms"], r["p99_ms"], st("observe"), st("perceive"), st("act"), st("simulate"), r["cpu_ms_per_step"], r["steps"], r["steps_with_a_plan"], r["plans_applied"], r["plans_failed"], r["llm_invocations"]
             );
         }
     }
@@ -117,7 +117,9 @@ fn run(rt: &tokio::runtime::Runtime, sim: &dyn domain::Simulator, mut agent: Sag
         noise: "default".into(),
         policy: None,
     };
+    let (cpu0, wall0) = (process_cpu_s(), std::time::Instant::now());
     let report = rt.block_on(evaluate(sim, &mut agent, eps, options, |_, _| {}))?;
+    let (cpu, wall) = (process_cpu_s().zip(cpu0).map(|(b, a)| b - a), wall0.elapsed().as_secs_f64());
     // Where the steps' time went; the simulator's step is what the agent's act leaves.
     let stages = agent.stage_times();
     anyhow::ensure!(stages.len() == report.step_latency_ms.len(), "{} stage records for {} steps", stages.len(), report.step_latency_ms.len());
@@ -149,5 +151,22 @@ fn run(rt: &tokio::runtime::Runtime, sim: &dyn domain::Simulator, mut agent: Sag
         "plans_failed": plans.iter().filter(|p| p.error.is_some()).count(),
         "llm_invocations": plans.iter().map(|p| p.llm_invocations).sum::<u32>(),
         "stages": stage_json,
+        // The process's CPU time (every thread: loop, servers, planning) per step; the
+        // host's scheduling and steal move latency far more than they move this.
+        "cpu_ms_per_step": cpu.map(|c| (c * 1000.0 / lat.len().max(1) as f64 * 1000.0).round() / 1000.0),
+        "wall_s": (wall * 100.0).round() / 100.0,
     }))
+}
+
+/// User plus system CPU seconds of this process so far, from `/proc/self/stat` (Linux;
+/// `None` elsewhere or if it cannot be read).
+fn process_cpu_s() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the command name, which is in parentheses and may hold spaces.
+    let rest = &stat[stat.rfind(')')? + 2..];
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    // utime and stime are fields 14 and 15 of the whole line: 12 and 13 after the name.
+    let ticks = fields.get(11)?.parse::<f64>().ok()? + fields.get(12)?.parse::<f64>().ok()?;
+    // USER_HZ is 100 on every Linux architecture Rust targets.
+    Some(ticks / 100.0)
 }
