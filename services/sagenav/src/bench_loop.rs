@@ -37,19 +37,28 @@ pub fn loop_bench(a: LoopBenchArgs) -> anyhow::Result<()> {
     let net = Arc::new(net);
     let sim = sim::SimulatorService::default();
     let enc: Arc<dyn Embedder> = Arc::new(TextEncoder::load_warm().context("loading MiniLM (run `sagenav models fetch`)")?);
-    let planner = Arc::new(a.planner.planner(enc.clone())?);
+    // Each condition plans with a planner of its own, so every one starts with the LLM
+    // cache empty (unless --llm-cache names a file); the model is loaded once.
+    let backend = a.planner.backend()?;
+    let fresh_planner = || -> anyhow::Result<Arc<planner::Planner>> { Ok(Arc::new(planner::Planner::new(backend.clone(), enc.clone(), a.planner.cache()?, planner::PlannerConfig::default()))) };
     let eps = orchestrator::stratified_subset(&orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED)?, a.episodes);
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     let mut rows = Vec::new();
+    // Every condition has a simulator of its own, so each renders its observations
+    // cold: one shared would have served the later conditions from the first one's
+    // render cache (in session 24's runs, observe took 0.72 ms at p50 in the first
+    // condition and 0.004 ms in the others).
     // In process: every part a library call; plans from a worker thread.
-    for (name, source) in [
-        ("normal", planner.clone() as Arc<dyn PlanSource>),
-        ("slow", Arc::new(Slow(planner.clone(), Duration::from_millis(a.slow_ms))) as Arc<dyn PlanSource>),
-        ("down", Arc::new(Down) as Arc<dyn PlanSource>),
-    ] {
+    for name in ["normal", "slow", "down"] {
+        let planner = fresh_planner()?;
+        let source: Arc<dyn PlanSource> = match name {
+            "normal" => planner.clone(),
+            "slow" => Arc::new(Slow(planner.clone(), Duration::from_millis(a.slow_ms))),
+            _ => Arc::new(Down),
+        };
         eprintln!("bench loop: inproc, planner {name}, {} episodes", eps.len());
         let agent = SageNavAgent::new(net.clone(), enc.clone(), planner.clone(), Timing::Async(PlanWorker::spawn(source)), net.config.without, NoiseConfig::default_level(), false, orchestrator::DEFAULT_SEED).with_default_navigation().with_exploration(net.config.explore).with_stage_times();
-        rows.push(run(&rt, &sim, agent, &eps, "inproc", name)?);
+        rows.push(run(&rt, &sim::SimulatorService::default(), agent, &eps, "inproc", name)?);
     }
     // Over loopback gRPC: the simulator, the scene graph (with perception), the planner
     // and the policy each behind its own server, on a runtime of their own.
@@ -63,22 +72,32 @@ pub fn loop_bench(a: LoopBenchArgs) -> anyhow::Result<()> {
     let until = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
         let _ = rx.wait_for(|v| *v).await;
     };
-    let (l, sim_addr) = serve_on("simulator")?;
-    servers.spawn(sim::grpc::serve(l, Arc::new(sim::SimulatorService::default()), until(stopped.clone())));
+    let mut sim_addrs = Vec::new();
+    for _ in 0..3 {
+        let (l, addr) = serve_on("simulator")?;
+        servers.spawn(sim::grpc::serve(l, Arc::new(sim::SimulatorService::default()), until(stopped.clone())));
+        sim_addrs.push(addr);
+    }
     let (l, graph_addr) = serve_on("scene graph")?;
     let graphs = Arc::new(scenegraph::GraphService::new(enc.clone(), scenegraph::GraphConfig::default()));
     servers.spawn(scenegraph::grpc::serve(l, graphs, scenegraph::GraphConfig::default().min_observations, until(stopped.clone())));
-    let (l, planner_addr) = serve_on("planner")?;
-    servers.spawn(planner::grpc::serve(l, planner.clone(), until(stopped.clone())));
+    // A planner server each for normal and slow; down's port has nothing behind it.
+    let mut planners = Vec::new();
+    for _ in 0..2 {
+        let (l, addr) = serve_on("planner")?;
+        let planner = fresh_planner()?;
+        servers.spawn(planner::grpc::serve(l, planner.clone(), until(stopped.clone())));
+        planners.push((planner, addr));
+    }
     let (l, policy_addr) = serve_on("policy")?;
     servers.spawn(policy::grpc::serve(l, policy::grpc::PolicyGrpc::new(net.clone(), String::new(), Duration::from_secs(600)), until(stopped.clone())));
-    // Down: a port nothing listens on.
     let dead = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?;
-    let remote_sim = rt.block_on(sim::grpc::SimulatorClient::connect(&sim_addr, Duration::from_secs(30)))?;
+    planners.push((fresh_planner()?, format!("http://{dead}")));
     let deadline = Duration::from_secs(30);
-    for name in ["normal", "slow", "down"] {
+    for ((name, sim_addr), (planner, planner_addr)) in ["normal", "slow", "down"].into_iter().zip(&sim_addrs).zip(&planners) {
+        let remote_sim = rt.block_on(sim::grpc::SimulatorClient::connect(sim_addr, deadline))?;
         eprintln!("bench loop: grpc, planner {name}, {} episodes", eps.len());
-        let remote = RemotePlanner::connect(if name == "down" { format!("http://{dead}") } else { planner_addr.clone() }.as_str(), deadline)?;
+        let remote = RemotePlanner::connect(planner_addr, deadline)?;
         let source: Arc<dyn PlanSource> = if name == "slow" { Arc::new(Slow(remote, Duration::from_millis(a.slow_ms))) } else { Arc::new(remote) };
         let agent = SageNavAgent::with_policy(PolicyHandle::Remote(RemotePolicy::new(&policy_addr, deadline)), enc.clone(), planner.clone(), Timing::Async(PlanWorker::spawn(source)), net.config.without, NoiseConfig::default_level(), false, orchestrator::DEFAULT_SEED)
             .with_default_navigation()
