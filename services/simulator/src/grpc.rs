@@ -398,10 +398,25 @@ struct Ahead {
     ready: HashMap<SessionId, (ObserveOptions, Observation)>,
 }
 
+/// Sessions [`Ahead`] keeps something for at most. A session left open by a client that
+/// went away would otherwise hold its entries for good; past this many, everything kept
+/// is dropped, and each session's next observe makes its call again.
+const AHEAD_SESSIONS: usize = 4096;
+
 impl Ahead {
     fn forget(&mut self, session: SessionId) {
         self.options.remove(&session);
         self.ready.remove(&session);
+    }
+
+    /// Records `options` as `session`'s, clearing everything first if too many
+    /// sessions are kept.
+    fn remember(&mut self, session: SessionId, options: ObserveOptions) {
+        if self.options.len() >= AHEAD_SESSIONS && !self.options.contains_key(&session) {
+            self.options.clear();
+            self.ready.clear();
+        }
+        self.options.insert(session, options);
     }
 }
 
@@ -516,7 +531,7 @@ impl Simulator for SimulatorClient {
                     return Ok(obs);
                 }
             }
-            ahead.options.insert(session, options);
+            ahead.remember(session, options);
         }
         let r = self
             .inner
