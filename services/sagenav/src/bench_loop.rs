@@ -2,6 +2,14 @@
 //! made slow, or down. Plans come from a background worker (as in `up`), so the figures
 //! show what planning costs the loop: with the LLM on the same two cores, that is CPU
 //! contention, not waiting.
+//!
+//! The embedded planner's first plans are slow: each new phrase costs a calibration
+//! over the 22 reference targets (about 25 s in all at the start of a run), longer than
+//! a whole condition. Unwarmed, the normal planner spends every condition on its first
+//! plan and none arrives. So by default the backend is warmed first, untimed: the same
+//! episodes are played once with plans computed in line, which leaves the backend's
+//! calibration warm. Every timed condition still starts with its planner's cache
+//! empty, so plans are asked of the backend and arrive while the loop runs.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -26,11 +34,18 @@ pub struct LoopBenchArgs {
     /// Checkpoint directory (default: the full iTHOR model, or fresh weights if absent).
     #[arg(long)]
     pub checkpoint: Option<std::path::PathBuf>,
+    /// Play the episodes once, untimed and with plans computed in line, before the
+    /// timed conditions, so that the backend's calibration is warm (module doc).
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
+    pub warm: bool,
     #[command(flatten)]
     pub planner: crate::plan_cmd::BackendArgs,
     #[arg(long)]
     pub json: bool,
 }
+
+/// The planner conditions, in the order they run.
+const CONDITIONS: [&str; 3] = ["normal", "slow", "down"];
 
 pub fn loop_bench(a: LoopBenchArgs) -> anyhow::Result<()> {
     let (net, weights) = crate::bench_policy::load_or_fresh(a.checkpoint.as_deref())?;
@@ -43,13 +58,22 @@ pub fn loop_bench(a: LoopBenchArgs) -> anyhow::Result<()> {
     let fresh_planner = || -> anyhow::Result<Arc<planner::Planner>> { Ok(Arc::new(planner::Planner::new(backend.clone(), enc.clone(), a.planner.cache()?, planner::PlannerConfig::default()))) };
     let eps = orchestrator::stratified_subset(&orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED)?, a.episodes);
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let warm_s = if a.warm {
+        eprintln!("bench loop: warming the planner on {} episodes (untimed, plans in line)", eps.len());
+        let t = std::time::Instant::now();
+        let mut agent = SageNavAgent::new(net.clone(), enc.clone(), fresh_planner()?, Timing::default(), net.config.without, NoiseConfig::default_level(), false, orchestrator::DEFAULT_SEED).with_default_navigation().with_exploration(net.config.explore);
+        rt.block_on(evaluate(&sim::SimulatorService::default(), &mut agent, &eps, eval_options(), |_, _| {}))?;
+        Some((t.elapsed().as_secs_f64() * 10.0).round() / 10.0)
+    } else {
+        None
+    };
     let mut rows = Vec::new();
     // Every condition has a simulator of its own, so each renders its observations
     // cold: one shared would have served the later conditions from the first one's
     // render cache (in session 24's runs, observe took 0.72 ms at p50 in the first
     // condition and 0.004 ms in the others).
     // In process: every part a library call; plans from a worker thread.
-    for name in ["normal", "slow", "down"] {
+    for name in CONDITIONS {
         let planner = fresh_planner()?;
         let source: Arc<dyn PlanSource> = match name {
             "normal" => planner.clone(),
@@ -72,34 +96,30 @@ pub fn loop_bench(a: LoopBenchArgs) -> anyhow::Result<()> {
     let until = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
         let _ = rx.wait_for(|v| *v).await;
     };
-    let mut sim_addrs = Vec::new();
-    for _ in 0..3 {
-        let (l, addr) = serve_on("simulator")?;
-        servers.spawn(sim::grpc::serve(l, Arc::new(sim::SimulatorService::default()), until(stopped.clone())));
-        sim_addrs.push(addr);
-    }
     let (l, graph_addr) = serve_on("scene graph")?;
     let graphs = Arc::new(scenegraph::GraphService::new(enc.clone(), scenegraph::GraphConfig::default()));
     servers.spawn(scenegraph::grpc::serve(l, graphs, scenegraph::GraphConfig::default().min_observations, until(stopped.clone())));
-    // A planner server each for normal and slow; down's port has nothing behind it.
-    let mut planners = Vec::new();
-    for _ in 0..2 {
-        let (l, addr) = serve_on("planner")?;
-        let planner = fresh_planner()?;
-        servers.spawn(planner::grpc::serve(l, planner.clone(), until(stopped.clone())));
-        planners.push((planner, addr));
-    }
     let (l, policy_addr) = serve_on("policy")?;
     servers.spawn(policy::grpc::serve(l, policy::grpc::PolicyGrpc::new(net.clone(), String::new(), Duration::from_secs(600)), until(stopped.clone())));
-    let dead = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?;
-    planners.push((fresh_planner()?, format!("http://{dead}")));
     let deadline = Duration::from_secs(30);
-    for ((name, sim_addr), (planner, planner_addr)) in ["normal", "slow", "down"].into_iter().zip(&sim_addrs).zip(&planners) {
-        let remote_sim = rt.block_on(sim::grpc::SimulatorClient::connect(sim_addr, deadline))?;
+    for name in CONDITIONS {
+        // A simulator server of its own (cold renders, as above), and a planner server
+        // of its own with an empty cache; down's address has nothing behind it.
+        let (l, sim_addr) = serve_on("simulator")?;
+        servers.spawn(sim::grpc::serve(l, Arc::new(sim::SimulatorService::default()), until(stopped.clone())));
+        let planner = fresh_planner()?;
+        let planner_addr = if name == "down" {
+            format!("http://{}", std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?)
+        } else {
+            let (l, addr) = serve_on("planner")?;
+            servers.spawn(planner::grpc::serve(l, planner.clone(), until(stopped.clone())));
+            addr
+        };
+        let remote_sim = rt.block_on(sim::grpc::SimulatorClient::connect(&sim_addr, deadline))?;
         eprintln!("bench loop: grpc, planner {name}, {} episodes", eps.len());
-        let remote = RemotePlanner::connect(planner_addr, deadline)?;
+        let remote = RemotePlanner::connect(&planner_addr, deadline)?;
         let source: Arc<dyn PlanSource> = if name == "slow" { Arc::new(Slow(remote, Duration::from_millis(a.slow_ms))) } else { Arc::new(remote) };
-        let agent = SageNavAgent::with_policy(PolicyHandle::Remote(RemotePolicy::new(&policy_addr, deadline)), enc.clone(), planner.clone(), Timing::Async(PlanWorker::spawn(source)), net.config.without, NoiseConfig::default_level(), false, orchestrator::DEFAULT_SEED)
+        let agent = SageNavAgent::with_policy(PolicyHandle::Remote(RemotePolicy::new(&policy_addr, deadline)), enc.clone(), planner, Timing::Async(PlanWorker::spawn(source)), net.config.without, NoiseConfig::default_level(), false, orchestrator::DEFAULT_SEED)
             .with_default_navigation()
             .with_exploration(net.config.explore)
             .with_graph_server(GraphServer::new(&graph_addr, deadline))
@@ -107,7 +127,7 @@ pub fn loop_bench(a: LoopBenchArgs) -> anyhow::Result<()> {
         rows.push(run(&rt, &remote_sim, agent, &eps, "grpc", name)?);
     }
     let _ = stop.send(true);
-    let setup = json!({ "weights": weights, "backend": a.planner.backend, "episodes": eps.len(), "stop_gate": policy::StopGate::REACH.tag(), "eager_stop": orchestrator::DEFAULT_EAGER_STOP.tag(), "turn_cap": orchestrator::DEFAULT_TURN_CAP, "give_up_waypoints": orchestrator::DEFAULT_WAYPOINT_GIVE_UP, "retry_given_up": orchestrator::DEFAULT_RETRY_GIVEN_UP, "slow_ms": a.slow_ms, "llm_threads": std::env::var("CANDLE_NUM_THREADS").unwrap_or_default(), "matmul_threads": std::env::var("RAYON_NUM_THREADS").unwrap_or_default(), "build": crate::bench::build_info() });
+    let setup = json!({ "weights": weights, "backend": a.planner.backend, "episodes": eps.len(), "stop_gate": policy::StopGate::REACH.tag(), "eager_stop": orchestrator::DEFAULT_EAGER_STOP.tag(), "turn_cap": orchestrator::DEFAULT_TURN_CAP, "give_up_waypoints": orchestrator::DEFAULT_WAYPOINT_GIVE_UP, "retry_given_up": orchestrator::DEFAULT_RETRY_GIVEN_UP, "slow_ms": a.slow_ms, "warm_s": warm_s, "llm_threads": std::env::var("CANDLE_NUM_THREADS").unwrap_or_default(), "matmul_threads": std::env::var("RAYON_NUM_THREADS").unwrap_or_default(), "build": crate::bench::build_info() });
     if a.json {
         println!("{}", serde_json::to_string(&json!({ "setup": setup, "results": rows }))?);
     } else {
@@ -124,9 +144,9 @@ pub fn loop_bench(a: LoopBenchArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Runs the episodes with `agent` and summarizes its step latencies and plans.
-fn run(rt: &tokio::runtime::Runtime, sim: &dyn domain::Simulator, mut agent: SageNavAgent, eps: &[domain::Episode], transport: &str, planner: &str) -> anyhow::Result<serde_json::Value> {
-    let options = EvalOptions {
+/// The bench's episodes are iTHOR val's, with default noise.
+fn eval_options() -> EvalOptions {
+    EvalOptions {
         benchmark: "ithor".into(),
         split: "val".into(),
         seed: orchestrator::DEFAULT_SEED,
@@ -135,9 +155,13 @@ fn run(rt: &tokio::runtime::Runtime, sim: &dyn domain::Simulator, mut agent: Sag
         episodes_version: orchestrator::EPISODES_VERSION.into(),
         noise: "default".into(),
         policy: None,
-    };
+    }
+}
+
+/// Runs the episodes with `agent` and summarizes its step latencies and plans.
+fn run(rt: &tokio::runtime::Runtime, sim: &dyn domain::Simulator, mut agent: SageNavAgent, eps: &[domain::Episode], transport: &str, planner: &str) -> anyhow::Result<serde_json::Value> {
     let (cpu0, wall0) = (process_cpu_s(), std::time::Instant::now());
-    let report = rt.block_on(evaluate(sim, &mut agent, eps, options, |_, _| {}))?;
+    let report = rt.block_on(evaluate(sim, &mut agent, eps, eval_options(), |_, _| {}))?;
     let (cpu, wall) = (process_cpu_s().zip(cpu0).map(|(b, a)| b - a), wall0.elapsed().as_secs_f64());
     // Where the steps' time went; the simulator's step is what the agent's act leaves.
     let stages = agent.stage_times();
