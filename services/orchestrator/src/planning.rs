@@ -198,8 +198,12 @@ pub struct PlanWorker {
     tx: mpsc::Sender<Queued>,
 }
 
-/// A job on the worker's queue: the asker's liveness, its reply channel and trace id.
-type Queued = (PlanJob, std::sync::Weak<()>, mpsc::Sender<Reply>, Option<Arc<str>>);
+/// What the worker's queue holds: a job with its asker's liveness, reply channel and
+/// trace id, or a marker answered once everything queued before it is done.
+enum Queued {
+    Job(PlanJob, std::sync::Weak<()>, mpsc::Sender<Reply>, Option<Arc<str>>),
+    Idle(mpsc::Sender<()>),
+}
 
 /// A submitted request: the answer arrives on `rx`; dropping the ticket withdraws it.
 pub struct Ticket {
@@ -215,7 +219,14 @@ impl PlanWorker {
             .name("sagenav-planner".into())
             .spawn(move || {
                 planner::priority::yield_to_loop();
-                for (job, wanted, reply, trace) in rx {
+                for queued in rx {
+                    let (job, wanted, reply, trace) = match queued {
+                        Queued::Job(job, wanted, reply, trace) => (job, wanted, reply, trace),
+                        Queued::Idle(done) => {
+                            let _ = done.send(());
+                            continue;
+                        }
+                    };
                     let _trace = domain::trace::enter(trace);
                     // Skipped if withdrawn while queued; abandoned if withdrawn mid-plan.
                     if let Some(answer) = job.run_unless(source.as_ref(), &|| wanted.strong_count() == 0) {
@@ -231,10 +242,20 @@ impl PlanWorker {
     pub fn submit(&self, job: PlanJob) -> Ticket {
         let (tx, rx) = mpsc::channel();
         let wanted = Arc::new(());
-        if let Err(mpsc::SendError((_, _, reply, _))) = self.tx.send((job, Arc::downgrade(&wanted), tx, domain::trace::current())) {
+        if let Err(mpsc::SendError(Queued::Job(_, _, reply, _))) = self.tx.send(Queued::Job(job, Arc::downgrade(&wanted), tx, domain::trace::current())) {
             let _ = reply.send(Err(ServiceError::Unavailable("the planner thread has stopped".into())));
         }
         Ticket { rx, _wanted: wanted }
+    }
+
+    /// Blocks until every job queued before this call is done, skipped or abandoned
+    /// (at once if the thread has stopped). `bench loop` calls it between conditions, so
+    /// that one condition's plans are not computed in the next one's time.
+    pub fn idle(&self) {
+        let (tx, rx) = mpsc::channel();
+        if self.tx.send(Queued::Idle(tx)).is_ok() {
+            let _ = rx.recv();
+        }
     }
 }
 

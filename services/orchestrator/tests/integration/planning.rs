@@ -142,6 +142,17 @@ async fn over_grpc_the_agent_acts_exactly_as_in_process() {
 
 /// A request nobody waits for any more is not computed: a slow planner's queue drains
 /// without spending the cores on finished episodes.
+/// A job for Toaster over an empty graph.
+fn empty_job() -> orchestrator::planning::PlanJob {
+    orchestrator::planning::PlanJob {
+        target: domain::Category::Toaster,
+        target_embedding: Arc::from(vec![0.0f32; 4]),
+        subgraph: scenegraph::Subgraph { instruction: "Toaster".into(), revision: 0, nodes: vec![], edges: vec![] },
+        agent: [0.0; 3],
+        visited: Default::default(),
+    }
+}
+
 #[test]
 fn a_withdrawn_request_is_skipped() {
     use std::sync::atomic::{AtomicUsize, Ordering};
@@ -155,21 +166,35 @@ fn a_withdrawn_request_is_skipped() {
     }
     let calls = Arc::new(AtomicUsize::new(0));
     let worker = PlanWorker::spawn(Arc::new(Counting(calls.clone())));
-    let job = || orchestrator::planning::PlanJob {
-        target: domain::Category::Toaster,
-        target_embedding: Arc::from(vec![0.0f32; 4]),
-        subgraph: scenegraph::Subgraph { instruction: "Toaster".into(), revision: 0, nodes: vec![], edges: vec![] },
-        agent: [0.0; 3],
-        visited: Default::default(),
-    };
-    let kept = worker.submit(job());
+    let kept = worker.submit(empty_job());
     for _ in 0..5 {
-        drop(worker.submit(job())); // withdrawn at once
+        drop(worker.submit(empty_job())); // withdrawn at once
     }
-    let last = worker.submit(job());
+    let last = worker.submit(empty_job());
     assert!(kept.rx.recv_timeout(Duration::from_secs(5)).unwrap().is_err());
     assert!(last.rx.recv_timeout(Duration::from_secs(5)).unwrap().is_err(), "the last request, still wanted, is answered");
     assert_eq!(calls.load(Ordering::SeqCst), 2, "only the two wanted requests ran");
+}
+
+#[test]
+fn idle_returns_once_the_queue_before_it_is_done() {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    struct Counting(Arc<AtomicUsize>);
+    impl PlanSource for Counting {
+        fn plan(&self, _req: &planner::PlanRequest<'_>) -> Result<(planner::Plan, planner::Accounting), domain::ServiceError> {
+            std::thread::sleep(Duration::from_millis(100));
+            self.0.fetch_add(1, Ordering::SeqCst);
+            Err(domain::ServiceError::Unavailable("counted".into()))
+        }
+    }
+    let calls = Arc::new(AtomicUsize::new(0));
+    let worker = PlanWorker::spawn(Arc::new(Counting(calls.clone())));
+    let tickets: Vec<_> = (0..3).map(|_| worker.submit(empty_job())).collect();
+    worker.idle();
+    assert_eq!(calls.load(Ordering::SeqCst), 3, "every job queued before idle() has run");
+    for t in &tickets {
+        assert!(t.rx.try_recv().is_ok(), "each answer is already there");
+    }
 }
 
 /// A planner that fails its first `n` plans, then works; it counts its calls.
