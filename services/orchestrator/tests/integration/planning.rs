@@ -140,8 +140,6 @@ async fn over_grpc_the_agent_acts_exactly_as_in_process() {
     }
 }
 
-/// A request nobody waits for any more is not computed: a slow planner's queue drains
-/// without spending the cores on finished episodes.
 /// A job for Toaster over an empty graph.
 fn empty_job() -> orchestrator::planning::PlanJob {
     orchestrator::planning::PlanJob {
@@ -153,17 +151,22 @@ fn empty_job() -> orchestrator::planning::PlanJob {
     }
 }
 
+/// A planner that counts its calls and fails each after 200 ms.
+struct Counting(Arc<std::sync::atomic::AtomicUsize>);
+
+impl PlanSource for Counting {
+    fn plan(&self, _req: &planner::PlanRequest<'_>) -> Result<(planner::Plan, planner::Accounting), domain::ServiceError> {
+        self.0.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        std::thread::sleep(Duration::from_millis(200));
+        Err(domain::ServiceError::Unavailable("counted".into()))
+    }
+}
+
+/// A request nobody waits for any more is not computed: a slow planner's queue drains
+/// without spending the cores on finished episodes.
 #[test]
 fn a_withdrawn_request_is_skipped() {
     use std::sync::atomic::{AtomicUsize, Ordering};
-    struct Counting(Arc<AtomicUsize>);
-    impl PlanSource for Counting {
-        fn plan(&self, _req: &planner::PlanRequest<'_>) -> Result<(planner::Plan, planner::Accounting), domain::ServiceError> {
-            self.0.fetch_add(1, Ordering::SeqCst);
-            std::thread::sleep(Duration::from_millis(200));
-            Err(domain::ServiceError::Unavailable("counted".into()))
-        }
-    }
     let calls = Arc::new(AtomicUsize::new(0));
     let worker = PlanWorker::spawn(Arc::new(Counting(calls.clone())));
     let kept = worker.submit(empty_job());
@@ -179,21 +182,13 @@ fn a_withdrawn_request_is_skipped() {
 #[test]
 fn idle_returns_once_the_queue_before_it_is_done() {
     use std::sync::atomic::{AtomicUsize, Ordering};
-    struct Counting(Arc<AtomicUsize>);
-    impl PlanSource for Counting {
-        fn plan(&self, _req: &planner::PlanRequest<'_>) -> Result<(planner::Plan, planner::Accounting), domain::ServiceError> {
-            std::thread::sleep(Duration::from_millis(100));
-            self.0.fetch_add(1, Ordering::SeqCst);
-            Err(domain::ServiceError::Unavailable("counted".into()))
-        }
-    }
     let calls = Arc::new(AtomicUsize::new(0));
     let worker = PlanWorker::spawn(Arc::new(Counting(calls.clone())));
     let tickets: Vec<_> = (0..3).map(|_| worker.submit(empty_job())).collect();
     worker.idle();
-    assert_eq!(calls.load(Ordering::SeqCst), 3, "every job queued before idle() has run");
+    assert_eq!(calls.load(Ordering::SeqCst), 3, "every job queued before idle() has started");
     for t in &tickets {
-        assert!(t.rx.try_recv().is_ok(), "each answer is already there");
+        assert!(t.rx.try_recv().is_ok(), "each answer is already there: idle() waited for it");
     }
 }
 
