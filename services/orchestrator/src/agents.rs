@@ -129,25 +129,12 @@ pub struct SageNavAgent {
     explore: bool,
     /// This episode's poses and how often the agent has stood in each.
     visits: std::collections::HashMap<(i32, i32, u16, i16), u32>,
-    /// Never repeat a MoveAhead that had no effect ([`SageNavAgent::with_blocked_memory`]).
-    blocked_memory: bool,
-    /// This episode's cells and headings from which a MoveAhead had no effect.
-    blocked: std::collections::HashSet<(i32, i32, u16)>,
-    /// Never turn straight back ([`SageNavAgent::with_held_turns`]).
-    hold_turns: bool,
-    /// This episode's previous action and the cell and heading it was taken from.
-    last: Option<(usize, (i32, i32, u16))>,
-    /// Turns allowed in one stay at a cell while the move ahead is not known to be
-    /// blocked (0: any number; [`SageNavAgent::with_turn_cap`]).
-    turn_cap: u32,
+    /// The blocked-move memory, held turns and the turn cap, and what they remember.
+    rules: MoveRules,
     /// Run each episode's navigator with [`Navigator::with_waypoint_give_up`].
     give_up_waypoints: bool,
     /// Run each episode's navigator with [`Navigator::with_retry`].
     retry_given_up: bool,
-    /// The cell the agent has stood in since its last move, and the turns taken there.
-    stay: Option<((i32, i32), u32)>,
-    /// Steps at which the cap forbade turning, over the agent's life.
-    capped: u64,
     seed: u64,
     rng: ChaCha8Rng,
     /// The episode's navigator and, for a local network, its recurrent state.
@@ -178,7 +165,7 @@ impl SageNavAgent {
 
     #[allow(clippy::too_many_arguments)]
     pub fn with_policy(net: PolicyHandle, encoder: Arc<dyn Embedder>, planner: Arc<dyn PlanSource>, timing: Timing, without: Without, noise: NoiseConfig, sample: bool, seed: u64) -> Self {
-        SageNavAgent { net, encoder, planner, timing, without, noise, sample, stop_gate: StopGate::Off, vetoed: 0, eager_stop: StopGate::Off, eager: 0, escape_after: 0, explore: false, visits: Default::default(), blocked_memory: false, blocked: Default::default(), hold_turns: false, last: None, turn_cap: 0, give_up_waypoints: false, retry_given_up: false, stay: None, capped: 0, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), graph_server: None, stages: None }
+        SageNavAgent { net, encoder, planner, timing, without, noise, sample, stop_gate: StopGate::Off, vetoed: 0, eager_stop: StopGate::Off, eager: 0, escape_after: 0, explore: false, visits: Default::default(), rules: MoveRules::default(), give_up_waypoints: false, retry_given_up: false, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), graph_server: None, stages: None }
     }
 
     /// Runs every episode's navigator with its exploration ([`Navigator::with_exploration`]).
@@ -226,7 +213,7 @@ impl SageNavAgent {
     /// and never takes MoveAhead there again: the policy's next choice among the other
     /// actions is taken instead. The world is static, so that move would fail again.
     pub fn with_blocked_memory(mut self, on: bool) -> Self {
-        self.blocked_memory = on;
+        self.rules.blocked_memory = on;
         self
     }
 
@@ -234,7 +221,7 @@ impl SageNavAgent {
     /// RotateRight is replaced by its next choice, and the other way round. A greedy
     /// policy otherwise dithers between two headings, two steps at a time.
     pub fn with_held_turns(mut self, on: bool) -> Self {
-        self.hold_turns = on;
+        self.rules.hold_turns = on;
         self
     }
 
@@ -244,7 +231,7 @@ impl SageNavAgent {
     /// Seven turns of 45° have faced every heading; a greedy policy that has lost its way
     /// otherwise spins in place until the step budget runs out. 0 turns it off.
     pub fn with_turn_cap(mut self, cap: u32) -> Self {
-        self.turn_cap = cap;
+        self.rules.turn_cap = cap;
         self
     }
 
@@ -262,7 +249,7 @@ impl SageNavAgent {
 
     /// How many steps [`SageNavAgent::with_turn_cap`] has forbidden turning at.
     pub fn capped_turns(&self) -> u64 {
-        self.capped
+        self.rules.capped
     }
 
     /// The navigation `up`, `bench loop` and `eval`'s defaults use: the stop gate
@@ -323,6 +310,84 @@ pub const DEFAULT_RETRY_GIVEN_UP: bool = true;
 /// val (README, *Results*).
 pub const DEFAULT_WAYPOINT_GIVE_UP: bool = true;
 
+/// The rules on moves the agent applies before it chooses, and what they remember of
+/// the episode: the blocked-move memory ([`SageNavAgent::with_blocked_memory`]), held
+/// turns ([`SageNavAgent::with_held_turns`]) and the turn cap
+/// ([`SageNavAgent::with_turn_cap`]). Evaluation removes the actions they forbid from
+/// the policy's probabilities; A3C's rollouts can sample under the same rules
+/// ([`crate::train::A3cConfig::rules`]). All off by default.
+#[derive(Debug, Clone, Default)]
+pub struct MoveRules {
+    /// Never repeat a MoveAhead that had no effect.
+    pub blocked_memory: bool,
+    /// Never turn straight back.
+    pub hold_turns: bool,
+    /// Turns allowed in one stay at a cell while the move ahead is not known to be
+    /// blocked (0: any number).
+    pub turn_cap: u32,
+    /// This episode's cells and headings from which a MoveAhead had no effect.
+    blocked: std::collections::HashSet<(i32, i32, u16)>,
+    /// This episode's previous action and the cell and heading it was taken from.
+    last: Option<(usize, (i32, i32, u16))>,
+    /// The cell the agent has stood in since its last move, and the turns taken there.
+    stay: Option<((i32, i32), u32)>,
+    /// Steps at which the cap forbade turning, over the rules' life.
+    capped: u64,
+}
+
+impl MoveRules {
+    /// The rules as the CLI, `up` and `bench loop` use them.
+    pub fn defaults() -> Self {
+        MoveRules { blocked_memory: DEFAULT_BLOCKED_MEMORY, hold_turns: DEFAULT_HOLD_TURNS, turn_cap: DEFAULT_TURN_CAP, ..Default::default() }
+    }
+
+    /// Forgets the episode (the switches stay).
+    pub fn reset(&mut self) {
+        self.blocked.clear();
+        self.last = None;
+        self.stay = None;
+    }
+
+    /// At `pose`, before choosing: notes whether the last MoveAhead left the agent where
+    /// it was, and returns the actions (indices into [`Action::ALL`]) the rules forbid
+    /// here, in the order they are removed. They never forbid Done or the looks.
+    pub fn forbidden(&mut self, pose: &domain::Pose) -> Vec<usize> {
+        let here = move_key(pose);
+        if self.last == Some((MOVE_AHEAD, here)) {
+            self.blocked.insert(here);
+        }
+        let blocked = self.blocked.contains(&here);
+        let mut out = Vec::new();
+        if self.blocked_memory && blocked {
+            out.push(MOVE_AHEAD);
+        }
+        if let Some(undo) = self.last.and_then(|(a, _)| undo_of(a)).filter(|_| self.hold_turns) {
+            out.push(undo);
+        }
+        if self.turn_cap > 0 && self.turns_at(here) >= self.turn_cap && !blocked {
+            out.extend([ROTATE_LEFT, ROTATE_RIGHT]);
+            self.capped += 1;
+        }
+        out
+    }
+
+    /// Turns taken in the current stay, if the agent is still in `here`'s cell.
+    fn turns_at(&self, here: (i32, i32, u16)) -> u32 {
+        match self.stay {
+            Some(((i, j), turns)) if (i, j) == (here.0, here.1) => turns,
+            _ => 0,
+        }
+    }
+
+    /// Records that action `action` was taken at `pose`.
+    pub fn took(&mut self, action: usize, pose: &domain::Pose) {
+        let here = move_key(pose);
+        let turned = matches!(action, ROTATE_LEFT | ROTATE_RIGHT);
+        self.stay = Some(((here.0, here.1), self.turns_at(here) + u32::from(turned)));
+        self.last = Some((action, here));
+    }
+}
+
 /// Where a MoveAhead starts from: the cell and the heading (the pitch does not change it).
 fn move_key(p: &domain::Pose) -> (i32, i32, u16) {
     let (i, j) = p.grid();
@@ -374,19 +439,13 @@ impl Agent for SageNavAgent {
         self.episode = None;
         self.step_plans.clear();
         self.visits.clear();
-        self.blocked.clear();
-        self.last = None;
-        self.stay = None;
+        self.rules.reset();
     }
     async fn act(&mut self, sim: &dyn Simulator, session: SessionId, episode: &Episode) -> Result<Action> {
         let t0 = Instant::now();
         let obs = sim.observe(session, ObserveOptions { resolution: 64, frame: false }).await?;
         let t1 = Instant::now();
-        let here = move_key(&obs.pose);
-        if self.last == Some((MOVE_AHEAD, here)) {
-            // The move left the agent where it was.
-            self.blocked.insert(here);
-        }
+        let forbidden = self.rules.forbidden(&obs.pose);
         if self.episode.is_none() {
             let seed = sim::fnv1a(episode.id.as_bytes());
             let mut nav = Navigator::new(self.encoder.clone(), episode.target, self.noise.clone(), seed, self.without, self.timing.clone())?.with_exploration(self.explore).with_waypoint_give_up(self.give_up_waypoints).with_retry(self.retry_given_up);
@@ -432,31 +491,15 @@ impl Agent for SageNavAgent {
             }
             (PolicyHandle::Local(_), None) => return Err(internal("a local policy without its state")),
         };
-        let blocked = self.blocked.contains(&here);
-        if self.blocked_memory && blocked {
-            forbid(&mut probs, MOVE_AHEAD);
-        }
-        if let Some(undo) = self.last.and_then(|(a, _)| undo_of(a)).filter(|_| self.hold_turns) {
-            forbid(&mut probs, undo);
-        }
-        let cell = (here.0, here.1);
-        let stay = match self.stay {
-            Some((c, turns)) if c == cell => turns,
-            _ => 0,
-        };
-        if self.turn_cap > 0 && stay >= self.turn_cap && !blocked {
-            forbid(&mut probs, ROTATE_LEFT);
-            forbid(&mut probs, ROTATE_RIGHT);
-            self.capped += 1;
+        for &a in &forbidden {
+            forbid(&mut probs, a);
         }
         let choice = self.stop_gate.choose(&probs, &inputs.stop, u);
         self.vetoed += choice.vetoed as u64;
         let eager = self.eager_stop != StopGate::Off && choice.action != policy::stop::DONE && self.eager_stop.allows_done(&inputs.stop);
         self.eager += eager as u64;
         let i = if eager { policy::stop::DONE } else { choice.action };
-        self.last = Some((i, here));
-        let turned = matches!(i, ROTATE_LEFT | ROTATE_RIGHT);
-        self.stay = Some((cell, stay + turned as u32));
+        self.rules.took(i, &obs.pose);
         if let Some(stages) = &mut self.stages {
             let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1000.0;
             stages.push(StageTimes { observe_ms: ms(t0, t1), perceive_ms: ms(t1, t2), act_ms: ms(t2, Instant::now()) });

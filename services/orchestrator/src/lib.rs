@@ -22,7 +22,7 @@ pub mod store;
 pub mod task;
 pub mod train;
 
-pub use agents::{Agent, OracleAgent, PolicyHandle, RandomAgent, SageNavAgent, Trace, DEFAULT_BLOCKED_MEMORY, DEFAULT_EAGER_STOP, DEFAULT_ESCAPE_AFTER, DEFAULT_HOLD_TURNS, DEFAULT_RETRY_GIVEN_UP, DEFAULT_TURN_CAP, DEFAULT_WAYPOINT_GIVE_UP};
+pub use agents::{Agent, MoveRules, OracleAgent, PolicyHandle, RandomAgent, SageNavAgent, Trace, DEFAULT_BLOCKED_MEMORY, DEFAULT_EAGER_STOP, DEFAULT_ESCAPE_AFTER, DEFAULT_HOLD_TURNS, DEFAULT_RETRY_GIVEN_UP, DEFAULT_TURN_CAP, DEFAULT_WAYPOINT_GIVE_UP};
 pub use episodes::{generate_episodes, load_episodes, stratified_subset, DEFAULT_SEED, EPISODES_VERSION};
 pub use eval::{evaluate, evaluate_stored, EvalOptions, EvalReport};
 pub use store::{Store, StoreError};

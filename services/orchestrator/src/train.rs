@@ -167,6 +167,11 @@ impl EpisodeEnv<'_> {
         &self.scene
     }
 
+    /// The agent's pose on the grid.
+    pub fn pose(&self) -> domain::Pose {
+        self.scene.world.grid.pose(self.s)
+    }
+
     /// The navigator's active waypoint (what the waypoint teacher heads for).
     pub fn waypoint(&self) -> Option<[f32; 3]> {
         self.nav.waypoint()
@@ -183,6 +188,14 @@ impl<'a> EpisodeEnv<'a> {
         let s = scene.state(&ep.start)?;
         let nav = Navigator::new(h.encoder.clone(), ep.target, NoiseConfig::default_level(), sim::fnv1a(ep.id.as_bytes()), h.without, Timing::default())?.with_exploration(h.explore);
         Ok(EpisodeEnv { sim: h.sim, planner: h.planner, ep, scene, field, s, nav, teacher: Teacher::Oracle, seen: false, turns_unseen: 0, toward: None, t: 0, done: false, success: false })
+    }
+
+    /// Runs the navigator as evaluation's defaults do: waypoints that bring no progress
+    /// given up on, and tried again once nothing is left
+    /// ([`crate::agents::DEFAULT_WAYPOINT_GIVE_UP`], [`crate::agents::DEFAULT_RETRY_GIVEN_UP`]).
+    pub fn with_default_navigation(mut self) -> Self {
+        self.nav = self.nav.with_waypoint_give_up(crate::agents::DEFAULT_WAYPOINT_GIVE_UP).with_retry(crate::agents::DEFAULT_RETRY_GIVEN_UP);
+        self
     }
 
     /// Labels with `teacher` (the oracle by default).
@@ -814,13 +827,21 @@ pub struct A3cConfig {
     /// Stop after this many seconds of wall clock.
     pub seconds: f64,
     pub seed: u64,
+    /// Sample under evaluation's navigation rules ([`allowed_actions`]) and run the
+    /// navigator as evaluation does, instead of sampling the raw policy: the policy
+    /// gradient is then that of the masked policy, whose forbidden actions have no
+    /// probability, so it learns in the conditions it is evaluated in.
+    pub rules: bool,
 }
 
 impl Default for A3cConfig {
     fn default() -> Self {
-        A3cConfig { workers: 2, rollout: 20, gamma: 0.99, value_weight: 0.5, entropy_weight: 0.01, lr: 1e-4, seconds: 60.0, seed: 1 }
+        A3cConfig { workers: 2, rollout: 20, gamma: 0.99, value_weight: 0.5, entropy_weight: 0.01, lr: 1e-4, seconds: 60.0, seed: 1, rules: false }
     }
 }
+
+/// Seconds between [`a3c`]'s progress reports.
+pub const PROGRESS_EVERY_S: f64 = 60.0;
 
 /// What an A3C run did.
 #[derive(Debug, Clone, Serialize, Default)]
@@ -834,9 +855,42 @@ pub struct A3cReport {
     pub seconds: f64,
 }
 
+/// The actions evaluation's default navigation lets the policy take at one step
+/// (`SageNavAgent::with_default_navigation`, greedy or drawn alike): none that `rules`
+/// forbid, Done only where the stop gate [`StopGate::REACH`] backs it, and only Done
+/// where the eager stop ([`crate::agents::DEFAULT_EAGER_STOP`]) does. The escape changes
+/// only whether evaluation draws, so it has no part here.
+pub fn allowed_actions(rules: &mut crate::agents::MoveRules, pose: &domain::Pose, stop: &StopEvidence) -> [bool; policy::ACTIONS] {
+    let mut ok = [true; policy::ACTIONS];
+    if crate::agents::DEFAULT_EAGER_STOP.allows_done(stop) {
+        ok = [false; policy::ACTIONS];
+        ok[policy::stop::DONE] = true;
+        // The rules still see the step, as the agent's do before its eager stop.
+        rules.forbidden(pose);
+        return ok;
+    }
+    for a in rules.forbidden(pose) {
+        ok[a] = false;
+    }
+    if !StopGate::REACH.allows_done(stop) {
+        ok[policy::stop::DONE] = false;
+    }
+    ok
+}
+
+/// `probs` with the actions `allowed` does not allow removed, rescaled to sum to one.
+pub fn masked(probs: &[f32], allowed: &[bool]) -> Vec<f32> {
+    let kept: Vec<f32> = probs.iter().zip(allowed).map(|(&p, &ok)| if ok { p } else { 0.0 }).collect();
+    let sum: f32 = kept.iter().sum();
+    if sum > 0.0 { kept.iter().map(|p| p / sum).collect() } else { kept }
+}
+
 /// One n-step segment's loss: policy gradient with the advantage, value regression to
-/// the n-step return, minus the entropy bonus.
-fn segment_loss(cfg: &A3cConfig, logits: &[Tensor], values: &[Tensor], actions: &[usize], rewards: &[f32], bootstrap: f32) -> candle::Result<Tensor> {
+/// the n-step return, minus the entropy bonus. With `allowed` (one row per step), the
+/// policy is the masked one: forbidden actions' logits sit at −10⁹, so they have no
+/// probability, no entropy and no gradient, and a step where only one action was
+/// allowed (the eager stop) teaches the policy head nothing.
+fn segment_loss(cfg: &A3cConfig, logits: &[Tensor], values: &[Tensor], actions: &[usize], rewards: &[f32], allowed: &[[bool; policy::ACTIONS]], bootstrap: f32) -> candle::Result<Tensor> {
     let n = rewards.len();
     let mut returns = vec![0f32; n];
     let mut r = bootstrap;
@@ -844,7 +898,11 @@ fn segment_loss(cfg: &A3cConfig, logits: &[Tensor], values: &[Tensor], actions: 
         r = rewards[t] + cfg.gamma * r;
         returns[t] = r;
     }
-    let logits = Tensor::cat(logits, 0)?; // (n, 6)
+    let mut logits = Tensor::cat(logits, 0)?; // (n, 6)
+    if !allowed.is_empty() {
+        let bias: Vec<f32> = allowed.iter().flatten().map(|&ok| if ok { 0.0 } else { -1e9 }).collect();
+        logits = logits.broadcast_add(&Tensor::from_vec(bias, (allowed.len(), policy::ACTIONS), &Device::Cpu)?)?;
+    }
     let values = Tensor::cat(values, 0)?.flatten_all()?; // (n,)
     let logp = candle_nn::ops::log_softmax(&logits, 1)?;
     let probs = logp.exp()?;
@@ -860,19 +918,22 @@ fn segment_loss(cfg: &A3cConfig, logits: &[Tensor], values: &[Tensor], actions: 
 
 /// A3C: `workers` threads share the network and one Adam; each plays episodes, and every
 /// `rollout` steps (or at the episode's end) computes its segment's gradient and applies
-/// it under the optimizer's lock. Stops after `cfg.seconds`.
+/// it under the optimizer's lock. Stops after `cfg.seconds`. `progress` hears the run so
+/// far about once a minute, from whichever worker finishes an episode after the minute.
 pub fn a3c(
     h: Harness<'_>,
     net: &Policy,
     vars: &candle_nn::VarMap,
     episodes: &[Episode],
     cfg: &A3cConfig,
+    progress: &(dyn Fn(&A3cReport) + Sync),
 ) -> Result<A3cReport, ServiceError> {
     use std::sync::atomic::{AtomicUsize, Ordering};
     use std::sync::Mutex;
     let opt = Mutex::new(AdamW::new(vars.all_vars(), ParamsAdamW { lr: cfg.lr, weight_decay: 0.0, ..Default::default() }).map_err(internal)?);
     let next = AtomicUsize::new(0);
-    let report = Mutex::new((A3cReport::default(), 0f32));
+    // The report so far, the returns' sum and when progress was last told.
+    let report = Mutex::new((A3cReport::default(), 0f32, 0f64));
     let t0 = Instant::now();
     let first_error: Mutex<Option<ServiceError>> = Mutex::new(None);
     std::thread::scope(|scope| {
@@ -884,15 +945,28 @@ pub fn a3c(
                     while t0.elapsed().as_secs_f64() < cfg.seconds {
                         let ep = &episodes[next.fetch_add(1, Ordering::Relaxed) % episodes.len()];
                         let mut env = EpisodeEnv::new(h, ep)?;
+                        let mut rules = cfg.rules.then(crate::agents::MoveRules::defaults);
+                        if rules.is_some() {
+                            env = env.with_default_navigation();
+                        }
                         let mut state = net.initial_state().map_err(internal)?;
                         let mut ret = 0.0f32;
                         while !env.done {
-                            let (mut logits, mut values, mut actions, mut rewards) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+                            let (mut logits, mut values, mut actions, mut rewards, mut allowed) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
                             while !env.done && rewards.len() < cfg.rollout {
                                 let seen = env.observe()?;
                                 let out = net.step((&seen.visual, &seen.graph, &seen.waypoint, seen.memory), &state, true).map_err(internal)?;
-                                let probs = policy::probabilities(&out.logits).map_err(internal)?;
+                                let mut probs = policy::probabilities(&out.logits).map_err(internal)?;
+                                let pose = env.pose();
+                                if let Some(rules) = &mut rules {
+                                    let ok = allowed_actions(rules, &pose, &seen.stop);
+                                    probs = masked(&probs, &ok);
+                                    allowed.push(ok);
+                                }
                                 let a = policy::sample_index(&probs, rng.random());
+                                if let Some(rules) = &mut rules {
+                                    rules.took(a, &pose);
+                                }
                                 let r = env.step(Action::ALL[a]);
                                 ret += r;
                                 logits.push(out.logits);
@@ -908,7 +982,7 @@ pub fn a3c(
                                 let out = net.step((&seen.visual, &seen.graph, &seen.waypoint, seen.memory), &state, false).map_err(internal)?;
                                 out.value.flatten_all().and_then(|v| v.to_vec1::<f32>()).map_err(internal)?[0]
                             };
-                            let loss = segment_loss(cfg, &logits, &values, &actions, &rewards, bootstrap).map_err(internal)?;
+                            let loss = segment_loss(cfg, &logits, &values, &actions, &rewards, &allowed, bootstrap).map_err(internal)?;
                             let grads = loss.backward().map_err(internal)?;
                             opt.lock().expect("optimizer lock").step(&grads).map_err(internal)?;
                             // Truncated back-propagation: carry the state's values, not its graph.
@@ -921,6 +995,11 @@ pub fn a3c(
                         r.0.episodes += 1;
                         r.0.successes += usize::from(env.success);
                         r.1 += ret;
+                        let now = t0.elapsed().as_secs_f64();
+                        if now - r.2 >= PROGRESS_EVERY_S {
+                            r.2 = now;
+                            progress(&A3cReport { seconds: now, mean_return: r.1 / r.0.episodes as f32, steps_per_s: r.0.steps as f64 / now.max(1e-9), ..r.0.clone() });
+                        }
                     }
                     Ok(())
                 };
@@ -933,9 +1012,113 @@ pub fn a3c(
     if let Some(e) = first_error.into_inner().expect("error lock") {
         return Err(e);
     }
-    let (mut rep, ret_sum) = report.into_inner().expect("report lock");
+    let (mut rep, ret_sum, _) = report.into_inner().expect("report lock");
     rep.seconds = t0.elapsed().as_secs_f64();
     rep.mean_return = ret_sum / rep.episodes.max(1) as f32;
     rep.steps_per_s = rep.steps as f64 / rep.seconds.max(1e-9);
     Ok(rep)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::agents::MoveRules;
+    use policy::{Sighting, ACTIONS};
+
+    const MOVE: usize = 0;
+    const LEFT: usize = 1;
+    const RIGHT: usize = 2;
+    const DONE: usize = policy::stop::DONE;
+
+    fn pose(x: f32, z: f32, yaw: u16) -> domain::Pose {
+        domain::Pose { x, z, yaw, pitch: 0 }
+    }
+
+    fn nothing_seen() -> StopEvidence {
+        StopEvidence { sightings: Vec::new(), blocked_ahead: false }
+    }
+
+    fn allowed_indices(ok: &[bool; ACTIONS]) -> Vec<usize> {
+        (0..ACTIONS).filter(|&i| ok[i]).collect()
+    }
+
+    #[test]
+    fn the_rules_forbid_a_failed_move_the_undoing_turn_and_turning_past_the_cap() {
+        let mut r = MoveRules::defaults();
+        let here = pose(1.0, 1.0, 90);
+        // Nothing seen: Done is not backed, everything else is allowed.
+        assert_eq!(allowed_indices(&allowed_actions(&mut r, &here, &nothing_seen())), vec![0, 1, 2, 3, 4]);
+        r.took(MOVE, &here);
+        // The move left the agent where it was: not again from this cell and heading.
+        assert_eq!(allowed_indices(&allowed_actions(&mut r, &here, &nothing_seen())), vec![1, 2, 3, 4]);
+        r.took(LEFT, &here);
+        let turned = pose(1.0, 1.0, 45);
+        // Right after a left turn, no right turn; the move is allowed at the new heading.
+        assert_eq!(allowed_indices(&allowed_actions(&mut r, &turned, &nothing_seen())), vec![0, 1, 3, 4]);
+        // Seven turns in one cell: no more turning while the way ahead is not known blocked.
+        let mut r = MoveRules::defaults();
+        let mut yaw = 0u16;
+        for _ in 0..crate::agents::DEFAULT_TURN_CAP {
+            allowed_actions(&mut r, &pose(2.0, 2.0, yaw), &nothing_seen());
+            r.took(LEFT, &pose(2.0, 2.0, yaw));
+            yaw = (yaw + 315) % 360;
+        }
+        assert_eq!(allowed_indices(&allowed_actions(&mut r, &pose(2.0, 2.0, yaw), &nothing_seen())), vec![0, 3, 4]);
+        // Moving on to another cell starts a new stay.
+        r.took(MOVE, &pose(2.0, 2.0, yaw));
+        assert_eq!(allowed_indices(&allowed_actions(&mut r, &pose(2.25, 2.0, yaw), &nothing_seen())), vec![0, 1, 2, 3, 4]);
+    }
+
+    #[test]
+    fn done_is_allowed_where_the_gate_backs_it_and_forced_where_the_eager_stop_does() {
+        let mut r = MoveRules::defaults();
+        let at = |d: f32| StopEvidence { sightings: vec![Sighting { relevance: 1.0, distance_m: d }], blocked_ahead: false };
+        // Within the gate's 1.375 m but beyond the eager stop's 1.25 m: Done is one choice.
+        assert_eq!(allowed_indices(&allowed_actions(&mut r, &pose(0.0, 0.0, 0), &at(1.3))), vec![0, 1, 2, 3, 4, 5]);
+        // Within the eager stop's reach: Done only.
+        assert_eq!(allowed_indices(&allowed_actions(&mut r, &pose(0.0, 0.0, 0), &at(1.0))), vec![DONE]);
+        // Too far: no Done.
+        assert!(!allowed_actions(&mut r, &pose(0.0, 0.0, 0), &at(2.0))[DONE]);
+    }
+
+    #[test]
+    fn masking_removes_forbidden_actions_and_rescales_the_rest() {
+        let p = [0.4, 0.3, 0.1, 0.1, 0.05, 0.05];
+        let mut ok = [true; ACTIONS];
+        ok[MOVE] = false;
+        ok[DONE] = false;
+        let m = masked(&p, &ok);
+        assert_eq!(m[MOVE], 0.0);
+        assert_eq!(m[DONE], 0.0);
+        assert!((m.iter().sum::<f32>() - 1.0).abs() < 1e-6);
+        assert!((m[LEFT] - 0.3 / 0.55).abs() < 1e-6);
+        // Every draw lands on an allowed action.
+        for k in 0..1000 {
+            let a = policy::sample_index(&m, k as f32 / 1000.0);
+            assert!(ok[a], "draw {k} chose {a}");
+        }
+    }
+
+    #[test]
+    fn the_masked_loss_gives_forbidden_actions_and_forced_steps_no_policy_gradient() {
+        let cfg = A3cConfig { value_weight: 0.0, ..Default::default() };
+        let logits = candle::Var::from_tensor(&Tensor::new(&[[0.5f32, -0.2, 0.1, 0.0, 0.3, -0.4], [0.2, 0.1, -0.3, 0.4, 0.0, 0.6]], &Device::Cpu).unwrap()).unwrap();
+        let rows: Vec<Tensor> = (0..2).map(|i| logits.as_tensor().narrow(0, i, 1).unwrap()).collect();
+        let values = vec![Tensor::new(&[[0.1f32]], &Device::Cpu).unwrap(), Tensor::new(&[[0.2f32]], &Device::Cpu).unwrap()];
+        let mut first = [true; ACTIONS];
+        first[MOVE] = false;
+        let mut forced = [false; ACTIONS];
+        forced[DONE] = true;
+        let grad = |allowed: &[[bool; ACTIONS]]| -> Vec<Vec<f32>> {
+            let loss = segment_loss(&cfg, &rows, &values, &[LEFT, DONE], &[0.5, 1.0], allowed, 0.0).unwrap();
+            let g = loss.backward().unwrap();
+            g.get(logits.as_tensor()).unwrap().to_vec2().unwrap()
+        };
+        let plain = grad(&[]);
+        assert!(plain[0][MOVE].abs() > 1e-4 && plain[1].iter().any(|g| g.abs() > 1e-4), "{plain:?}");
+        let with_rules = grad(&[first, forced]);
+        assert_eq!(with_rules[0][MOVE], 0.0, "a forbidden action gets no gradient: {with_rules:?}");
+        assert!(with_rules[0][LEFT].abs() > 1e-4, "the allowed ones still learn: {with_rules:?}");
+        assert!(with_rules[1].iter().all(|g| g.abs() < 1e-7), "a forced Done teaches the policy nothing: {with_rules:?}");
+    }
 }

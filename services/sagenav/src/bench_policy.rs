@@ -27,6 +27,11 @@ pub struct PolicyBenchArgs {
     pub batches: Vec<usize>,
     #[arg(long)]
     pub json: bool,
+    /// Also write the recorded inputs and this network's outputs on them to a
+    /// safetensors file, for checking and timing another implementation of the same
+    /// network (`deploy/pytorch/bench_policy.py`).
+    #[arg(long, value_name = "FILE")]
+    pub export: Option<std::path::PathBuf>,
 }
 
 /// The `q` quantile of `v` (sorted in place), nearest rank; 0 for no samples.
@@ -75,6 +80,57 @@ pub fn load_or_fresh(checkpoint: Option<&std::path::Path>) -> anyhow::Result<(po
 }
 
 
+type Recorded = (Vec<f32>, policy::GraphInput, policy::WaypointInput, policy::Memory);
+
+/// `--export`: sample `i`'s inputs as `visual.i` `(cells, visual_dim)`, `nodes.i` `(n,
+/// node_dim)`, `levels.i` `(n)` (object 0, group 1, room 2), `edges.i` `(e, 3)` (from, to,
+/// relation: near 0, child-of 1, parent-of 2), `waypoint.i`, `last_action.i` and
+/// `ego_map.i` (the memory's features); and what this network computes on them, each from
+/// the initial state: `single.logits`/`single.value` stepping every sample alone,
+/// `batch.logits` all of them as one batch, and `sequence.logits` all of them in order as
+/// one episode, the recurrent state carried.
+fn export(path: &std::path::Path, net: &policy::Policy, inputs: &[Recorded]) -> anyhow::Result<()> {
+    use candle::Tensor;
+    let dev = net.device();
+    let c = &net.config;
+    let mut t = std::collections::HashMap::new();
+    for (i, (visual, graph, waypoint, memory)) in inputs.iter().enumerate() {
+        let n = graph.nodes.len();
+        t.insert(format!("visual.{i}"), Tensor::from_slice(visual, (policy::CELLS, c.visual_dim()), dev)?);
+        let x: Vec<f32> = graph.nodes.iter().flat_map(|v| v.x.iter().copied()).collect();
+        t.insert(format!("nodes.{i}"), Tensor::from_vec(x, (n, c.node_dim()), dev)?);
+        let levels: Vec<i64> = graph.nodes.iter().map(|v| scenegraph::Level::ALL.iter().position(|&l| l == v.level).unwrap_or(0) as i64).collect();
+        t.insert(format!("levels.{i}"), Tensor::from_vec(levels, n, dev)?);
+        let edges: Vec<i64> = graph.edges.iter().flat_map(|&(from, to, r)| [from as i64, to as i64, r.index() as i64]).collect();
+        t.insert(format!("edges.{i}"), Tensor::from_vec(edges, (graph.edges.len(), 3), dev)?);
+        t.insert(format!("waypoint.{i}"), Tensor::from_slice(&waypoint.x, c.node_dim(), dev)?);
+        t.insert(format!("last_action.{i}"), Tensor::from_slice(&memory.last.features()[..], policy::LAST_ACTION_DIM, dev)?);
+        t.insert(format!("ego_map.{i}"), Tensor::from_slice(&memory.map.features()[..], policy::EGO_MAP_DIM, dev)?);
+    }
+    let steps: Vec<policy::StepInput<'_>> = inputs.iter().map(|x| (x.0.as_slice(), &x.1, &x.2, x.3)).collect();
+    let fresh = net.initial_state()?;
+    let (mut logits, mut values) = (Vec::new(), Vec::new());
+    for s in &steps {
+        let o = net.step_batch(std::slice::from_ref(s), &[&fresh])?.remove(0);
+        logits.push(o.logits);
+        values.push(o.value);
+    }
+    t.insert("single.logits".into(), Tensor::cat(&logits, 0)?);
+    t.insert("single.value".into(), Tensor::cat(&values, 0)?);
+    let batch = net.step_batch(&steps, &vec![&fresh; steps.len()])?;
+    t.insert("batch.logits".into(), Tensor::cat(&batch.iter().map(|o| o.logits.clone()).collect::<Vec<_>>(), 0)?);
+    let mut state = fresh;
+    let mut seq = Vec::new();
+    for s in &steps {
+        let o = net.step_batch(std::slice::from_ref(s), &[&state])?.remove(0);
+        seq.push(o.logits);
+        state = o.state;
+    }
+    t.insert("sequence.logits".into(), Tensor::cat(&seq, 0)?);
+    candle::safetensors::save(&t, path)?;
+    Ok(())
+}
+
 pub fn policy_bench(a: PolicyBenchArgs) -> anyhow::Result<()> {
     let (net, weights) = load_or_fresh(a.checkpoint.as_deref())?;
     let net = Arc::new(net);
@@ -95,6 +151,11 @@ pub fn policy_bench(a: PolicyBenchArgs) -> anyhow::Result<()> {
         if inputs.len() >= 64 {
             break;
         }
+    }
+    anyhow::ensure!(!inputs.is_empty(), "no validation episode gave an input to measure on");
+    if let Some(path) = &a.export {
+        export(path, &net, &inputs).with_context(|| format!("--export {}", path.display()))?;
+        eprintln!("wrote {} inputs and the network's outputs on them to {}", inputs.len(), path.display());
     }
     let mean_nodes = inputs.iter().map(|i| i.1.nodes.len()).sum::<usize>() as f64 / inputs.len() as f64;
     let c = &net.config;

@@ -62,6 +62,12 @@ pub struct TrainArgs {
     /// Then fine-tune with A3C for this many seconds (0: imitation only).
     #[arg(long, default_value_t = 0.0)]
     pub a3c_seconds: f64,
+    /// A3C's rollouts sample under evaluation's navigation rules (the blocked-move
+    /// memory, held turns, the turn cap, the stop gate and the eager stop) and run the
+    /// navigator as evaluation does; the gradient is the masked policy's. Training's own
+    /// validation still runs the policy through the stop gate only.
+    #[arg(long)]
+    pub a3c_rules: bool,
     /// A3C worker threads.
     #[arg(long, default_value_t = 2)]
     pub workers: usize,
@@ -207,9 +213,14 @@ pub fn train(mut a: TrainArgs) -> anyhow::Result<()> {
         |state| orchestrator::train::save_resume(&dir, &saved_args, state),
     )?;
     let a3c = if a.a3c_seconds > 0.0 {
-        let cfg = orchestrator::train::A3cConfig { workers: a.workers, seconds: a.a3c_seconds, seed: a.seed, ..Default::default() };
-        eprintln!("A3C: {} workers for {:.0} s", cfg.workers, cfg.seconds);
-        let r = orchestrator::train::a3c(h, &net, &vars, &train_eps, &cfg)?;
+        let cfg = orchestrator::train::A3cConfig { workers: a.workers, seconds: a.a3c_seconds, seed: a.seed, rules: a.a3c_rules, ..Default::default() };
+        eprintln!("A3C: {} workers for {:.0} s{}", cfg.workers, cfg.seconds, if cfg.rules { ", sampling under the navigation rules" } else { "" });
+        let r = orchestrator::train::a3c(h, &net, &vars, &train_eps, &cfg, &|r| {
+            eprintln!(
+                "[A3C {:>5.0} s] episodes {:>5}  steps {:>7}  updates {:>6}  success {:.2}  mean return {:.2}  {:.0} steps/s",
+                r.seconds, r.episodes, r.steps, r.updates, r.successes as f64 / r.episodes.max(1) as f64, r.mean_return, r.steps_per_s
+            );
+        })?;
         eprintln!("A3C: {} episodes, {} updates, {:.0} steps/s, success {:.2}, mean return {:.2}", r.episodes, r.updates, r.steps_per_s, r.successes as f64 / r.episodes.max(1) as f64, r.mean_return);
         Some(r)
     } else {

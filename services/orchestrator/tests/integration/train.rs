@@ -261,11 +261,18 @@ fn a3c_workers_update_the_shared_network() {
     let (net, vars) = policy::fresh(cfg, &Device::Cpu, 0).unwrap();
     let before: Vec<f32> = vars.data().lock().unwrap()["pi.weight"].as_tensor().flatten_all().unwrap().to_vec1().unwrap();
     let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
+    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default(), explore: false };
     let a3c = orchestrator::train::A3cConfig { workers: 2, seconds: 3.0, lr: 1e-3, ..Default::default() };
-    let r = orchestrator::train::a3c(Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default(), explore: false }, &net, &vars, &eps[..4], &a3c).unwrap();
+    let r = orchestrator::train::a3c(h, &net, &vars, &eps[..4], &a3c, &|_| {}).unwrap();
     assert!(r.updates >= 2 && r.steps >= r.updates, "{r:?}");
     let after: Vec<f32> = vars.data().lock().unwrap()["pi.weight"].as_tensor().flatten_all().unwrap().to_vec1().unwrap();
     assert_ne!(before, after, "the shared weights moved");
+    // Sampling under the navigation rules trains too.
+    let ruled = orchestrator::train::A3cConfig { rules: true, ..a3c };
+    let r = orchestrator::train::a3c(h, &net, &vars, &eps[..4], &ruled, &|_| {}).unwrap();
+    assert!(r.updates >= 2 && r.steps >= r.updates, "{r:?}");
+    let last: Vec<f32> = vars.data().lock().unwrap()["pi.weight"].as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+    assert_ne!(after, last, "the shared weights moved under the rules");
 }
 
 /// Truncated backpropagation through time: windows that hold the whole episode give
