@@ -218,6 +218,7 @@ def main():
     ap.add_argument("--seconds", type=float, default=3.0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--tolerance", type=float, default=1e-3)
+    ap.add_argument("--compile", action="store_true", help="time the network through torch.compile (checked in eager mode first)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
@@ -227,6 +228,16 @@ def main():
     rows = []
     with torch.inference_mode():
         gaps, scale = check(net, samples, ref, a.tolerance)
+        if a.compile:
+            eager = net.forward
+            net.forward = torch.compile(eager, dynamic=False)
+            # The compiled network must compute what the checked one does.
+            t = net.prepare(samples[:16])
+            want, got = eager(t, net.initial_state(16))[0], net.forward(t, net.initial_state(16))[0]
+            gap = (want - got).abs().max().item()
+            if not gap <= a.tolerance:
+                sys.exit(f"torch.compile changed the logits by {gap}")
+            gaps["compiled.logits"] = gap
         for b in [int(x) for x in a.batches.split(",")]:
             batch = [samples[i % len(samples)] for i in range(b)]
             prepared = net.prepare(batch)
@@ -245,7 +256,7 @@ def main():
                 rows.append({"transport": "inproc", "framework": "pytorch", "timed": what, "batch": b, "p50_ms": round(pct(lat, 0.5), 3), "p99_ms": round(pct(lat, 0.99), 3), "steps_per_sec": round(b * 1000.0 / mean)})
     mean_nodes = sum(s["nodes"].shape[0] for s in samples) / len(samples)
     out = {
-        "dimensions": {"torch": torch.__version__, "threads": torch.get_num_threads(), "checkpoint": a.checkpoint, "samples": len(samples), "mean_graph_nodes": round(mean_nodes, 1)},
+        "dimensions": {"torch": torch.__version__, "threads": torch.get_num_threads(), "compiled": a.compile, "checkpoint": a.checkpoint, "samples": len(samples), "mean_graph_nodes": round(mean_nodes, 1)},
         "agreement": {"max_abs_gap": gaps, "max_abs_logit": round(scale, 3), "tolerance": a.tolerance},
         "results": rows,
     }
