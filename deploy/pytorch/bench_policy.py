@@ -245,7 +245,10 @@ def main():
             # on tensors prepared once, what the network alone costs in PyTorch.
             for what, call in (("step", lambda s: net.step(batch, s)), ("network", lambda s: net.forward(prepared, s))):
                 state = net.initial_state(b)
-                _, _, state = call(state)  # warm-up
+                # Warm-up: three calls, so that torch.compile has specialized on the
+                # first state (zeros, h and c one tensor) and on the later ones.
+                for _ in range(3):
+                    _, _, state = call(state)
                 lat = []
                 t0 = time.perf_counter()
                 while time.perf_counter() - t0 < a.seconds or len(lat) < 5:

@@ -32,6 +32,11 @@ pub struct PolicyBenchArgs {
     /// network (`deploy/pytorch/bench_policy.py`).
     #[arg(long, value_name = "FILE")]
     pub export: Option<std::path::PathBuf>,
+    /// Before each in-process call, untimed, write this many MiB of other memory, as a
+    /// control loop's rendering and perception do between two acts: the network's
+    /// weights (about 9 MB in f32) are then read from farther than the cache. 0: off.
+    #[arg(long, default_value_t = 0)]
+    pub evict_mb: usize,
 }
 
 /// The `q` quantile of `v` (sorted in place), nearest rank; 0 for no samples.
@@ -41,11 +46,17 @@ pub(crate) fn pct(v: &mut [f64], q: f64) -> f64 {
 }
 
 /// One measured configuration: per-call latencies over `seconds`.
-fn measure(seconds: f64, mut call: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<Vec<f64>> {
+fn measure(seconds: f64, call: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<Vec<f64>> {
+    measure_after(seconds, || {}, call)
+}
+
+/// [`measure`], running `before` untimed ahead of every call.
+fn measure_after(seconds: f64, mut before: impl FnMut(), mut call: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<Vec<f64>> {
     call()?; // warm-up
     let mut lat = Vec::new();
     let t0 = Instant::now();
     while t0.elapsed().as_secs_f64() < seconds || lat.len() < 5 {
+        before();
         let t = Instant::now();
         call()?;
         lat.push(t.elapsed().as_secs_f64() * 1000.0);
@@ -165,6 +176,7 @@ pub fn policy_bench(a: PolicyBenchArgs) -> anyhow::Result<()> {
         "mean_graph_nodes": (mean_nodes * 10.0).round() / 10.0, "weights": weights,
         "threads": std::env::var("CANDLE_NUM_THREADS").unwrap_or_default(),
         "matmul_threads": std::env::var("RAYON_NUM_THREADS").unwrap_or_default(),
+        "evict_mb": a.evict_mb,
         "build": crate::bench::build_info(),
     });
     let mut rows = Vec::new();
@@ -174,7 +186,13 @@ pub fn policy_bench(a: PolicyBenchArgs) -> anyhow::Result<()> {
             (x.0.as_slice(), &x.1, &x.2, x.3)
         }).collect();
         let mut states: Vec<policy::Recurrent> = (0..b).map(|_| net.initial_state()).collect::<candle::Result<_>>()?;
-        let lat = measure(a.seconds, || {
+        let mut other = vec![0u8; a.evict_mb << 20];
+        let mut round = 0u8;
+        let lat = measure_after(a.seconds, || {
+            round = round.wrapping_add(1);
+            other.iter_mut().step_by(64).for_each(|x| *x = round);
+            std::hint::black_box(&other);
+        }, || {
             let refs: Vec<&policy::Recurrent> = states.iter().collect();
             let outs = net.step_batch(&batch, &refs)?;
             states = outs.into_iter().map(|o| o.state).collect();
