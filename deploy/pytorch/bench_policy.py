@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from safetensors.torch import load_file
 
-LEVELS, RELATIONS, CELLS = 3, 3, 49
+LEVELS, RELATIONS = 3, 3
 
 
 class Net:

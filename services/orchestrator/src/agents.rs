@@ -416,7 +416,7 @@ fn undo_of(a: usize) -> Option<usize> {
 
 /// Removes action `a` from `probs` and rescales the rest to sum to one (left as it is
 /// if nothing else has any probability).
-fn forbid(probs: &mut [f32], a: usize) {
+pub(crate) fn forbid(probs: &mut [f32], a: usize) {
     let rest: f32 = probs.iter().enumerate().filter(|&(i, _)| i != a).map(|(_, p)| p).sum();
     if rest > 0.0 {
         probs[a] = 0.0;

@@ -861,15 +861,15 @@ pub struct A3cReport {
 /// where the eager stop ([`crate::agents::DEFAULT_EAGER_STOP`]) does. The escape changes
 /// only whether evaluation draws, so it has no part here.
 pub fn allowed_actions(rules: &mut crate::agents::MoveRules, pose: &domain::Pose, stop: &StopEvidence) -> [bool; policy::ACTIONS] {
+    // The rules see every step, the eager stop's too, as the agent's do.
+    let forbidden = rules.forbidden(pose);
     let mut ok = [true; policy::ACTIONS];
     if crate::agents::DEFAULT_EAGER_STOP.allows_done(stop) {
         ok = [false; policy::ACTIONS];
         ok[policy::stop::DONE] = true;
-        // The rules still see the step, as the agent's do before its eager stop.
-        rules.forbidden(pose);
         return ok;
     }
-    for a in rules.forbidden(pose) {
+    for a in forbidden {
         ok[a] = false;
     }
     if !StopGate::REACH.allows_done(stop) {
@@ -878,11 +878,14 @@ pub fn allowed_actions(rules: &mut crate::agents::MoveRules, pose: &domain::Pose
     ok
 }
 
-/// `probs` with the actions `allowed` does not allow removed, rescaled to sum to one.
+/// `probs` with the actions `allowed` does not allow removed and the rest rescaled, as
+/// the agent removes them (`agents::forbid`).
 pub fn masked(probs: &[f32], allowed: &[bool]) -> Vec<f32> {
-    let kept: Vec<f32> = probs.iter().zip(allowed).map(|(&p, &ok)| if ok { p } else { 0.0 }).collect();
-    let sum: f32 = kept.iter().sum();
-    if sum > 0.0 { kept.iter().map(|p| p / sum).collect() } else { kept }
+    let mut p = probs.to_vec();
+    for a in (0..allowed.len()).filter(|&a| !allowed[a]) {
+        crate::agents::forbid(&mut p, a);
+    }
+    p
 }
 
 /// One n-step segment's loss: policy gradient with the advantage, value regression to
@@ -956,17 +959,18 @@ pub fn a3c(
                             while !env.done && rewards.len() < cfg.rollout {
                                 let seen = env.observe()?;
                                 let out = net.step((&seen.visual, &seen.graph, &seen.waypoint, seen.memory), &state, true).map_err(internal)?;
-                                let mut probs = policy::probabilities(&out.logits).map_err(internal)?;
-                                let pose = env.pose();
-                                if let Some(rules) = &mut rules {
-                                    let ok = allowed_actions(rules, &pose, &seen.stop);
-                                    probs = masked(&probs, &ok);
-                                    allowed.push(ok);
-                                }
-                                let a = policy::sample_index(&probs, rng.random());
-                                if let Some(rules) = &mut rules {
-                                    rules.took(a, &pose);
-                                }
+                                let probs = policy::probabilities(&out.logits).map_err(internal)?;
+                                let a = match &mut rules {
+                                    None => policy::sample_index(&probs, rng.random()),
+                                    Some(rules) => {
+                                        let pose = env.pose();
+                                        let ok = allowed_actions(rules, &pose, &seen.stop);
+                                        let a = policy::sample_index(&masked(&probs, &ok), rng.random());
+                                        rules.took(a, &pose);
+                                        allowed.push(ok);
+                                        a
+                                    }
+                                };
                                 let r = env.step(Action::ALL[a]);
                                 ret += r;
                                 logits.push(out.logits);

@@ -45,7 +45,8 @@ fn relation_index(r: Relation) -> usize {
     }
 }
 
-fn level_index(l: Level) -> usize {
+/// The level's index in [`Level::ALL`] (object 0, group 1, room 2): its encoder and pool.
+pub fn level_index(l: Level) -> usize {
     Level::ALL.iter().position(|&x| x == l).expect("a level of Level::ALL")
 }
 

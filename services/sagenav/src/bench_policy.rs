@@ -110,7 +110,7 @@ fn export(path: &std::path::Path, net: &policy::Policy, inputs: &[Recorded]) -> 
         t.insert(format!("visual.{i}"), Tensor::from_slice(visual, (policy::CELLS, c.visual_dim()), dev)?);
         let x: Vec<f32> = graph.nodes.iter().flat_map(|v| v.x.iter().copied()).collect();
         t.insert(format!("nodes.{i}"), Tensor::from_vec(x, (n, c.node_dim()), dev)?);
-        let levels: Vec<i64> = graph.nodes.iter().map(|v| scenegraph::Level::ALL.iter().position(|&l| l == v.level).unwrap_or(0) as i64).collect();
+        let levels: Vec<i64> = graph.nodes.iter().map(|v| policy::hsge::level_index(v.level) as i64).collect();
         t.insert(format!("levels.{i}"), Tensor::from_vec(levels, n, dev)?);
         let edges: Vec<i64> = graph.edges.iter().flat_map(|&(from, to, r)| [from as i64, to as i64, r.index() as i64]).collect();
         t.insert(format!("edges.{i}"), Tensor::from_vec(edges, (graph.edges.len(), 3), dev)?);
