@@ -65,9 +65,9 @@ impl PlanSource for RemotePlanner {
         let request = sim::grpc::traced(wire, self.deadline);
         // A thread of its own, so that blocking on the call is legal even inside a runtime.
         let rt = self.rt.as_ref().expect("runtime until dropped");
-        let reply = std::thread::scope(|s| s.spawn(|| rt.block_on(client.plan(request))).join()).map_err(|_| ServiceError::Internal("the planner call panicked".into()))?;
-        let reply = reply.map_err(|s| sim::grpc::from_status_at(s, "planner", &self.addr))?;
-        planner::grpc::plan_from_wire(reply.into_inner())
+        let call = sim::grpc::bounded(self.deadline, "planner", &self.addr, client.plan(request));
+        let reply = std::thread::scope(|s| s.spawn(|| rt.block_on(call)).join()).map_err(|_| ServiceError::Internal("the planner call panicked".into()))?;
+        planner::grpc::plan_from_wire(reply?)
     }
 }
 
@@ -111,8 +111,9 @@ impl RemotePolicy {
         &self.addr
     }
 
-    fn err(&self, s: tonic::Status) -> ServiceError {
-        sim::grpc::from_status_at(s, "policy", &self.addr)
+    /// One call, bounded by the deadline as a whole (see [`sim::grpc::bounded`]).
+    async fn call<T>(&self, call: impl std::future::Future<Output = Result<tonic::Response<T>, tonic::Status>>) -> Result<T, ServiceError> {
+        sim::grpc::bounded(self.deadline, "policy", &self.addr, call).await
     }
 
     async fn client(&mut self) -> Result<PolicyClient<Channel>, ServiceError> {
@@ -129,14 +130,14 @@ impl RemotePolicy {
     /// The server's variant and checkpoint digest.
     pub async fn info(&mut self) -> Result<ppb::InfoResponse, ServiceError> {
         let mut c = self.client().await?;
-        Ok(c.info(self.req(ppb::InfoRequest {})).await.map_err(|s| self.err(s))?.into_inner())
+        self.call(c.info(self.req(ppb::InfoRequest {}))).await
     }
 
     /// Ends the current episode's session, if any.
     pub async fn close(&mut self) -> Result<(), ServiceError> {
         if let Some(id) = self.session.take() {
             let mut c = self.client().await?;
-            c.close_session(self.req(ppb::CloseSessionRequest { session_id: id })).await.map_err(|s| self.err(s))?;
+            self.call(c.close_session(self.req(ppb::CloseSessionRequest { session_id: id }))).await?;
         }
         Ok(())
     }
@@ -148,12 +149,12 @@ impl RemotePolicy {
         let id = match self.session {
             Some(id) => id,
             None => {
-                let id = c.open_session(self.req(ppb::OpenSessionRequest {})).await.map_err(|s| self.err(s))?.into_inner().session_id;
+                let id = self.call(c.open_session(self.req(ppb::OpenSessionRequest {}))).await?.session_id;
                 self.session = Some(id);
                 id
             }
         };
-        let r = c.act(self.req(ppb::ActRequest { session_id: id, input: Some(input), sample })).await.map_err(|s| self.err(s))?.into_inner();
+        let r = self.call(c.act(self.req(ppb::ActRequest { session_id: id, input: Some(input), sample }))).await?;
         Ok((r.action as usize, r.probabilities))
     }
 }
@@ -183,8 +184,9 @@ impl GraphServer {
         &self.addr
     }
 
-    fn err(&self, s: tonic::Status) -> ServiceError {
-        sim::grpc::from_status_at(s, "scene graph", &self.addr)
+    /// One call, bounded by the deadline as a whole (see [`sim::grpc::bounded`]).
+    async fn call<T>(&self, call: impl std::future::Future<Output = Result<tonic::Response<T>, tonic::Status>>) -> Result<T, ServiceError> {
+        sim::grpc::bounded(self.deadline, "scene graph", &self.addr, call).await
     }
 
     /// A new graph for one episode, its detector seeded with `seed` at `noise`.
@@ -203,7 +205,7 @@ impl GraphServer {
         }
         let mut client = self.client.clone().expect("connected");
         let request = sim::grpc::traced(gpb::CreateGraphRequest { episode_id: domain::trace::current().map(|t| t.to_string()).unwrap_or_default(), noise: name.into(), seed }, self.deadline);
-        let id = client.create_graph(request).await.map_err(|s| self.err(s))?.into_inner().graph_id;
+        let id = self.call(client.create_graph(request)).await?.graph_id;
         Ok(RemoteGraph { server: GraphServer { client: Some(client), ..self.clone() }, id, summaries: Vec::new(), closed: false })
     }
 }
@@ -236,15 +238,14 @@ impl RemoteGraph {
         let mut c = self.server.client.clone().expect("a created graph has a client");
         for (node, summary) in std::mem::take(&mut self.summaries) {
             // A summary of a node the graph has since merged away is dropped, as in process.
-            match c.set_summary(self.req(gpb::SetSummaryRequest { graph_id: self.id, node_id: node, summary })).await {
-                Ok(_) => {}
-                Err(s) if s.code() == tonic::Code::NotFound || s.code() == tonic::Code::InvalidArgument => {}
-                Err(s) => return Err(self.server.err(s)),
+            match self.server.call(c.set_summary(self.req(gpb::SetSummaryRequest { graph_id: self.id, node_id: node, summary }))).await {
+                Ok(_) | Err(ServiceError::NotFound { .. } | ServiceError::InvalidArgument { .. }) => {}
+                Err(e) => return Err(e),
             }
         }
         let observation = gpb::integrate_request::Input::Observation(sim::grpc::features_to_wire(features));
         let request = gpb::IntegrateRequest { graph_id: self.id, pose: Some(sim::grpc::pose_to_wire(*pose)), input: Some(observation), instruction: instruction.into(), top_k: 0 };
-        let reply = c.integrate(self.req(request)).await.map_err(|s| self.server.err(s))?.into_inner();
+        let reply = self.server.call(c.integrate(self.req(request))).await?;
         let wire = reply.subgraph.ok_or_else(|| ServiceError::invalid("subgraph", format!("the scene graph at {} sent no subgraph with the integration", self.server.addr)))?;
         let mut sub = scenegraph::grpc::subgraph_from_wire(wire, "subgraph")?;
         sub.instruction = instruction.to_string();
@@ -257,7 +258,7 @@ impl RemoteGraph {
             return Ok(());
         }
         let mut c = self.server.client.clone().expect("a created graph has a client");
-        c.drop_graph(self.req(gpb::DropGraphRequest { graph_id: self.id })).await.map_err(|s| self.server.err(s))?;
+        self.server.call(c.drop_graph(self.req(gpb::DropGraphRequest { graph_id: self.id }))).await?;
         Ok(())
     }
 }

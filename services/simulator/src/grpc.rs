@@ -316,6 +316,22 @@ pub fn call_span(req: &tonic::codegen::http::Request<()>) -> tracing::Span {
     tracing::info_span!("rpc", method = %method, trace_id = %trace)
 }
 
+/// Awaits `call` for at most `deadline` in all, its response's body included. The
+/// `grpc-timeout` header [`traced`] sets bounds only the wait for a response's headers,
+/// on either side: a connection cut after them would leave the body awaited for good,
+/// and an episode on a replica cut off from the network would hang.
+pub async fn bounded<T>(
+    deadline: Duration,
+    what: &str,
+    addr: &str,
+    call: impl std::future::Future<Output = std::result::Result<Response<T>, Status>>,
+) -> Result<T> {
+    match tokio::time::timeout(deadline, call).await {
+        Ok(reply) => reply.map(Response::into_inner).map_err(|s| from_status_at(s, what, addr)),
+        Err(_) => Err(ServiceError::DeadlineExceeded(format!("{what} at {addr}: no reply within {deadline:?}"))),
+    }
+}
+
 /// A request carrying the calling thread's trace id (see [`domain::trace`]).
 pub fn traced<T>(msg: T, deadline: Duration) -> Request<T> {
     let mut r = Request::new(msg);
@@ -438,8 +454,9 @@ impl SimulatorClient {
         Self::connect(&format!("http://{addr}"), Duration::from_secs(30)).await
     }
 
-    fn err(&self, s: Status) -> ServiceError {
-        from_status_at(s, "simulator", &self.addr)
+    /// One call, bounded by the deadline as a whole (see [`bounded`]).
+    async fn call<T>(&self, call: impl std::future::Future<Output = std::result::Result<Response<T>, Status>>) -> Result<T> {
+        bounded(self.deadline, "simulator", &self.addr, call).await
     }
 
     fn req<T>(&self, msg: T) -> Request<T> {
@@ -462,8 +479,8 @@ fn observation_from_wire(r: pb::ObserveResponse) -> Result<Observation> {
 #[async_trait]
 impl Simulator for SimulatorClient {
     async fn scenes(&self) -> Result<Vec<SceneInfo>> {
-        let r = self.inner.clone().list_scenes(self.req(pb::ListScenesRequest {})).await.map_err(|s| self.err(s))?;
-        r.into_inner()
+        let r = self.call(self.inner.clone().list_scenes(self.req(pb::ListScenesRequest {}))).await?;
+        r
             .scenes
             .into_iter()
             .map(|s| {
@@ -480,22 +497,13 @@ impl Simulator for SimulatorClient {
     }
 
     async fn open(&self, scene: &str, pose: Pose) -> Result<SessionId> {
-        let r = self
-            .inner
-            .clone()
-            .open_session(self.req(pb::OpenSessionRequest { scene: scene.to_string(), pose: Some(pose_to_wire(pose)) }))
-            .await
-            .map_err(|s| self.err(s))?;
-        Ok(r.into_inner().session_id)
+        let r = self.call(self.inner.clone().open_session(self.req(pb::OpenSessionRequest { scene: scene.to_string(), pose: Some(pose_to_wire(pose)) }))).await?;
+        Ok(r.session_id)
     }
 
     async fn reset(&self, session: SessionId, scene: &str, pose: Pose) -> Result<()> {
         self.ahead().forget(session);
-        self.inner
-            .clone()
-            .reset(self.req(pb::ResetRequest { session_id: session, scene: scene.to_string(), pose: Some(pose_to_wire(pose)) }))
-            .await
-            .map_err(|s| self.err(s))?;
+        self.call(self.inner.clone().reset(self.req(pb::ResetRequest { session_id: session, scene: scene.to_string(), pose: Some(pose_to_wire(pose)) }))).await?;
         Ok(())
     }
 
@@ -506,13 +514,7 @@ impl Simulator for SimulatorClient {
             ahead.options.get(&session).copied()
         };
         let observe = want.map(|o| pb::ObserveOptions { resolution: o.resolution, include_frame: o.frame });
-        let r = self
-            .inner
-            .clone()
-            .step(self.req(pb::StepRequest { session_id: session, action: action_to_wire(action) as i32, observe }))
-            .await
-            .map_err(|s| self.err(s))?
-            .into_inner();
+        let r = self.call(self.inner.clone().step(self.req(pb::StepRequest { session_id: session, action: action_to_wire(action) as i32, observe }))).await?;
         let step = StepResult { pose: pose_from_wire(r.pose, "pose")?, action_succeeded: r.action_succeeded };
         if let (Some(options), Some(obs)) = (want, r.observation) {
             // One that does not parse is dropped: the next observe asks for it again.
@@ -533,24 +535,13 @@ impl Simulator for SimulatorClient {
             }
             ahead.remember(session, options);
         }
-        let r = self
-            .inner
-            .clone()
-            .observe(self.req(pb::ObserveRequest { session_id: session, resolution: options.resolution, include_frame: options.frame }))
-            .await
-            .map_err(|s| self.err(s))?
-            .into_inner();
+        let request = self.req(pb::ObserveRequest { session_id: session, resolution: options.resolution, include_frame: options.frame });
+        let r = self.call(self.inner.clone().observe(request)).await?;
         observation_from_wire(r)
     }
 
     async fn shortest_path(&self, session: SessionId, target: Category) -> Result<PathInfo> {
-        let r = self
-            .inner
-            .clone()
-            .shortest_path(self.req(pb::ShortestPathRequest { session_id: session, target: target.name().to_string() }))
-            .await
-            .map_err(|s| self.err(s))?
-            .into_inner();
+        let r = self.call(self.inner.clone().shortest_path(self.req(pb::ShortestPathRequest { session_id: session, target: target.name().to_string() }))).await?;
         if !r.reachable {
             return Ok(PathInfo { optimal_actions: None, geodesic_m: None, next_action: None });
         }
@@ -563,7 +554,7 @@ impl Simulator for SimulatorClient {
 
     async fn close(&self, session: SessionId) -> Result<()> {
         self.ahead().forget(session);
-        self.inner.clone().close_session(self.req(pb::CloseSessionRequest { session_id: session })).await.map_err(|s| self.err(s))?;
+        self.call(self.inner.clone().close_session(self.req(pb::CloseSessionRequest { session_id: session }))).await?;
         Ok(())
     }
 }
