@@ -333,14 +333,29 @@ impl Policy {
     }
 
     /// One step of many episodes, everything batched (inference; dropout off).
+    ///
+    /// With more than one matmul thread (`RAYON_NUM_THREADS`), the encoders run over
+    /// that many contiguous parts of the batch at once, one part per thread, and the
+    /// recurrent core over the whole. The encoders' products are too small for gemm to
+    /// share them out well: with two threads, a batch of 16 took 14.2–15.7 ms as one
+    /// batch and takes 9.3–9.7 ms in two parts (16.6–17.6 ms on one thread; `bench
+    /// policy`, session 34). The parts give the numbers one batch gives.
     pub fn step_batch(&self, inputs: &[StepInput<'_>], states: &[&Recurrent]) -> Result<Vec<StepOut>> {
+        use rayon::prelude::*;
         if inputs.len() != states.len() {
             candle::bail!("{} inputs but {} states", inputs.len(), states.len());
         }
         if inputs.is_empty() {
             return Ok(Vec::new());
         }
-        self.core(&self.features_batch(inputs, false)?, states, false)
+        let parts = rayon::current_num_threads().min(inputs.len());
+        let x = if parts > 1 {
+            let xs = inputs.par_chunks(inputs.len().div_ceil(parts)).map(|part| self.features_batch(part, false)).collect::<Result<Vec<_>>>()?;
+            Tensor::cat(&xs, 0)?
+        } else {
+            self.features_batch(inputs, false)?
+        };
+        self.core(&x, states, false)
     }
 
     /// A zero F_v of the right size (for tests and warm-up).

@@ -398,12 +398,16 @@ fn a_batched_step_equals_the_steps_one_by_one() {
     let last = [LastAction { action: Some(2), no_effect: true }, LastAction { action: Some(0), no_effect: false }, LastAction::default()];
     let one: Vec<_> = inputs.iter().zip(&states).zip(last).map(|(((v, g, w), s), l)| p.step((v, g, w, Memory { last: l, ..Memory::default() }), s, false).unwrap()).collect();
     let refs: Vec<_> = inputs.iter().zip(last).map(|((v, g, w), l)| (v.as_slice(), g, w, Memory { last: l, ..Memory::default() })).collect();
-    let batch = p.step_batch(&refs, &states.iter().collect::<Vec<_>>()).unwrap();
-    assert_eq!(batch.len(), 3);
     let flat = |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
-    for (a, b) in one.iter().zip(&batch) {
-        for (x, y) in flat(&a.logits).iter().zip(flat(&b.logits)).chain(flat(&a.state.layers[1].c).iter().zip(flat(&b.state.layers[1].c))) {
-            assert!((x - y).abs() < 1e-5, "{x} vs {y}");
+    // As one batch on one thread, and in parts on two (parts of 2 and 1 samples).
+    for threads in [1, 2] {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        let batch = pool.install(|| p.step_batch(&refs, &states.iter().collect::<Vec<_>>())).unwrap();
+        assert_eq!(batch.len(), 3);
+        for (a, b) in one.iter().zip(&batch) {
+            for (x, y) in flat(&a.logits).iter().zip(flat(&b.logits)).chain(flat(&a.state.layers[1].c).iter().zip(flat(&b.state.layers[1].c))) {
+                assert!((x - y).abs() < 1e-5, "{threads} threads: {x} vs {y}");
+            }
         }
     }
     assert!(p.step_batch(&refs, &states.iter().take(2).collect::<Vec<_>>()).is_err(), "3 inputs, 2 states");
