@@ -480,8 +480,7 @@ fn observation_from_wire(r: pb::ObserveResponse) -> Result<Observation> {
 impl Simulator for SimulatorClient {
     async fn scenes(&self) -> Result<Vec<SceneInfo>> {
         let r = self.call(self.inner.clone().list_scenes(self.req(pb::ListScenesRequest {}))).await?;
-        r
-            .scenes
+        r.scenes
             .into_iter()
             .map(|s| {
                 let rooms = s
