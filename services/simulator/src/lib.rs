@@ -15,6 +15,7 @@ pub mod image;
 mod store;
 mod service;
 pub mod grpc;
+pub mod fault;
 
 pub use catalog::{all_scenes, parse_scene, split_scenes, SceneKind};
 pub use generate::{fnv1a, generate, WALL_HEIGHT};

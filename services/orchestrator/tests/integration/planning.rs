@@ -141,6 +141,34 @@ async fn over_grpc_the_agent_acts_exactly_as_in_process() {
 }
 
 /// A job for Toaster over an empty graph.
+/// The policy's and the scene graph's clients, like the simulator's, end a call at its
+/// deadline when the connection is cut after the response's headers (`sim::fault`),
+/// naming the server; they do not wait for the body for good.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_policy_or_graph_call_cut_mid_response_ends_at_its_deadline() {
+    use orchestrator::remote::{GraphServer, RemotePolicy};
+    let s = setup();
+    let bind = || async { tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap() };
+    let (lq, lg) = (bind().await, bind().await);
+    let (policy_at, graph_at) = (lq.local_addr().unwrap(), lg.local_addr().unwrap());
+    tokio::spawn(policy::grpc::serve(lq, policy::grpc::PolicyGrpc::new(s.net.clone(), String::new(), Duration::from_secs(600)), std::future::pending()));
+    let graphs = Arc::new(scenegraph::GraphService::new(s.enc.clone(), scenegraph::GraphConfig::default()));
+    tokio::spawn(scenegraph::grpc::serve(lg, graphs, scenegraph::GraphConfig::default().min_observations, std::future::pending()));
+    let deadline = Duration::from_millis(500);
+    let guard = Duration::from_secs(30);
+    let cut = sim::fault::cut_after_response_headers(policy_at).await.unwrap();
+    let mut p = RemotePolicy::new(&format!("http://{cut}"), deadline);
+    let e = tokio::time::timeout(guard, p.info()).await.expect("the policy call outlived its deadline by 30 s").unwrap_err();
+    assert!(matches!(e, domain::ServiceError::DeadlineExceeded(_)) && e.to_string().contains(&format!("policy at http://{cut}")), "{e}");
+    let cut = sim::fault::cut_after_response_headers(graph_at).await.unwrap();
+    let mut g = GraphServer::new(&format!("http://{cut}"), deadline);
+    let e = tokio::time::timeout(guard, g.create(&scenegraph::NoiseConfig::default_level(), 1)).await.expect("the graph call outlived its deadline by 30 s").err().expect("no graph through a cut connection");
+    assert!(matches!(e, domain::ServiceError::DeadlineExceeded(_)) && e.to_string().contains(&format!("scene graph at http://{cut}")), "{e}");
+    // Uncut, both answer.
+    assert!(RemotePolicy::new(&format!("http://{policy_at}"), deadline).info().await.is_ok());
+    assert!(GraphServer::new(&format!("http://{graph_at}"), deadline).create(&scenegraph::NoiseConfig::default_level(), 1).await.is_ok());
+}
+
 fn empty_job() -> orchestrator::planning::PlanJob {
     orchestrator::planning::PlanJob {
         target: domain::Category::Toaster,

@@ -231,49 +231,6 @@ async fn the_callers_trace_id_is_in_the_servers_log_lines() {
     assert!(other.contains("trace_id=-"), "a call without a trace id says so: {other}");
 }
 
-/// A TCP proxy to `server` that passes the server's HTTP/2 frames on until the first
-/// response's HEADERS frame, then drops everything the server sends: a network cut
-/// that lands after a response's headers and before its body.
-async fn cut_after_response_headers(server: std::net::SocketAddr) -> std::net::SocketAddr {
-    use tokio::io::{AsyncReadExt, AsyncWriteExt};
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = listener.local_addr().unwrap();
-    tokio::spawn(async move {
-        while let Ok((client, _)) = listener.accept().await {
-            let upstream = tokio::net::TcpStream::connect(server).await.unwrap();
-            let (mut from_client, mut to_client) = client.into_split();
-            let (mut from_server, mut to_server) = upstream.into_split();
-            tokio::spawn(async move {
-                let _ = tokio::io::copy(&mut from_client, &mut to_server).await;
-            });
-            tokio::spawn(async move {
-                let (mut buf, mut cut) = (Vec::new(), false);
-                let mut chunk = [0u8; 16 * 1024];
-                while let Ok(n) = from_server.read(&mut chunk).await {
-                    if n == 0 {
-                        break;
-                    }
-                    buf.extend_from_slice(&chunk[..n]);
-                    // Whole frames: a 9-byte header (24-bit length, type, flags, stream id).
-                    while buf.len() >= 9 {
-                        let len = 9 + (usize::from(buf[0]) << 16 | usize::from(buf[1]) << 8 | usize::from(buf[2]));
-                        if buf.len() < len {
-                            break;
-                        }
-                        let frame: Vec<u8> = buf.drain(..len).collect();
-                        let stream = u32::from_be_bytes([frame[5], frame[6], frame[7], frame[8]]) & 0x7fff_ffff;
-                        if !cut {
-                            to_client.write_all(&frame).await.unwrap();
-                            cut = frame[3] == 0x1 && stream != 0;
-                        }
-                    }
-                }
-            });
-        }
-    });
-    addr
-}
-
 /// The `grpc-timeout` header bounds only the wait for a response's headers. A cut
 /// after them must still end the call at its deadline, with an error naming the
 /// simulator, rather than leave its body awaited for good (an episode on a replica cut
@@ -281,7 +238,7 @@ async fn cut_after_response_headers(server: std::net::SocketAddr) -> std::net::S
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_connection_cut_mid_response_ends_the_call_at_its_deadline() {
     let server = start().await;
-    let proxy = cut_after_response_headers(server.addr).await;
+    let proxy = sim::fault::cut_after_response_headers(server.addr).await.unwrap();
     let client = SimulatorClient::connect(&format!("http://{proxy}"), std::time::Duration::from_millis(500)).await.unwrap();
     let out = tokio::time::timeout(std::time::Duration::from_secs(30), client.scenes())
         .await
