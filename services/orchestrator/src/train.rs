@@ -1031,7 +1031,6 @@ mod tests {
 
     const MOVE: usize = 0;
     const LEFT: usize = 1;
-    const RIGHT: usize = 2;
     const DONE: usize = policy::stop::DONE;
 
     fn pose(x: f32, z: f32, yaw: u16) -> domain::Pose {

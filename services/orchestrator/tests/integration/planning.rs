@@ -141,12 +141,12 @@ async fn over_grpc_the_agent_acts_exactly_as_in_process() {
 }
 
 /// A job for Toaster over an empty graph.
-/// The policy's and the scene graph's clients, like the simulator's, end a call at its
-/// deadline when the connection is cut after the response's headers (`sim::fault`),
-/// naming the server; they do not wait for the body for good.
+/// The policy's, the scene graph's and the planner's clients, like the simulator's, end
+/// a call at its deadline when the connection is cut after the response's headers
+/// (`sim::fault`), naming the server; they do not wait for the body for good.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_policy_or_graph_call_cut_mid_response_ends_at_its_deadline() {
-    use orchestrator::remote::{GraphServer, RemotePolicy};
+async fn a_remote_call_cut_mid_response_ends_at_its_deadline() {
+    use orchestrator::remote::{GraphServer, RemotePlanner, RemotePolicy};
     let s = setup();
     let bind = || async { tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap() };
     let (lq, lg) = (bind().await, bind().await);
@@ -167,6 +167,17 @@ async fn a_policy_or_graph_call_cut_mid_response_ends_at_its_deadline() {
     // Uncut, both answer.
     assert!(RemotePolicy::new(&format!("http://{policy_at}"), deadline).info().await.is_ok());
     assert!(GraphServer::new(&format!("http://{graph_at}"), deadline).create(&scenegraph::NoiseConfig::default_level(), 1).await.is_ok());
+    // The planner's client blocks on a runtime of its own: the same, off the test's thread.
+    let lp = bind().await;
+    let planner_at = lp.local_addr().unwrap();
+    tokio::spawn(planner::grpc::serve(lp, s.planner.clone(), std::future::pending()));
+    let plan_through = |addr: std::net::SocketAddr| {
+        tokio::task::spawn_blocking(move || empty_job().run(&RemotePlanner::connect(&format!("http://{addr}"), deadline).unwrap()).map(|_| ()))
+    };
+    assert!(plan_through(planner_at).await.unwrap().is_ok(), "an empty graph's plan, uncut");
+    let cut = sim::fault::cut_after_response_headers(planner_at).await.unwrap();
+    let e = tokio::time::timeout(guard, plan_through(cut)).await.expect("the plan call outlived its deadline by 30 s").unwrap().unwrap_err();
+    assert!(matches!(e, domain::ServiceError::DeadlineExceeded(_)) && e.to_string().contains(&format!("planner at http://{cut}")), "{e}");
 }
 
 fn empty_job() -> orchestrator::planning::PlanJob {
