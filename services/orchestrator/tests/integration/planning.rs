@@ -156,14 +156,17 @@ async fn a_remote_call_cut_mid_response_ends_at_its_deadline() {
     tokio::spawn(scenegraph::grpc::serve(lg, graphs, scenegraph::GraphConfig::default().min_observations, std::future::pending()));
     let deadline = Duration::from_millis(500);
     let guard = Duration::from_secs(30);
+    let named = |e: domain::ServiceError, server: &str| {
+        assert!(matches!(e, domain::ServiceError::DeadlineExceeded(_)) && e.to_string().contains(server), "{e}");
+    };
     let cut = sim::fault::cut_after_response_headers(policy_at).await.unwrap();
     let mut p = RemotePolicy::new(&format!("http://{cut}"), deadline);
     let e = tokio::time::timeout(guard, p.info()).await.expect("the policy call outlived its deadline by 30 s").unwrap_err();
-    assert!(matches!(e, domain::ServiceError::DeadlineExceeded(_)) && e.to_string().contains(&format!("policy at http://{cut}")), "{e}");
+    named(e, &format!("policy at http://{cut}"));
     let cut = sim::fault::cut_after_response_headers(graph_at).await.unwrap();
     let mut g = GraphServer::new(&format!("http://{cut}"), deadline);
     let e = tokio::time::timeout(guard, g.create(&scenegraph::NoiseConfig::default_level(), 1)).await.expect("the graph call outlived its deadline by 30 s").err().expect("no graph through a cut connection");
-    assert!(matches!(e, domain::ServiceError::DeadlineExceeded(_)) && e.to_string().contains(&format!("scene graph at http://{cut}")), "{e}");
+    named(e, &format!("scene graph at http://{cut}"));
     // Uncut, both answer.
     assert!(RemotePolicy::new(&format!("http://{policy_at}"), deadline).info().await.is_ok());
     assert!(GraphServer::new(&format!("http://{graph_at}"), deadline).create(&scenegraph::NoiseConfig::default_level(), 1).await.is_ok());
@@ -177,7 +180,7 @@ async fn a_remote_call_cut_mid_response_ends_at_its_deadline() {
     assert!(plan_through(planner_at).await.unwrap().is_ok(), "an empty graph's plan, uncut");
     let cut = sim::fault::cut_after_response_headers(planner_at).await.unwrap();
     let e = tokio::time::timeout(guard, plan_through(cut)).await.expect("the plan call outlived its deadline by 30 s").unwrap().unwrap_err();
-    assert!(matches!(e, domain::ServiceError::DeadlineExceeded(_)) && e.to_string().contains(&format!("planner at http://{cut}")), "{e}");
+    named(e, &format!("planner at http://{cut}"));
 }
 
 fn empty_job() -> orchestrator::planning::PlanJob {
