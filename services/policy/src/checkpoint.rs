@@ -23,8 +23,8 @@ pub enum CheckpointError {
 }
 
 /// A loaded policy, its variables and where they came from. The policy is for
-/// inference: it is built over detached views of `vars` (the same storage) and frozen
-/// ([`Policy::freeze`]); train `vars` through a network of its own.
+/// inference: it is built over detached views of `vars` (the same storage) and compacted
+/// ([`Policy::compact`]); train `vars` through a network of its own.
 pub struct Checkpoint {
     pub policy: Policy,
     pub vars: VarMap,
@@ -84,10 +84,11 @@ pub fn load(dir: &Path, dev: &Device) -> Result<Checkpoint, CheckpointError> {
     set_weights(dir, &bytes, &vars, dev)?;
     // A loaded checkpoint is run, not trained (`train --init` uses `load_weights_into`):
     // its network is built over plain tensors, so candle records no backward graph, and
-    // the encoder's weights are stacked once.
+    // the encoder's weights are stacked once, and every product's weights stay in f16,
+    // as they are stored (`Policy::compact`).
     let plain = vars.data().lock().expect("variable map lock poisoned").iter().map(|(name, var)| (name.clone(), var.as_tensor().detach())).collect();
     let mut policy = Policy::new(config, VarBuilder::from_tensors(plain, candle::DType::F32, dev)).map_err(weights_err)?;
-    policy.freeze().map_err(weights_err)?;
+    policy.compact().map_err(weights_err)?;
     Ok(Checkpoint { policy, vars, dir: path, sha256, training: json.get("training").cloned().unwrap_or(Value::Null) })
 }
 

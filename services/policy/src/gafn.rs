@@ -11,7 +11,9 @@
 //! softmax is 1 and cross-attention would be the identity.
 
 use candle::{Module, Result, Tensor, D};
-use candle_nn::{linear, Linear, VarBuilder};
+use candle_nn::VarBuilder;
+
+use crate::f16_weights::{linear, Dense};
 
 /// Values per cell kept when F_f is flattened.
 pub const CELL_CODE: usize = 8;
@@ -36,15 +38,15 @@ pub fn damping(alignment: &Tensor, eta: f64, kappa: f64) -> Result<Tensor> {
 }
 
 pub struct Gafn {
-    q: Linear,
-    k: Linear,
-    v: Linear,
-    visual: Linear,
-    e_w: Linear,
-    gate1: Linear,
-    gate2: Linear,
-    squeeze: Linear,
-    out: Linear,
+    q: Dense,
+    k: Dense,
+    v: Dense,
+    visual: Dense,
+    e_w: Dense,
+    gate1: Dense,
+    gate2: Dense,
+    squeeze: Dense,
+    out: Dense,
     width: usize,
     eta: f64,
     kappa: f64,
@@ -79,6 +81,20 @@ impl Gafn {
             eta: c.eta,
             kappa: c.kappa,
         })
+    }
+
+    /// Keeps every layer's weights in f16 where they are f16 values (`crate::f16_weights`).
+    pub fn compact(&mut self) -> Result<()> {
+        for d in [&mut self.q, &mut self.k, &mut self.v, &mut self.visual, &mut self.e_w, &mut self.gate1, &mut self.gate2, &mut self.squeeze, &mut self.out] {
+            d.compact()?;
+        }
+        Ok(())
+    }
+
+    /// Of the layers, how many read f16 weights, and how many there are.
+    pub fn f16_products(&self) -> (usize, usize) {
+        let all = [&self.q, &self.k, &self.v, &self.visual, &self.e_w, &self.gate1, &self.gate2, &self.squeeze, &self.out];
+        (all.iter().filter(|d| d.in_f16()).count(), all.len())
     }
 
     /// λ = σ(MLP([F_v; F_a; E_w; α_t]))·(1 − η·σ(κ·α_t)), `([B,] cells, width)`, from

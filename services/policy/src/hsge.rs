@@ -27,7 +27,9 @@
 //! GAFN's waypoint token.
 
 use candle::{DType, Device, Module, Result, Tensor, D};
-use candle_nn::{linear, linear_no_bias, Linear, VarBuilder};
+use candle_nn::VarBuilder;
+
+use crate::f16_weights::{linear, linear_no_bias, Dense, HalfLinear};
 use scenegraph::{Level, Relation};
 
 use crate::input::{GraphInput, WaypointInput};
@@ -101,8 +103,8 @@ fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
 /// One R-GCN layer: `m_i = W_self·h_i + b + Σ_r W_r · mean_{j ∈ N_r(i)} h_j`, then
 /// LayerNorm → ReLU → Dropout.
 pub struct RgcnLayer {
-    relations: Vec<Linear>,
-    self_loop: Linear,
+    relations: Vec<Dense>,
+    self_loop: Dense,
     norm: Norm,
 }
 
@@ -129,7 +131,7 @@ impl RgcnLayer {
     /// from [`adjacency`]. The same computation the encoder runs, for one level.
     pub fn messages(&self, h: &Tensor, adj: &Tensor) -> Result<Tensor> {
         let (n, dim) = h.dims2()?;
-        let w = Stack { weight: self.stacked()?.unsqueeze(0)?, bias: self.bias()?.reshape((1, 1, dim))?, norm_w: self.norm.weight.clone(), norm_b: self.norm.bias.clone() };
+        let w = Stack { weight: self.stacked()?.unsqueeze(0)?, half: None, bias: self.bias()?.reshape((1, 1, dim))?, norm_w: self.norm.weight.clone(), norm_b: self.norm.bias.clone() };
         w.messages(&h.unsqueeze(0)?, &adj.unsqueeze(0)?, 1, n)?.squeeze(0)
     }
 }
@@ -138,6 +140,8 @@ impl RgcnLayer {
 struct Stack {
     /// `(levels, dim, (1 + RELATIONS)·dim)`.
     weight: Tensor,
+    /// The same weights in f16, once compacted ([`Hsge::compact`]).
+    half: Option<HalfLinear>,
     /// Self-loop bias, LayerNorm weight and bias, each `(levels, 1, dim)`.
     bias: Tensor,
     norm_w: Tensor,
@@ -150,6 +154,7 @@ impl Stack {
         let each = |f: &dyn Fn(&RgcnLayer) -> Result<Tensor>| -> Result<Tensor> { Tensor::stack(&layers.iter().map(|l| f(l)).collect::<Result<Vec<_>>>()?, 0) };
         Ok(Stack {
             weight: each(&|l| l.stacked())?,
+            half: None,
             bias: each(&|l| l.bias()?.reshape((1, dim)))?,
             norm_w: each(&|l| l.norm.weight.reshape((1, dim)))?,
             norm_b: each(&|l| l.norm.bias.reshape((1, dim)))?,
@@ -160,7 +165,10 @@ impl Stack {
     /// messages, `(levels, batch·n, dim)`.
     fn messages(&self, h: &Tensor, adj: &Tensor, batch: usize, n: usize) -> Result<Tensor> {
         let (levels, _, dim) = h.dims3()?;
-        let hw = h.matmul(&self.weight)?; // (L, B·n, (1+R)·dim)
+        let hw = match &self.half {
+            Some(w) => w.forward(h)?,
+            None => h.matmul(&self.weight)?,
+        }; // (L, B·n, (1+R)·dim)
         let own = hw.narrow(2, 0, dim)?.broadcast_add(&self.bias)?;
         // Each neighbour's transformed state, arranged (B, R·n, L·dim) so that one
         // product with the adjacency sums over relations and neighbours at once.
@@ -176,9 +184,9 @@ impl Stack {
 }
 
 struct LevelEncoder {
-    input: Linear,
+    input: Dense,
     layers: Vec<RgcnLayer>,
-    residual: Linear,
+    residual: Dense,
 }
 
 impl LevelEncoder {
@@ -198,6 +206,8 @@ struct Stacked {
     input: Tensor,
     input_bias: Tensor,
     depths: Vec<Stack>,
+    /// `input` in f16, once compacted.
+    input_half: Option<HalfLinear>,
 }
 
 /// HSGE's output over a batch of `B` graphs.
@@ -211,9 +221,9 @@ pub struct HsgeOut {
 /// The encoder.
 pub struct Hsge {
     levels: Vec<LevelEncoder>,
-    waypoint: Linear,
-    mlp1: Linear,
-    mlp2: Linear,
+    waypoint: Dense,
+    mlp1: Dense,
+    mlp2: Dense,
     hidden: usize,
     dropout: f32,
     frozen: Option<Stacked>,
@@ -239,7 +249,7 @@ impl Hsge {
         }
         let bias = self.levels.iter().map(|l| l.input.bias().cloned().ok_or_else(|| candle::Error::Msg("HSGE input without a bias".into()))).collect::<Result<Vec<_>>>()?;
         let depths = (0..self.levels[0].layers.len()).map(|d| Stack::of(&self.levels.iter().map(|l| &l.layers[d]).collect::<Vec<_>>())).collect::<Result<_>>()?;
-        Ok(Stacked { input: Tensor::cat(&input, 1)?, input_bias: Tensor::cat(&bias, 0)?, depths })
+        Ok(Stacked { input: Tensor::cat(&input, 1)?, input_bias: Tensor::cat(&bias, 0)?, depths, input_half: None })
     }
 
     /// Stacks the weights once, for a network that will not be trained further (a
@@ -247,6 +257,37 @@ impl Hsge {
     pub fn freeze(&mut self) -> Result<()> {
         self.frozen = Some(self.stacked()?);
         Ok(())
+    }
+
+    /// Stacks the weights once ([`Hsge::freeze`]) and keeps them, and the other layers',
+    /// in f16 where they are f16 values (`crate::f16_weights`): for a loaded checkpoint.
+    pub fn compact(&mut self) -> Result<()> {
+        let mut st = self.stacked()?;
+        let weights = self.levels.iter().map(|l| &l.input).chain(self.levels.iter().map(|l| &l.residual)).map(|d| d.weight().clone()).collect::<Vec<_>>();
+        st.input_half = HalfLinear::exact(&Tensor::cat(&weights, 0)?, None)?;
+        for (d, stack) in st.depths.iter_mut().enumerate() {
+            // Per level `[W_self; W_0; W_1; W_2]`, `(4·dim, dim)`: `stacked()` transposed.
+            let levels = self.levels.iter().map(|l| {
+                let layer = &l.layers[d];
+                Tensor::cat(&std::iter::once(&layer.self_loop).chain(&layer.relations).map(|w| w.weight().clone()).collect::<Vec<_>>(), 0)
+            });
+            stack.half = HalfLinear::exact(&Tensor::stack(&levels.collect::<Result<Vec<_>>>()?, 0)?, None)?;
+        }
+        self.frozen = Some(st);
+        for d in [&mut self.waypoint, &mut self.mlp1, &mut self.mlp2] {
+            d.compact()?;
+        }
+        Ok(())
+    }
+
+    /// Of the products a step runs, how many read f16 weights, and how many there are.
+    pub fn f16_products(&self) -> (usize, usize) {
+        let stacks = match &self.frozen {
+            Some(st) => std::iter::once(st.input_half.is_some()).chain(st.depths.iter().map(|d| d.half.is_some())).collect::<Vec<_>>(),
+            None => vec![false; 1 + self.levels[0].layers.len()],
+        };
+        let all: Vec<bool> = stacks.into_iter().chain([&self.waypoint, &self.mlp1, &self.mlp2].map(|d| d.in_f16())).collect();
+        (all.iter().filter(|h| **h).count(), all.len())
     }
 
     /// One graph and its waypoint: E_w `(1, out)` and the tokens `(1, 4, hidden)`.
@@ -288,7 +329,10 @@ impl Hsge {
             }
         };
         // Every level's input projection and residual in one product.
-        let xw = x.matmul(&st.input)?; // (B·n, 2·L·hidden)
+        let xw = match &st.input_half {
+            Some(w) => w.forward(&x)?,
+            None => x.matmul(&st.input)?,
+        }; // (B·n, 2·L·hidden)
         let to_levels = |t: Tensor| -> Result<Tensor> { t.reshape((b * n, LEVELS, hid))?.transpose(0, 1)?.contiguous() };
         let mut h = to_levels(xw.narrow(1, 0, LEVELS * hid)?.broadcast_add(&st.input_bias)?)?; // (L, B·n, hidden)
         let residual = to_levels(xw.narrow(1, LEVELS * hid, LEVELS * hid)?)?;

@@ -5,6 +5,7 @@ pub mod checkpoint;
 pub mod clip;
 pub mod gafn;
 pub mod grpc;
+pub mod f16_weights;
 pub mod hsge;
 pub mod input;
 pub mod lstm;

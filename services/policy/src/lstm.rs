@@ -13,6 +13,8 @@ use candle::{Result, Tensor};
 use candle_nn::rnn::LSTMState;
 use candle_nn::{init, Init, VarBuilder};
 
+use crate::f16_weights::HalfLinear;
+
 #[derive(Clone, Debug)]
 pub struct Lstm {
     w_ih: Tensor,
@@ -20,6 +22,8 @@ pub struct Lstm {
     b_ih: Tensor,
     b_hh: Tensor,
     hidden: usize,
+    /// `W_ih` and `W_hh` with their biases in f16, once compacted ([`Lstm::compact`]).
+    half: Option<(HalfLinear, HalfLinear)>,
 }
 
 impl Lstm {
@@ -30,7 +34,7 @@ impl Lstm {
         let w_hh = vb.get_with_hints((4 * hidden, hidden), "weight_hh_l0", init::DEFAULT_KAIMING_UNIFORM)?;
         let b_ih = vb.get_with_hints(4 * hidden, "bias_ih_l0", Init::Const(0.))?;
         let b_hh = vb.get_with_hints(4 * hidden, "bias_hh_l0", Init::Const(0.))?;
-        Ok(Lstm { w_ih, w_hh, b_ih, b_hh, hidden })
+        Ok(Lstm { w_ih, w_hh, b_ih, b_hh, hidden, half: None })
     }
 
     pub fn zero_state(&self, batch: usize) -> Result<LSTMState> {
@@ -38,8 +42,27 @@ impl Lstm {
         Ok(LSTMState { h: zeros.clone(), c: zeros })
     }
 
-    /// One step over a batch `x` `(B, in)`, as candle-nn computes it.
+    /// Steps on an f16 copy of the weights from now on, if they are f16 values (a loaded
+    /// checkpoint's are; `crate::f16_weights`). The sequence pass, for training, is unchanged.
+    pub fn compact(&mut self) -> Result<()> {
+        self.half = match (HalfLinear::exact(&self.w_ih, Some(&self.b_ih))?, HalfLinear::exact(&self.w_hh, Some(&self.b_hh))?) {
+            (Some(ih), Some(hh)) => Some((ih, hh)),
+            _ => None,
+        };
+        Ok(())
+    }
+
+    /// Whether a step reads f16 weights.
+    pub fn in_f16(&self) -> bool {
+        self.half.is_some()
+    }
+
+    /// One step over a batch `x` `(B, in)`, as candle-nn computes it (up to the order of
+    /// the sums, once compacted).
     pub fn step(&self, x: &Tensor, s: &LSTMState) -> Result<LSTMState> {
+        if let Some((ih, hh)) = &self.half {
+            return cell(&(ih.forward(x)? + hh.forward(&s.h)?)?, &s.c);
+        }
         let xi = x.matmul(&self.w_ih.t()?)?.broadcast_add(&self.b_ih)?;
         let hh = s.h.matmul(&self.w_hh.t()?)?.broadcast_add(&self.b_hh)?;
         cell(&(xi + hh)?, &s.c)

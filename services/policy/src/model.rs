@@ -9,7 +9,9 @@
 
 use candle::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::rnn::LSTMState;
-use candle_nn::{linear, Linear, VarBuilder};
+use candle_nn::VarBuilder;
+
+use crate::f16_weights::{linear, Dense};
 use serde::{Deserialize, Serialize};
 
 use crate::gafn::{Gafn, GafnConfig, CELL_CODE};
@@ -162,14 +164,14 @@ pub struct StepOut {
 pub struct Policy {
     pub config: PolicyConfig,
     hsge: Option<Hsge>,
-    waypoint_only: Option<Linear>,
+    waypoint_only: Option<Dense>,
     null_token: Option<Tensor>,
     gafn: Option<Gafn>,
-    concat: Option<(Linear, Linear)>,
-    ego_map: Option<Linear>,
+    concat: Option<(Dense, Dense)>,
+    ego_map: Option<Dense>,
     lstm: [Lstm; 2],
-    pi: Linear,
-    v: Linear,
+    pi: Dense,
+    v: Dense,
     dev: Device,
 }
 
@@ -286,6 +288,39 @@ impl Policy {
             Some(h) => h.freeze(),
             None => Ok(()),
         }
+    }
+
+    /// [`Policy::freeze`], and every product's weights kept in f16 where they are f16
+    /// values, as a checkpoint's are (`crate::f16_weights`): half the bytes a step reads, the
+    /// same values. For a network that will only be run.
+    pub fn compact(&mut self) -> Result<()> {
+        if let Some(h) = &mut self.hsge {
+            h.compact()?;
+        }
+        if let Some(g) = &mut self.gafn {
+            g.compact()?;
+        }
+        if let Some((a, b)) = &mut self.concat {
+            a.compact()?;
+            b.compact()?;
+        }
+        for d in self.waypoint_only.iter_mut().chain(self.ego_map.iter_mut()).chain([&mut self.pi, &mut self.v]) {
+            d.compact()?;
+        }
+        for l in &mut self.lstm {
+            l.compact()?;
+        }
+        Ok(())
+    }
+
+    /// Of the weight products a step runs, how many read f16 weights ([`Policy::compact`])
+    /// and how many there are (each LSTM layer counts two).
+    pub fn f16_products(&self) -> (usize, usize) {
+        let mut parts = vec![self.hsge.as_ref().map_or((0, 0), Hsge::f16_products), self.gafn.as_ref().map_or((0, 0), Gafn::f16_products)];
+        let dense = self.concat.iter().flat_map(|(a, b)| [a, b]).chain(&self.waypoint_only).chain(&self.ego_map).chain([&self.pi, &self.v]);
+        parts.extend(dense.map(|d| (usize::from(d.in_f16()), 1)));
+        parts.extend(self.lstm.iter().map(|l| (2 * usize::from(l.in_f16()), 2)));
+        parts.iter().fold((0, 0), |(h, n), (a, b)| (h + a, n + b))
     }
 
     /// Unrolls the recurrent core over one episode's precomputed inputs `x`, `(T, fused +

@@ -50,6 +50,10 @@ pub struct LoopBenchArgs {
     /// condition, in a rotated order (module doc).
     #[arg(long, default_value_t = 3)]
     pub rounds: usize,
+    /// What the policy's products read: f16 weights, as a loaded checkpoint runs, or
+    /// the same values in f32 (`bench policy --weights`).
+    #[arg(long, value_enum, default_value_t = crate::bench_policy::Weights::F16)]
+    pub weights: crate::bench_policy::Weights,
     #[command(flatten)]
     pub planner: crate::plan_cmd::BackendArgs,
     #[arg(long)]
@@ -61,7 +65,7 @@ const CONDITIONS: [&str; 3] = ["normal", "slow", "down"];
 
 pub fn loop_bench(a: LoopBenchArgs) -> anyhow::Result<()> {
     anyhow::ensure!(a.rounds >= 1, "--rounds must be at least 1 (got 0)");
-    let (net, weights) = crate::bench_policy::load_or_fresh(a.checkpoint.as_deref())?;
+    let (net, weights) = crate::bench_policy::load_or_fresh(a.checkpoint.as_deref(), a.weights)?;
     let net = Arc::new(net);
     let sim = sim::SimulatorService::default();
     let enc: Arc<dyn Embedder> = Arc::new(TextEncoder::load_warm().context("loading MiniLM (run `sagenav models fetch`)")?);
@@ -154,7 +158,7 @@ pub fn loop_bench(a: LoopBenchArgs) -> anyhow::Result<()> {
     }
     let rows = conditions.iter().map(Condition::summary).collect::<anyhow::Result<Vec<_>>>()?;
     let _ = stop.send(true);
-    let setup = json!({ "weights": weights, "backend": a.planner.backend, "episodes": eps.len(), "rounds": a.rounds, "stop_gate": policy::StopGate::REACH.tag(), "eager_stop": orchestrator::DEFAULT_EAGER_STOP.tag(), "turn_cap": orchestrator::DEFAULT_TURN_CAP, "give_up_waypoints": orchestrator::DEFAULT_WAYPOINT_GIVE_UP, "retry_given_up": orchestrator::DEFAULT_RETRY_GIVEN_UP, "slow_ms": a.slow_ms, "warm_s": warm_s, "llm_threads": std::env::var("CANDLE_NUM_THREADS").unwrap_or_default(), "matmul_threads": std::env::var("RAYON_NUM_THREADS").unwrap_or_default(), "build": crate::bench::build_info() });
+    let setup = json!({ "weights": weights, "backend": a.planner.backend, "episodes": eps.len(), "rounds": a.rounds, "stop_gate": policy::StopGate::REACH.tag(), "eager_stop": orchestrator::DEFAULT_EAGER_STOP.tag(), "turn_cap": orchestrator::DEFAULT_TURN_CAP, "give_up_waypoints": orchestrator::DEFAULT_WAYPOINT_GIVE_UP, "retry_given_up": orchestrator::DEFAULT_RETRY_GIVEN_UP, "slow_ms": a.slow_ms, "warm_s": warm_s, "llm_threads": std::env::var("CANDLE_NUM_THREADS").unwrap_or_default(), "matmul_threads": std::env::var("RAYON_NUM_THREADS").unwrap_or_default(), "f16_products": format!("{} of {}", net.f16_products().0, net.f16_products().1), "build": crate::bench::build_info() });
     if a.json {
         println!("{}", serde_json::to_string(&json!({ "setup": setup, "results": rows }))?);
     } else {

@@ -34,9 +34,21 @@ pub struct PolicyBenchArgs {
     pub export: Option<std::path::PathBuf>,
     /// Before each in-process call, untimed, write this many MiB of other memory, as a
     /// control loop's rendering and perception do between two acts: the network's
-    /// weights (about 9 MB in f32) are then read from farther than the cache. 0: off.
+    /// weights (4.5 MB in f16, 9 MB with `--weights f32`) are then read from farther
+    /// than the cache. 0: off.
     #[arg(long, default_value_t = 0)]
     pub evict_mb: usize,
+    /// What the products read: the weights in f16, as a loaded checkpoint runs
+    /// (`policy::f16_weights`), or the same values in f32, through candle's products.
+    #[arg(long, value_enum, default_value_t = Weights::F16)]
+    pub weights: Weights,
+}
+
+/// How the measured network holds its weights (`--weights`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Weights {
+    F16,
+    F32,
 }
 
 /// The `q` quantile of `v` (sorted in place), nearest rank; 0 for no samples.
@@ -76,18 +88,31 @@ fn row(transport: &str, batch: usize, mut lat: Vec<f64>) -> serde_json::Value {
 }
 
 /// The checkpoint asked for, or else the full iTHOR model, or else (speed does not
-/// depend on the weights' values) fresh weights of the default network; and what it was.
-pub fn load_or_fresh(checkpoint: Option<&std::path::Path>) -> anyhow::Result<(policy::Policy, String)> {
+/// depend on the weights' values) fresh weights of the default network, rounded to f16
+/// as a checkpoint stores them; and what it was. The network runs as a loaded checkpoint
+/// does, on f16 weights, or with `Weights::F32` on the same values in f32.
+pub fn load_or_fresh(checkpoint: Option<&std::path::Path>, weights: Weights) -> anyhow::Result<(policy::Policy, String)> {
     let dev = candle::Device::Cpu;
     let dir = checkpoint.map(std::path::Path::to_path_buf).unwrap_or_else(|| policy::checkpoint::default_dir("ithor", policy::Without::default(), false));
-    match policy::checkpoint::load(&dir, &dev) {
-        Ok(ck) => Ok((ck.policy, format!("{} (sha256 {})", dir.display(), &ck.sha256[..12]))),
+    let (config, vars, what) = match policy::checkpoint::load(&dir, &dev) {
+        Ok(ck) if weights == Weights::F16 => return Ok((ck.policy, format!("{} (sha256 {})", dir.display(), &ck.sha256[..12]))),
+        Ok(ck) => (ck.policy.config.clone(), ck.vars, format!("{} (sha256 {}), in f32", dir.display(), &ck.sha256[..12])),
         Err(e) if checkpoint.is_none() => {
             eprintln!("{e}; measuring fresh weights of the default network");
-            Ok((policy::fresh(policy::PolicyConfig { embed_dim: 384, ..Default::default() }, &dev, 0)?.0, "fresh".to_string()))
+            let (net, vars) = policy::fresh(policy::PolicyConfig { embed_dim: 384, ..Default::default() }, &dev, 0)?;
+            for var in vars.all_vars() {
+                var.set(&var.as_tensor().to_dtype(candle::DType::F16)?.to_dtype(candle::DType::F32)?)?;
+            }
+            (net.config, vars, "fresh".to_string())
         }
-        Err(e) => Err(e.into()),
+        Err(e) => return Err(e.into()),
+    };
+    let mut net = policy::Policy::new(config, candle_nn::VarBuilder::from_varmap(&vars, candle::DType::F32, &dev))?;
+    match weights {
+        Weights::F16 => net.compact()?,
+        Weights::F32 => net.freeze()?,
     }
+    Ok((net, what))
 }
 
 
@@ -143,7 +168,7 @@ fn export(path: &std::path::Path, net: &policy::Policy, inputs: &[Recorded]) -> 
 }
 
 pub fn policy_bench(a: PolicyBenchArgs) -> anyhow::Result<()> {
-    let (net, weights) = load_or_fresh(a.checkpoint.as_deref())?;
+    let (net, weights) = load_or_fresh(a.checkpoint.as_deref(), a.weights)?;
     let net = Arc::new(net);
     // Real inputs: the first steps of expert-driven validation episodes.
     let sim = sim::SimulatorService::default();
@@ -177,6 +202,7 @@ pub fn policy_bench(a: PolicyBenchArgs) -> anyhow::Result<()> {
         "threads": std::env::var("CANDLE_NUM_THREADS").unwrap_or_default(),
         "matmul_threads": std::env::var("RAYON_NUM_THREADS").unwrap_or_default(),
         "evict_mb": a.evict_mb,
+        "f16_products": format!("{} of {}", net.f16_products().0, net.f16_products().1),
         "build": crate::bench::build_info(),
     });
     let mut rows = Vec::new();

@@ -456,6 +456,38 @@ fn a_saved_checkpoint_loads_with_its_config_and_digest_and_a_mismatch_names_the_
 }
 
 #[test]
+fn a_loaded_checkpoint_runs_on_f16_weights_and_computes_what_its_f32_network_does() {
+    let dev = Device::Cpu;
+    for without in [Without::default(), Without { hsge: true, gafn: true, ..Without::default() }] {
+        let c = PolicyConfig { last_action: true, ego_map: true, without, ..small() };
+        let (p, vm) = fresh(c.clone(), &dev, 3).unwrap();
+        assert_eq!(p.f16_products().0, 0, "a network being trained keeps f32 weights");
+        let dir = std::env::temp_dir().join(format!("sagenav-ckpt-f16-{}-{}", std::process::id(), without.tag()));
+        policy::checkpoint::save(&dir, &c, &vm, serde_json::json!({})).unwrap();
+        let ck = policy::checkpoint::load(&dir, &dev).unwrap();
+        let (half, all) = ck.policy.f16_products();
+        assert!(all >= 6 && half == all, "{half} of {all} products on f16 weights");
+        // The same weights (f16 values in f32) through candle's f32 products.
+        let mut f32_net = policy::Policy::new(c.clone(), VarBuilder::from_varmap(&ck.vars, DType::F32, &dev)).unwrap();
+        f32_net.freeze().unwrap();
+        assert_eq!(f32_net.f16_products().0, 0);
+        let inputs: Vec<_> = (0..3).map(|i| (pattern(CELLS * c.visual_dim(), i as f32), graph(&c, i as f32 * 2.0), WaypointInput { x: pattern(c.node_dim(), 3.0 + i as f32) })).collect();
+        let refs: Vec<_> = inputs.iter().map(|(v, g, w)| (&v[..], g, w, Memory::default())).collect();
+        let (s0, s1) = (ck.policy.initial_state().unwrap(), f32_net.initial_state().unwrap());
+        let a = ck.policy.step_batch(&refs, &[&s0, &s0, &s0]).unwrap();
+        let b = f32_net.step_batch(&refs, &[&s1, &s1, &s1]).unwrap();
+        for (x, y) in a.iter().zip(&b) {
+            for (t, u) in [(&x.logits, &y.logits), (&x.value, &y.value), (&x.state.layers[1].h, &y.state.layers[1].h)] {
+                let (t, u) = (t.flatten_all().unwrap().to_vec1::<f32>().unwrap(), u.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+                assert!(t.iter().zip(&u).all(|(t, u)| (t - u).abs() <= 1e-5 * u.abs().max(1.0)), "{} network: {t:?} vs {u:?}", without.tag());
+                assert_ne!(t, vec![0.0; t.len()]);
+            }
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
+
+#[test]
 fn a_network_that_reads_the_last_action_starts_from_one_that_did_not_and_computes_the_same() {
     let dev = Device::Cpu;
     let old = PolicyConfig { last_action: false, ..small() };
