@@ -325,9 +325,14 @@ mod tests {
         let (w, b, x) = case(9, 37, 203, 0.3);
         let layer = HalfLinear::exact(&w, Some(&b)).unwrap().unwrap();
         let batch = layer.forward(&x).unwrap().to_vec2::<f32>().unwrap();
-        for r in 0..9 {
+        for (r, row) in batch.iter().enumerate() {
             let alone = layer.forward(&x.narrow(0, r, 1).unwrap()).unwrap().to_vec2::<f32>().unwrap();
-            assert_eq!(alone[0], batch[r], "row {r}");
+            assert_eq!(&alone[0], row, "row {r}");
+        }
+        // Two rows, then three: the tiles change, the bits do not.
+        for (r, n) in [(0, 2), (4, 3)] {
+            let part = layer.forward(&x.narrow(0, r, n).unwrap()).unwrap().to_vec2::<f32>().unwrap();
+            assert_eq!(part, batch[r..r + n].to_vec(), "rows {r}..{}", r + n);
         }
     }
 
