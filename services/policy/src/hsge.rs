@@ -262,16 +262,11 @@ impl Hsge {
     /// Stacks the weights once ([`Hsge::freeze`]) and keeps them, and the other layers',
     /// in f16 where they are f16 values (`crate::f16_weights`): for a loaded checkpoint.
     pub fn compact(&mut self) -> Result<()> {
+        // The stacks hold `Wᵀ`; the f16 copies take them back to `(out, in)`.
         let mut st = self.stacked()?;
-        let weights = self.levels.iter().map(|l| &l.input).chain(self.levels.iter().map(|l| &l.residual)).map(|d| d.weight().clone()).collect::<Vec<_>>();
-        st.input_half = HalfLinear::exact(&Tensor::cat(&weights, 0)?, None)?;
-        for (d, stack) in st.depths.iter_mut().enumerate() {
-            // Per level `[W_self; W_0; W_1; W_2]`, `(4·dim, dim)`: `stacked()` transposed.
-            let levels = self.levels.iter().map(|l| {
-                let layer = &l.layers[d];
-                Tensor::cat(&std::iter::once(&layer.self_loop).chain(&layer.relations).map(|w| w.weight().clone()).collect::<Vec<_>>(), 0)
-            });
-            stack.half = HalfLinear::exact(&Tensor::stack(&levels.collect::<Result<Vec<_>>>()?, 0)?, None)?;
+        st.input_half = HalfLinear::exact(&st.input.t()?, None)?;
+        for stack in &mut st.depths {
+            stack.half = HalfLinear::exact(&stack.weight.transpose(1, 2)?, None)?;
         }
         self.frozen = Some(st);
         for d in [&mut self.waypoint, &mut self.mlp1, &mut self.mlp2] {
