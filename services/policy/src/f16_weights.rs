@@ -185,6 +185,17 @@ fn products(w: &[f16], n: usize, k: usize, x: &[f32], rows: usize, y: &mut [f32]
     portable::products(w, n, k, x, rows, y);
 }
 
+/// `acc[d] = fma(a, x[d], acc[d])` for every `d`: one fused multiply-add per element, the
+/// same bits whichever kernel runs (R-GCN message sums, `hsge`).
+pub fn axpy(a: f32, x: &[f32], acc: &mut [f32]) {
+    assert_eq!(x.len(), acc.len(), "axpy: slices of different lengths");
+    #[cfg(target_arch = "x86_64")]
+    if avx2::available() {
+        return avx2::axpy(a, x, acc);
+    }
+    acc.iter_mut().zip(x).for_each(|(s, &v)| *s = a.mul_add(v, *s));
+}
+
 /// The same arithmetic as the AVX2 kernel, one output at a time.
 mod portable {
     use super::*;
@@ -222,6 +233,25 @@ mod avx2 {
         // (whole panels) and `x` (rows below `rows`), whose lengths were just checked.
         unsafe { products_avx2(w, n, k, x, rows, y) }
     }
+
+    pub fn axpy(a: f32, x: &[f32], acc: &mut [f32]) {
+        // SAFETY: `available()` was checked by the caller; the lengths are equal (checked by it too).
+        unsafe { axpy_fma(a, x, acc) }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn axpy_fma(a: f32, x: &[f32], acc: &mut [f32]) { unsafe {
+        let (n, va) = (x.len(), _mm256_set1_ps(a));
+        let mut d = 0;
+        while d + 8 <= n {
+            let p = acc.as_mut_ptr().add(d);
+            _mm256_storeu_ps(p, _mm256_fmadd_ps(va, _mm256_loadu_ps(x.as_ptr().add(d)), _mm256_loadu_ps(p)));
+            d += 8;
+        }
+        for e in d..n {
+            acc[e] = a.mul_add(x[e], acc[e]);
+        }
+    } }
 
     #[target_feature(enable = "avx2,fma,f16c")]
     unsafe fn products_avx2(w: &[f16], n: usize, k: usize, x: &[f32], rows: usize, y: &mut [f32]) { unsafe {

@@ -164,22 +164,81 @@ impl Stack {
     /// `h`: `(levels, batch·n, dim)`; `adj`: `(batch, n, RELATIONS·n)`. Returns the
     /// messages, `(levels, batch·n, dim)`.
     fn messages(&self, h: &Tensor, adj: &Tensor, batch: usize, n: usize) -> Result<Tensor> {
-        let (levels, _, dim) = h.dims3()?;
+        let dim = h.dim(2)?;
         let hw = match &self.half {
             Some(w) => w.forward(h)?,
             None => h.matmul(&self.weight)?,
         }; // (L, B·n, (1+R)·dim)
         let own = hw.narrow(2, 0, dim)?.broadcast_add(&self.bias)?;
-        // Each neighbour's transformed state, arranged (B, R·n, L·dim) so that one
-        // product with the adjacency sums over relations and neighbours at once.
-        let rel = hw.narrow(2, dim, RELATIONS * dim)?.contiguous()?.reshape((levels, batch, n, RELATIONS, dim))?.permute((1, 3, 2, 0, 4))?.contiguous()?.reshape((batch, RELATIONS * n, levels * dim))?;
-        let heard = adj.matmul(&rel)?.reshape((batch, n, levels, dim))?.permute((2, 0, 1, 3))?.contiguous()?.reshape((levels, batch * n, dim))?;
+        let heard = match self.half {
+            // Inference: the same sums, over the adjacency's nonzero entries only.
+            Some(_) => hw.apply_op2_no_bwd(adj, &Heard { batch, n, dim })?,
+            None => heard_by_product(&hw, adj, batch, n, dim)?,
+        };
         own + heard
     }
 
     fn forward(&self, h: &Tensor, adj: &Tensor, batch: usize, n: usize, dropout: f32, train: bool) -> Result<Tensor> {
         let out = layer_norm(&self.messages(h, adj, batch, n)?, &self.norm_w, &self.norm_b)?.relu()?;
         if train && dropout > 0.0 { candle_nn::ops::dropout(&out, dropout) } else { Ok(out) }
+    }
+}
+
+/// What each node hears (see [`Heard`]) as one product: each neighbour's transformed
+/// state arranged `(B, R·n, L·dim)`, so that one product with the adjacency sums over
+/// relations and neighbours at once. Training runs this (it has a backward pass).
+fn heard_by_product(hw: &Tensor, adj: &Tensor, batch: usize, n: usize, dim: usize) -> Result<Tensor> {
+    let levels = hw.dim(0)?;
+    let rel = hw.narrow(2, dim, RELATIONS * dim)?.contiguous()?.reshape((levels, batch, n, RELATIONS, dim))?.permute((1, 3, 2, 0, 4))?.contiguous()?.reshape((batch, RELATIONS * n, levels * dim))?;
+    adj.matmul(&rel)?.reshape((batch, n, levels, dim))?.permute((2, 0, 1, 3))?.contiguous()?.reshape((levels, batch * n, dim))
+}
+
+/// What each node hears, `(levels, batch·n, dim)`, from `hw` `(levels, batch·n,
+/// (1 + RELATIONS)·dim)` and the adjacency `(batch, n, RELATIONS·n)`: for node `i`, the
+/// sum over relations `r` and neighbours `j`, in that order, of `adj[i][r·n + j]` times
+/// `j`'s relation-`r` transform. It is the adjacency product's sum with its zero terms
+/// left out, one fused multiply-add per term as candle's product does, so it gives the
+/// same bits (tested; a node that hears nothing gets +0 where the product may give −0,
+/// which adding its own message erases), without the product's copies into and out of
+/// its layout. The
+/// adjacency of a graph of `n` nodes has `RELATIONS·n²` entries and about as many
+/// nonzero ones as the graph has edges.
+#[derive(Clone, Copy)]
+struct Heard {
+    batch: usize,
+    n: usize,
+    dim: usize,
+}
+
+impl candle::CustomOp2 for Heard {
+    fn name(&self) -> &'static str {
+        "rgcn-heard"
+    }
+
+    fn cpu_fwd(&self, s1: &candle::CpuStorage, l1: &candle::Layout, s2: &candle::CpuStorage, l2: &candle::Layout) -> Result<(candle::CpuStorage, candle::Shape)> {
+        use candle::CpuStorage::F32;
+        let (Heard { batch, n, dim }, width) = (*self, RELATIONS * self.n);
+        let (F32(hw), F32(adj)) = (s1, s2) else { candle::bail!("rgcn-heard: f32 inputs expected") };
+        let (Some((h0, h1)), Some((a0, a1))) = (l1.contiguous_offsets(), l2.contiguous_offsets()) else { candle::bail!("rgcn-heard: contiguous inputs expected") };
+        let (hw, adj) = (&hw[h0..h1], &adj[a0..a1]);
+        let stride = (1 + RELATIONS) * dim;
+        if adj.len() != batch * n * width || hw.len() % (batch * n * stride) != 0 {
+            candle::bail!("rgcn-heard: hw {:?} and adjacency {:?} for batch {batch}, {n} nodes, width {dim}", l1.dims(), l2.dims());
+        }
+        let levels = hw.len() / (batch * n * stride);
+        let mut out = vec![0f32; levels * batch * n * dim];
+        for (row, a) in adj.chunks_exact(width).enumerate() {
+            let first = row - row % n; // the row's graph's first node
+            for (k, &w) in a.iter().enumerate().filter(|(_, w)| **w != 0.0) {
+                let (r, j) = (k / n, first + k % n);
+                for l in 0..levels {
+                    let src = (l * batch * n + j) * stride + (1 + r) * dim;
+                    let dst = (l * batch * n + row) * dim;
+                    crate::f16_weights::axpy(w, &hw[src..src + dim], &mut out[dst..dst + dim]);
+                }
+            }
+        }
+        Ok((F32(out), candle::Shape::from((levels, batch * n, dim))))
     }
 }
 
@@ -344,5 +403,45 @@ impl Hsge {
         let e_w = self.mlp2.forward(&self.mlp1.forward(&pools.reshape((b, LEVELS * hid))?)?.relu()?)?;
         let tokens = Tensor::cat(&[&pools, &x_w.unsqueeze(1)?], 1)?;
         Ok(HsgeOut { e_w, tokens })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{RngExt, SeedableRng};
+
+    /// The sparse sums give the dense product's bits, for padded batches of random
+    /// graphs with every relation, self edges and isolated nodes.
+    #[test]
+    fn what_a_node_hears_is_the_adjacency_products_bits() {
+        let dev = Device::Cpu;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let mut heard = 0;
+        for (batch, n, dim) in [(1, 1, 8), (1, 24, 128), (3, 9, 20), (2, 17, 128)] {
+            let graphs: Vec<GraphInput> = (0..batch)
+                .map(|_| {
+                    let real = rng.random_range(1..=n);
+                    let nodes = (0..real).map(|_| crate::GraphNode { level: Level::Object, x: vec![] }).collect();
+                    let rel = [Relation::Near, Relation::ChildOf, Relation::ParentOf];
+                    let edges = (0..rng.random_range(0..4 * real)).map(|_| (rng.random_range(0..real), rng.random_range(0..real), rel[rng.random_range(0..3)])).collect();
+                    GraphInput { nodes, edges }
+                })
+                .collect();
+            let adj: Vec<f32> = graphs.iter().flat_map(|g| adjacency_rows(g, n)).collect();
+            let adj = Tensor::from_vec(adj, (batch, n, RELATIONS * n), &dev).unwrap();
+            let hw: Vec<f32> = (0..LEVELS * batch * n * (1 + RELATIONS) * dim).map(|_| rng.random_range(-3.0..3.0f32)).collect();
+            let hw = Tensor::from_vec(hw, (LEVELS, batch * n, (1 + RELATIONS) * dim), &dev).unwrap();
+            let dense = heard_by_product(&hw, &adj, batch, n, dim).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let sparse = hw.apply_op2_no_bwd(&adj, &Heard { batch, n, dim }).unwrap();
+            assert_eq!(sparse.dims(), &[LEVELS, batch * n, dim]);
+            let sparse = sparse.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            // Bit for bit, except that a node that hears nothing gets +0 where the
+            // product's sum of zero terms can be −0.
+            let bits = |v: &[f32]| v.iter().map(|x| if *x == 0.0 { 0 } else { x.to_bits() }).collect::<Vec<_>>();
+            assert_eq!(bits(&sparse), bits(&dense), "batch {batch}, {n} nodes, width {dim}");
+            heard += dense.iter().filter(|&&v| v != 0.0).count();
+        }
+        assert!(heard > 0, "no node heard anything");
     }
 }
