@@ -204,7 +204,7 @@ impl Segmentation {
     /// The room reached first walking over non-wall cells from `(x, z)` (within `max_m`).
     pub fn room_of(&self, x: f32, z: f32, max_m: f32) -> Option<u32> {
         let start = ((x / self.cell).floor() as i32, (z / self.cell).floor() as i32);
-        let limit = (max_m / self.cell).ceil() as i32;
+        let limit = (max_m / self.cell).ceil().max(0.0) as i32;
         let label = |k| self.window.index(k).map(|i| self.labels[i]).filter(|&l| l != NO_ROOM);
         let wall = |k| self.window.index(k).is_some_and(|i| self.walls[i]);
         // Every cell the walk can reach is within `limit` steps of the start.
@@ -408,6 +408,12 @@ mod tests {
     fn an_empty_map_has_no_rooms() {
         let seg = RoomMap::new(0.1).segment(&RoomConfig::default());
         assert_eq!((seg.rooms, seg.room_of(1.0, 1.0, 3.0)), (0, None));
+    }
+
+    #[test]
+    fn a_walk_with_a_negative_range_looks_at_its_start_cell_only() {
+        let seg = two_rooms().segment(&RoomConfig::default());
+        assert_eq!(seg.room_of(1.5, 1.5, -1.0), seg.room_of(1.5, 1.5, 0.0), "a negative range looks at the start cell only");
     }
 
     #[test]
