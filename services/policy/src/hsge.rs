@@ -198,11 +198,10 @@ fn heard_by_product(hw: &Tensor, adj: &Tensor, batch: usize, n: usize, dim: usiz
 /// sum over relations `r` and neighbours `j`, in that order, of `adj[i][r·n + j]` times
 /// `j`'s relation-`r` transform. It is the adjacency product's sum with its zero terms
 /// left out, one fused multiply-add per term as candle's product does, so it gives the
-/// same bits (tested; a node that hears nothing gets +0 where the product may give −0,
-/// which adding its own message erases), without the product's copies into and out of
-/// its layout. The
-/// adjacency of a graph of `n` nodes has `RELATIONS·n²` entries and about as many
-/// nonzero ones as the graph has edges.
+/// same bits (tested; a node that hears nothing gets +0 where the product may give −0),
+/// without the product's copies into and out of its layout. The adjacency of a graph of
+/// `n` nodes has `RELATIONS·n²` entries and about as many nonzero ones as the graph has
+/// edges.
 #[derive(Clone, Copy)]
 struct Heard {
     batch: usize,

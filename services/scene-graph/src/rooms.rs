@@ -50,8 +50,8 @@ pub struct Segmentation {
     window: Window,
     /// Per window cell: its room, or [`NO_ROOM`].
     labels: Vec<u32>,
-    /// Per window cell: whether it is wall.
-    walls: Vec<bool>,
+    /// Per window cell: the map's value (0 unobserved, `FREE` or `WALL`).
+    state: Vec<u8>,
     /// Number of rooms.
     pub rooms: u32,
     cell: f32,
@@ -196,7 +196,7 @@ impl RoomMap {
                 labels[c] = l as u32;
             }
         }
-        Segmentation { window: win, labels, walls: state.iter().map(|&v| v == WALL).collect(), rooms: comps.len() as u32, cell: self.cell }
+        Segmentation { window: win, labels, state, rooms: comps.len() as u32, cell: self.cell }
     }
 }
 
@@ -206,7 +206,7 @@ impl Segmentation {
         let start = ((x / self.cell).floor() as i32, (z / self.cell).floor() as i32);
         let limit = (max_m / self.cell).ceil().max(0.0) as i32;
         let label = |k| self.window.index(k).map(|i| self.labels[i]).filter(|&l| l != NO_ROOM);
-        let wall = |k| self.window.index(k).is_some_and(|i| self.walls[i]);
+        let wall = |k| self.window.index(k).is_some_and(|i| self.state[i] == WALL);
         // Every cell the walk can reach is within `limit` steps of the start.
         let reach = Window { i0: start.0 - limit, j0: start.1 - limit, ni: 2 * limit as usize + 1, nj: 2 * limit as usize + 1 };
         let mut seen = vec![false; reach.len()];
