@@ -254,7 +254,7 @@ async fn frame_png(State(r): State<Arc<Runner>>, Path((id, step)): Path<(String,
     let pose = *rec.poses.get(step).ok_or_else(|| ApiError::bad("step", format!("episode {id} has poses 0..{}", rec.poses.len())))?;
     let scene = r.sim.scenes_store().get(&rec.episode.scene).map_err(ApiError::internal)?;
     let png = tokio::task::spawn_blocking(move || {
-        let f = sim::render::render(&scene.world, &scene.world.query(), &pose, 160);
+        let f = sim::render::render(&scene.world, &pose, 160);
         sim::image::png_bytes(f.width, f.height, &f.rgb)
     })
     .await

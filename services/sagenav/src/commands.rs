@@ -55,7 +55,7 @@ pub fn render(a: RenderArgs) -> anyhow::Result<()> {
         None => default_pose(&scene),
     };
     scene.state(&pose)?;
-    let frame = rendering::render(&scene.world, &scene.world.query(), &pose, a.resolution);
+    let frame = rendering::render(&scene.world, &pose, a.resolution);
     image::write_png(&a.out, frame.width, frame.height, &frame.rgb).with_context(|| format!("writing {}", a.out.display()))?;
     eprintln!("wrote {} ({}x{}) from {} at {pose}", a.out.display(), a.resolution, a.resolution, a.scene);
     Ok(())

@@ -4,13 +4,57 @@
 
 use domain::{Category, CellStats, Detection, Features, FloorScan, Frame, Pose, FEATURE_GRID};
 use rapier3d::prelude::*;
+use std::sync::OnceLock;
 
 use crate::world::{Camera, World, MAX_RAY, TAN_HALF_FOV};
 
+/// The variable that sets how many threads one render shares its rows over (default:
+/// the machine's cores; 1 renders on the calling thread alone).
+pub const RENDER_THREADS_VAR: &str = "SAGENAV_RENDER_THREADS";
+
+/// Threads a render uses: [`RENDER_THREADS_VAR`], or the machine's cores.
+pub fn render_threads() -> usize {
+    static N: OnceLock<usize> = OnceLock::new();
+    *N.get_or_init(|| {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        match std::env::var(RENDER_THREADS_VAR) {
+            Err(_) => cores,
+            Ok(v) => match v.trim().parse::<usize>() {
+                Ok(n) if n >= 1 => n,
+                _ => {
+                    tracing::warn!(value = %v, cores, "{RENDER_THREADS_VAR} must be a whole number of at least 1; rendering on {cores} threads");
+                    cores
+                }
+            },
+        }
+    })
+}
+
+/// The threads that render the bands beyond the first (the caller renders that one).
+fn helpers() -> &'static rayon::ThreadPool {
+    static POOL: OnceLock<rayon::ThreadPool> = OnceLock::new();
+    POOL.get_or_init(|| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(render_threads().saturating_sub(1).max(1))
+            .thread_name(|i| format!("sim-render-{i}"))
+            .build()
+            .expect("starting the render threads")
+    })
+}
+
 /// Renders a `res`×`res` frame from `pose`.
-pub fn render(world: &World, qp: &QueryPipeline<'_>, pose: &Pose, res: u32) -> Frame {
-    let cam = Camera::for_pose(pose);
-    let n = (res * res) as usize;
+///
+/// The rows are dealt out to the render threads ([`render_threads`]); the caller
+/// renders its share while the others render theirs. Every pixel is its own
+/// ray, so the frame is the same, bit for bit, however it is cut. On this project's two
+/// cores the rest of a control step leaves the second core idle while the first renders.
+pub fn render(world: &World, pose: &Pose, res: u32) -> Frame {
+    render_on(world, pose, res, render_threads())
+}
+
+/// [`render`] with its rows dealt out to `threads` threads (at least 1).
+pub fn render_on(world: &World, pose: &Pose, res: u32, threads: usize) -> Frame {
+    let (w, n) = (res as usize, (res * res) as usize);
     let mut frame = Frame {
         width: res,
         height: res,
@@ -19,26 +63,64 @@ pub fn render(world: &World, qp: &QueryPipeline<'_>, pose: &Pose, res: u32) -> F
         category: vec![u16::MAX; n],
         rgb: vec![0; n * 3],
     };
-    let room = world.room_view(pose.x, pose.z);
+    // Row `y` goes to band `y mod threads`: interleaved, the bands cost the same
+    // (the floor and the furniture, below the horizon, take longer to hit than the walls).
+    let threads = threads.min(w).max(1);
+    let mut bands: Vec<Band<'_>> = (0..threads).map(|_| Band { rows: Vec::with_capacity(w / threads + 1) }).collect();
+    let rows = frame.depth.chunks_mut(w).zip(frame.instance.chunks_mut(w)).zip(frame.category.chunks_mut(w)).zip(frame.rgb.chunks_mut(w * 3));
+    for (y, (((depth, instance), category), rgb)) in rows.enumerate() {
+        bands[y % threads].rows.push(Row { y, depth, instance, category, rgb });
+    }
+    let first = bands.remove(0);
+    if bands.is_empty() {
+        render_band(world, pose, res, first);
+    } else {
+        helpers().in_place_scope(|s| {
+            for b in bands {
+                s.spawn(move |_| render_band(world, pose, res, b));
+            }
+            render_band(world, pose, res, first);
+        });
+    }
+    frame
+}
+
+/// One row of a frame, as slices of its buffers.
+struct Row<'a> {
+    y: usize,
+    depth: &'a mut [f32],
+    instance: &'a mut [u32],
+    category: &'a mut [u16],
+    rgb: &'a mut [u8],
+}
+
+/// The rows one thread renders.
+struct Band<'a> {
+    rows: Vec<Row<'a>>,
+}
+
+/// Casts one band's rays and shades what they hit.
+fn render_band(world: &World, pose: &Pose, res: u32, b: Band<'_>) {
+    let cam = Camera::for_pose(pose);
+    let (qp, room) = (world.query(), world.room_view(pose.x, pose.z));
     let light = Vector::new(0.35, 0.85, 0.4).normalize();
     let inv = 2.0 * TAN_HALF_FOV / res as f32;
-    for py in 0..res {
-        let v = TAN_HALF_FOV - (py as f32 + 0.5) * inv;
-        let row = cam.forward + cam.up * v;
-        for px in 0..res {
+    for row in b.rows {
+        let v = TAN_HALF_FOV - (row.y as f32 + 0.5) * inv;
+        let ray_row = cam.forward + cam.up * v;
+        for px in 0..row.depth.len() {
             let u = (px as f32 + 0.5) * inv - TAN_HALF_FOV;
-            let dir = row + cam.right * u;
+            let dir = ray_row + cam.right * u;
             let len = dir.length();
             let dir = dir / len;
-            let k = (py * res + px) as usize;
-            let Some((id, toi, normal)) = world.cast(qp, room.as_ref(), cam.eye, dir, MAX_RAY) else {
+            let Some((id, toi, normal)) = world.cast(&qp, room.as_ref(), cam.eye, dir, MAX_RAY) else {
                 continue;
             };
             let Some(obj) = world.spec.object(id) else { continue };
             // `dir` has unit length and forward·dir_raw = 1, so planar depth = toi / |dir_raw|.
-            frame.depth[k] = toi / len;
-            frame.instance[k] = id;
-            frame.category[k] = obj.category.code();
+            row.depth[px] = toi / len;
+            row.instance[px] = id;
+            row.category[px] = obj.category.code();
             let head = normal.dot(dir).abs();
             let sun = normal.dot(light).max(0.0);
             let mut shade = 0.3 + 0.45 * head + 0.3 * sun;
@@ -49,11 +131,10 @@ pub fn render(world: &World, qp: &QueryPipeline<'_>, pose: &Pose, res: u32) -> F
                 }
             }
             for c in 0..3 {
-                frame.rgb[k * 3 + c] = (obj.color[c] as f32 * shade).clamp(0.0, 255.0) as u8;
+                row.rgb[px * 3 + c] = (obj.color[c] as f32 * shade).clamp(0.0, 255.0) as u8;
             }
         }
     }
-    frame
 }
 
 #[derive(Default, Clone, Copy)]

@@ -144,8 +144,7 @@ impl SimulatorService {
         }
         self.misses.fetch_add(1, Ordering::Relaxed);
         let pose = scene.world.grid.pose(state);
-        let qp = scene.world.query();
-        let frame = render::render(&scene.world, &qp, &pose, options.resolution);
+        let frame = render::render(&scene.world, &pose, options.resolution);
         let features = Arc::new(render::features(&scene.world, &frame, &pose, scene.visibility().visible(state.index())));
         if let Some(cache) = &self.cache {
             cache.lock().expect("cache lock").put(key, features.clone());

@@ -14,7 +14,7 @@ fn pose(scene: &Scene) -> Pose {
 fn buffers_agree_pixel_by_pixel() {
     let scene = Scene::load("FloorPlan28", 0).unwrap();
     let p = pose(&scene);
-    let f = render::render(&scene.world, &scene.world.query(), &p, 48);
+    let f = render::render(&scene.world, &p, 48);
     assert_eq!((f.depth.len(), f.instance.len(), f.category.len(), f.rgb.len()), (2304, 2304, 2304, 2304 * 3));
     for k in 0..f.depth.len() {
         if f.instance[k] == 0 {
@@ -34,7 +34,7 @@ fn the_centre_pixel_matches_a_direct_cast() {
     let scene = Scene::load("FloorPlan210", 0).unwrap();
     let p = pose(&scene);
     // With an odd resolution the centre pixel's ray is the optical axis.
-    let f = render::render(&scene.world, &scene.world.query(), &p, 33);
+    let f = render::render(&scene.world, &p, 33);
     let cam = Camera::for_pose(&p);
     let (id, toi, _) = scene.world.cast(&scene.world.query(), None, cam.eye, cam.forward, 40.0).unwrap();
     let k = 16 * 33 + 16;
@@ -46,7 +46,7 @@ fn the_centre_pixel_matches_a_direct_cast() {
 fn features_account_for_every_object_pixel() {
     let scene = Scene::load("FloorPlan311", 0).unwrap();
     let p = pose(&scene);
-    let f = render::render(&scene.world, &scene.world.query(), &p, 64);
+    let f = render::render(&scene.world, &p, 64);
     let feats = render::features(&scene.world, &f, &p, &[]);
     let object_pixels = f.instance.iter().filter(|&&i| i != 0 && !scene.world.spec.object(i).unwrap().category.is_structure()).count() as u32;
     assert_eq!(feats.detections.iter().map(|d| d.pixels).sum::<u32>(), object_pixels);
@@ -62,5 +62,30 @@ fn features_account_for_every_object_pixel() {
             assert!(d.centroid[k] >= lo[k] - 0.05 && d.centroid[k] <= hi[k] + 0.05, "{} axis {k}", d.category);
         }
         assert_ne!(d.category, Category::Wall);
+    }
+}
+
+#[test]
+fn a_frame_is_the_same_bit_for_bit_however_many_threads_render_it() {
+    // A single room and a multi-room apartment (whose rays go through a room's view).
+    for name in ["FloorPlan28", "FloorPlan_Val3_1"] {
+        let scene = Scene::load(name, 0).unwrap();
+        let cells = scene.world.grid.cells.len() as u32;
+        for (i, cell) in [0, cells / 3, cells / 2, cells - 1].into_iter().enumerate() {
+            let p = scene.world.grid.pose(sim::State { cell, yaw: i as u8 % 4, pitch: 1 });
+            for res in [33, 64] {
+                let one = render::render_on(&scene.world, &p, res, 1);
+                assert!(one.instance.iter().any(|&id| id != 0), "{name} cell {cell}: the frame hits something");
+                for threads in [2, 3, 7] {
+                    let many = render::render_on(&scene.world, &p, res, threads);
+                    let bits = |f: &domain::Frame| f.depth.iter().map(|d| d.to_bits()).collect::<Vec<_>>();
+                    let what = format!("{name} cell {cell} at {res}² on {threads} threads");
+                    assert_eq!(bits(&many), bits(&one), "{what}: depth");
+                    assert_eq!(many.instance, one.instance, "{what}: instance");
+                    assert_eq!(many.category, one.category, "{what}: category");
+                    assert_eq!(many.rgb, one.rgb, "{what}: rgb");
+                }
+            }
+        }
     }
 }
