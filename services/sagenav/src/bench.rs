@@ -17,7 +17,7 @@ pub struct BenchArgs {
 
 #[derive(Subcommand)]
 pub enum BenchKind {
-    /// Simulator steps per second with a full observation per step, on one thread.
+    /// Simulator steps per second with a full observation per step, from one caller (a render shares its rows over `SAGENAV_RENDER_THREADS`, default the cores).
     Sim(SimBenchArgs),
     /// Scene-graph integration and retrieval latency as the graph grows to 10,000 nodes.
     SceneGraph(SceneGraphBenchArgs),
@@ -138,6 +138,7 @@ fn sim_bench(a: SimBenchArgs) -> anyhow::Result<()> {
             rows.push(json!({
                 "resolution": res,
                 "cached": cached,
+                "render_threads": sim::render::render_threads(),
                 "steps_per_sec": sps.round(),
                 "rays_per_sec": rays.round(),
                 "raw_cast_ray_per_sec": raw.round(),
@@ -148,7 +149,7 @@ fn sim_bench(a: SimBenchArgs) -> anyhow::Result<()> {
     if a.json {
         println!("{}", serde_json::to_string(&rows)?);
     } else {
-        println!("scene {} — one thread, a full observation (depth + segmentation + RGB) per uncached step;", a.scene);
+        println!("scene {} — one caller, each render on {} threads, a full observation (depth + segmentation + RGB) per uncached step;", a.scene, sim::render::render_threads());
         println!("cached steps return the state's features from the LRU cache (frames are never cached)\n");
         println!("| resolution | cached | steps/s | rays/s | raw cast_ray/s |");
         println!("|---|---|---|---|---|");

@@ -120,6 +120,9 @@ pub struct TrainArgs {
 }
 
 pub fn train(mut a: TrainArgs) -> anyhow::Result<()> {
+    // The collector and the learner (or A3C's workers) keep both cores busy: a render
+    // shared out to the other core would only take turns with them.
+    sim::render::default_render_threads(1);
     // The command as first given: a resumed run keeps it.
     let mut command = std::env::args().skip(1).collect::<Vec<_>>().join(" ");
     let resume = match a.resume.take() {

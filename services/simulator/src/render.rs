@@ -12,10 +12,12 @@ use crate::world::{Camera, World, MAX_RAY, TAN_HALF_FOV};
 /// the machine's cores; 1 renders on the calling thread alone).
 pub const RENDER_THREADS_VAR: &str = "SAGENAV_RENDER_THREADS";
 
-/// Threads a render uses: [`RENDER_THREADS_VAR`], or the machine's cores.
+static THREADS: OnceLock<usize> = OnceLock::new();
+
+/// Threads a render uses: [`RENDER_THREADS_VAR`], or the machine's cores, unless
+/// [`default_render_threads`] chose first.
 pub fn render_threads() -> usize {
-    static N: OnceLock<usize> = OnceLock::new();
-    *N.get_or_init(|| {
+    *THREADS.get_or_init(|| {
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         match std::env::var(RENDER_THREADS_VAR) {
             Err(_) => cores,
@@ -28,6 +30,16 @@ pub fn render_threads() -> usize {
             },
         }
     })
+}
+
+/// Makes `n` the render threads' count unless [`RENDER_THREADS_VAR`] sets it, for a
+/// process whose other threads already keep every core busy (training's collector and
+/// learner). Call it before the first render; it returns the count in force.
+pub fn default_render_threads(n: usize) -> usize {
+    if std::env::var_os(RENDER_THREADS_VAR).is_none() {
+        let _ = THREADS.set(n.max(1));
+    }
+    render_threads()
 }
 
 /// The threads that render the bands beyond the first (the caller renders that one).
