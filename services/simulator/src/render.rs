@@ -78,10 +78,10 @@ pub fn render_on(world: &World, pose: &Pose, res: u32, threads: usize) -> Frame 
     // Row `y` goes to band `y mod threads`: interleaved, the bands cost the same
     // (the floor and the furniture, below the horizon, take longer to hit than the walls).
     let threads = threads.min(w).max(1);
-    let mut bands: Vec<Band<'_>> = (0..threads).map(|_| Band { rows: Vec::with_capacity(w / threads + 1) }).collect();
+    let mut bands: Vec<Vec<Row<'_>>> = (0..threads).map(|_| Vec::with_capacity(w / threads + 1)).collect();
     let rows = frame.depth.chunks_mut(w).zip(frame.instance.chunks_mut(w)).zip(frame.category.chunks_mut(w)).zip(frame.rgb.chunks_mut(w * 3));
     for (y, (((depth, instance), category), rgb)) in rows.enumerate() {
-        bands[y % threads].rows.push(Row { y, depth, instance, category, rgb });
+        bands[y % threads].push(Row { y, depth, instance, category, rgb });
     }
     let first = bands.remove(0);
     if bands.is_empty() {
@@ -106,18 +106,13 @@ struct Row<'a> {
     rgb: &'a mut [u8],
 }
 
-/// The rows one thread renders.
-struct Band<'a> {
-    rows: Vec<Row<'a>>,
-}
-
-/// Casts one band's rays and shades what they hit.
-fn render_band(world: &World, pose: &Pose, res: u32, b: Band<'_>) {
+/// Casts one band's rays (the rows one thread renders) and shades what they hit.
+fn render_band(world: &World, pose: &Pose, res: u32, rows: Vec<Row<'_>>) {
     let cam = Camera::for_pose(pose);
     let (qp, room) = (world.query(), world.room_view(pose.x, pose.z));
     let light = Vector::new(0.35, 0.85, 0.4).normalize();
     let inv = 2.0 * TAN_HALF_FOV / res as f32;
-    for row in b.rows {
+    for row in rows {
         let v = TAN_HALF_FOV - (row.y as f32 + 0.5) * inv;
         let ray_row = cam.forward + cam.up * v;
         for px in 0..row.depth.len() {
