@@ -23,6 +23,13 @@ pub trait Agent: Send {
     fn name(&self) -> &'static str;
     /// Called at the start of every episode.
     fn reset(&mut self, episode: &Episode);
+    /// Prepares the episode on `session` before its first step, as a simulator's reset
+    /// prepares a scene: what the agent sets up on servers and the episode's first
+    /// observation. Runners call it after `reset` and time it apart from the steps. The
+    /// default does nothing; an agent not begun prepares in its first `act`.
+    async fn begin(&mut self, _sim: &dyn Simulator, _session: SessionId, _episode: &Episode) -> Result<()> {
+        Ok(())
+    }
     /// The next action. `session` lets privileged agents (the oracle) query the simulator.
     async fn act(&mut self, sim: &dyn Simulator, session: SessionId, episode: &Episode) -> Result<Action>;
     /// The current episode's plans and, per step, the plan it used (planning agents only).
@@ -144,7 +151,12 @@ pub struct SageNavAgent {
     graph_server: Option<GraphServer>,
     /// Per-step stage times, kept when asked for ([`SageNavAgent::with_stage_times`]).
     stages: Option<Vec<StageTimes>>,
+    /// The episode's first observation, made by [`Agent::begin`] for the first step.
+    first: Option<domain::Observation>,
 }
+
+/// What the agent observes at every step.
+const OBSERVE: ObserveOptions = ObserveOptions { resolution: 64, frame: false };
 
 /// Where one step's time went, milliseconds: the observation, perception through to the
 /// policy's inputs (detection, the graph, the subgraph, F_v), and the policy's action.
@@ -165,7 +177,26 @@ impl SageNavAgent {
 
     #[allow(clippy::too_many_arguments)]
     pub fn with_policy(net: PolicyHandle, encoder: Arc<dyn Embedder>, planner: Arc<dyn PlanSource>, timing: Timing, without: Without, noise: NoiseConfig, sample: bool, seed: u64) -> Self {
-        SageNavAgent { net, encoder, planner, timing, without, noise, sample, stop_gate: StopGate::Off, vetoed: 0, eager_stop: StopGate::Off, eager: 0, escape_after: 0, explore: false, visits: Default::default(), rules: MoveRules::default(), give_up_waypoints: false, retry_given_up: false, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), graph_server: None, stages: None }
+        SageNavAgent { net, encoder, planner, timing, without, noise, sample, stop_gate: StopGate::Off, vetoed: 0, eager_stop: StopGate::Off, eager: 0, escape_after: 0, explore: false, visits: Default::default(), rules: MoveRules::default(), give_up_waypoints: false, retry_given_up: false, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), graph_server: None, stages: None, first: None }
+    }
+
+    /// Makes the episode's navigator (its graph on the graph server, if one is set) and
+    /// the local network's initial state, unless the episode already has them.
+    async fn prepare(&mut self, episode: &Episode) -> Result<()> {
+        if self.episode.is_some() {
+            return Ok(());
+        }
+        let seed = sim::fnv1a(episode.id.as_bytes());
+        let mut nav = Navigator::new(self.encoder.clone(), episode.target, self.noise.clone(), seed, self.without, self.timing.clone())?.with_exploration(self.explore).with_waypoint_give_up(self.give_up_waypoints).with_retry(self.retry_given_up);
+        if let Some(server) = &mut self.graph_server {
+            nav = nav.with_remote_graph(server.create(&self.noise, seed).await?);
+        }
+        let state = match &self.net {
+            PolicyHandle::Local(net) => Some(net.initial_state().map_err(internal)?),
+            PolicyHandle::Remote(_) => None,
+        };
+        self.episode = Some((nav, state));
+        Ok(())
     }
 
     /// Runs every episode's navigator with its exploration ([`Navigator::with_exploration`]).
@@ -437,27 +468,28 @@ impl Agent for SageNavAgent {
         self.rng = ChaCha8Rng::seed_from_u64(self.seed ^ sim::fnv1a(episode.id.as_bytes()));
         // An episode not finished leaves its session and graph to the servers' idle eviction.
         self.episode = None;
+        self.first = None;
         self.step_plans.clear();
         self.visits.clear();
         self.rules.reset();
     }
+    async fn begin(&mut self, sim: &dyn Simulator, session: SessionId, episode: &Episode) -> Result<()> {
+        self.prepare(episode).await?;
+        if let PolicyHandle::Remote(r) = &mut self.net {
+            r.open().await?;
+        }
+        self.first = Some(sim.observe(session, OBSERVE).await?);
+        Ok(())
+    }
     async fn act(&mut self, sim: &dyn Simulator, session: SessionId, episode: &Episode) -> Result<Action> {
         let t0 = Instant::now();
-        let obs = sim.observe(session, ObserveOptions { resolution: 64, frame: false }).await?;
+        let obs = match self.first.take() {
+            Some(obs) => obs,
+            None => sim.observe(session, OBSERVE).await?,
+        };
         let t1 = Instant::now();
         let forbidden = self.rules.forbidden(&obs.pose);
-        if self.episode.is_none() {
-            let seed = sim::fnv1a(episode.id.as_bytes());
-            let mut nav = Navigator::new(self.encoder.clone(), episode.target, self.noise.clone(), seed, self.without, self.timing.clone())?.with_exploration(self.explore).with_waypoint_give_up(self.give_up_waypoints).with_retry(self.retry_given_up);
-            if let Some(server) = &mut self.graph_server {
-                nav = nav.with_remote_graph(server.create(&self.noise, seed).await?);
-            }
-            let state = match &self.net {
-                PolicyHandle::Local(net) => Some(net.initial_state().map_err(internal)?),
-                PolicyHandle::Remote(_) => None,
-            };
-            self.episode = Some((nav, state));
-        }
+        self.prepare(episode).await?;
         let (nav, state) = self.episode.as_mut().expect("episode state");
         let target = nav.target().name();
         let inputs = match nav.remote_graph() {

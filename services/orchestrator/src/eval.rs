@@ -35,6 +35,9 @@ pub struct EvalReport {
     pub metrics: Vec<EpisodeMetrics>,
     pub wall_s: f64,
     pub step_latency_ms: Vec<f64>,
+    /// Per episode run (not resumed), milliseconds from opening its simulator session to
+    /// its first step: the agent's [`Agent::begin`], with the first observation.
+    pub setup_ms: Vec<f64>,
     /// Per episode, the planning agent's plans and which one each step used.
     pub traces: Vec<Option<Trace>>,
     /// Per episode, its target.
@@ -186,6 +189,7 @@ pub async fn evaluate_stored(
     let provenance = serde_json::json!({ "commit": options.commit, "episodes_version": options.episodes_version, "noise": options.noise, "policy": options.policy });
     let mut metrics = Vec::with_capacity(episodes.len());
     let mut lat = Vec::new();
+    let mut setup_ms = Vec::new();
     let mut traces = Vec::with_capacity(episodes.len());
     let mut resumed = 0;
     // The scenes, generated here as the simulator generates them, tell the failure modes.
@@ -201,7 +205,10 @@ pub async fn evaluate_stored(
             continue;
         }
         agent.reset(ep);
+        let t = Instant::now();
         let mut task = Task::start(sim, ep.clone()).await?;
+        agent.begin(sim, task.session(), ep).await?;
+        setup_ms.push(t.elapsed().as_secs_f64() * 1000.0);
         let mut step_ms = Vec::new();
         while !task.is_over() {
             let t = Instant::now();
@@ -239,5 +246,5 @@ pub async fn evaluate_stored(
         traces.push(trace);
         progress(k + 1, episodes.len());
     }
-    Ok(EvalReport { options, agent: agent.name().to_string(), metrics, wall_s: started.elapsed().as_secs_f64(), step_latency_ms: lat, traces, targets: episodes.iter().map(|e| e.target).collect(), resumed, run })
+    Ok(EvalReport { options, agent: agent.name().to_string(), metrics, wall_s: started.elapsed().as_secs_f64(), step_latency_ms: lat, setup_ms, traces, targets: episodes.iter().map(|e| e.target).collect(), resumed, run })
 }

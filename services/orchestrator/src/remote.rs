@@ -142,18 +142,22 @@ impl RemotePolicy {
         Ok(())
     }
 
-    /// One step: opens the episode's session on its first call; returns the action index.
-    /// The server's action for this session's next step and its probabilities.
-    pub async fn act(&mut self, input: ppb::PolicyInput, sample: bool) -> Result<(usize, Vec<f32>), ServiceError> {
+    /// Opens the episode's session, unless it is open; returns its id.
+    pub async fn open(&mut self) -> Result<u64, ServiceError> {
+        if let Some(id) = self.session {
+            return Ok(id);
+        }
         let mut c = self.client().await?;
-        let id = match self.session {
-            Some(id) => id,
-            None => {
-                let id = self.call(c.open_session(self.req(ppb::OpenSessionRequest {}))).await?.session_id;
-                self.session = Some(id);
-                id
-            }
-        };
+        let id = self.call(c.open_session(self.req(ppb::OpenSessionRequest {}))).await?.session_id;
+        self.session = Some(id);
+        Ok(id)
+    }
+
+    /// The server's action for this session's next step and its probabilities; opens the
+    /// episode's session first if it is not open.
+    pub async fn act(&mut self, input: ppb::PolicyInput, sample: bool) -> Result<(usize, Vec<f32>), ServiceError> {
+        let id = self.open().await?;
+        let mut c = self.client().await?;
         let r = self.call(c.act(self.req(ppb::ActRequest { session_id: id, input: Some(input), sample }))).await?;
         Ok((r.action as usize, r.probabilities))
     }
@@ -229,22 +233,18 @@ impl RemoteGraph {
         self.summaries.push((node, text.to_string()));
     }
 
-    /// Sends the queued summaries, integrates one observation (perception runs on the
-    /// server) and returns the compact subgraph for `instruction`, in one round trip.
+    /// Integrates one observation (perception runs on the server), with the summaries
+    /// queued since the last step, and returns the compact subgraph for `instruction`:
+    /// one round trip.
     pub async fn step(&mut self, features: &domain::Features, pose: &domain::Pose, instruction: &str) -> Result<scenegraph::Subgraph, ServiceError> {
         if self.closed {
             return Err(ServiceError::invalid("graph", format!("graph {} was dropped", self.id)));
         }
         let mut c = self.server.client.clone().expect("a created graph has a client");
-        for (node, summary) in std::mem::take(&mut self.summaries) {
-            // A summary of a node the graph has since merged away is dropped, as in process.
-            match self.server.call(c.set_summary(self.req(gpb::SetSummaryRequest { graph_id: self.id, node_id: node, summary }))).await {
-                Ok(_) | Err(ServiceError::NotFound { .. } | ServiceError::InvalidArgument { .. }) => {}
-                Err(e) => return Err(e),
-            }
-        }
+        // A summary of a node the graph has since merged away is skipped, as in process.
+        let summaries = std::mem::take(&mut self.summaries).into_iter().map(|(node_id, summary)| gpb::NodeSummary { node_id, summary }).collect();
         let observation = gpb::integrate_request::Input::Observation(sim::grpc::features_to_wire(features));
-        let request = gpb::IntegrateRequest { graph_id: self.id, pose: Some(sim::grpc::pose_to_wire(*pose)), input: Some(observation), instruction: instruction.into(), top_k: 0 };
+        let request = gpb::IntegrateRequest { graph_id: self.id, pose: Some(sim::grpc::pose_to_wire(*pose)), input: Some(observation), instruction: instruction.into(), top_k: 0, summaries };
         let reply = self.server.call(c.integrate(self.req(request))).await?;
         let wire = reply.subgraph.ok_or_else(|| ServiceError::invalid("subgraph", format!("the scene graph at {} sent no subgraph with the integration", self.server.addr)))?;
         let mut sub = scenegraph::grpc::subgraph_from_wire(wire, "subgraph")?;

@@ -294,6 +294,7 @@ impl Runner {
     async fn episode(&self, sim: &dyn domain::Simulator, agent: &mut dyn Agent, job: &Job) -> Result<EpisodeRecord, ServiceError> {
         agent.reset(&job.episode);
         let mut task = Task::start(sim, job.episode.clone()).await?;
+        agent.begin(sim, task.session(), &job.episode).await?;
         let mut step_ms = Vec::new();
         while !task.is_over() && !lock(&self.cancelled).contains(&job.id) {
             let t = Instant::now();

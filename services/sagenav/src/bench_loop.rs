@@ -3,6 +3,12 @@
 //! show what planning costs the loop: with the LLM on the same two cores, that is CPU
 //! contention, not waiting.
 //!
+//! A step is one action's cycle: perceive and act on the observation in hand, then the
+//! simulator's step, which (over gRPC) brings the next observation. An episode's first
+//! observation comes with its setup (`Agent::begin`, as a reset brings it), timed apart
+//! in each row's `"setup"`, with the simulator session, the scene graph and the policy
+//! session.
+//!
 //! The embedded planner's first plans are slow: each new phrase costs a calibration
 //! over the 22 reference targets (about 25 s in all at the start of a run), longer than
 //! a whole condition. Unwarmed, the normal planner spends every condition on its first
@@ -195,13 +201,14 @@ struct Condition {
     latency_ms: Vec<f64>,
     plans: Vec<orchestrator::PlanRecord>,
     planned_steps: usize,
+    setup_ms: Vec<f64>,
     cpu_s: Option<f64>,
     wall_s: f64,
 }
 
 impl Condition {
     fn new(transport: &'static str, planner: &'static str, sim: Box<dyn domain::Simulator>, agent: SageNavAgent, worker: PlanWorker) -> Self {
-        Condition { transport, planner, sim, agent, worker, latency_ms: Vec::new(), plans: Vec::new(), planned_steps: 0, cpu_s: Some(0.0), wall_s: 0.0 }
+        Condition { transport, planner, sim, agent, worker, latency_ms: Vec::new(), plans: Vec::new(), planned_steps: 0, setup_ms: Vec::new(), cpu_s: Some(0.0), wall_s: 0.0 }
     }
 
     /// Plays `eps`, then waits (untimed) until the planning thread has finished or
@@ -212,6 +219,7 @@ impl Condition {
         self.cpu_s = self.cpu_s.zip(process_cpu_s().zip(cpu0).map(|(b, a)| b - a)).map(|(sum, d)| sum + d);
         self.wall_s += wall0.elapsed().as_secs_f64();
         self.latency_ms.extend(&report.step_latency_ms);
+        self.setup_ms.extend(&report.setup_ms);
         self.plans.extend(report.traces.iter().flatten().flat_map(|t| t.plans.iter().cloned()));
         self.planned_steps += report.traces.iter().flatten().flat_map(|t| &t.step_plans).filter(|p| p.is_some()).count();
         self.worker.idle();
@@ -235,6 +243,12 @@ impl Condition {
             "act": summary(&|i| stages[i].act_ms),
             "simulate": summary(&|i| self.latency_ms[i] - stages[i].observe_ms - stages[i].perceive_ms - stages[i].act_ms),
         });
+        let summary_of = |v: &[f64]| {
+            let mut v = v.to_vec();
+            v.sort_by(f64::total_cmp);
+            let r = |q| (orchestrator::eval::percentile(&v, q) * 1000.0).round() / 1000.0;
+            json!({ "p50_ms": r(0.5), "p99_ms": r(0.99), "episodes": v.len() })
+        };
         let mut lat = self.latency_ms.clone();
         lat.sort_by(f64::total_cmp);
         Ok(json!({
@@ -249,6 +263,9 @@ impl Condition {
             "plans_failed": self.plans.iter().filter(|p| p.error.is_some()).count(),
             "llm_invocations": self.plans.iter().map(|p| p.llm_invocations).sum::<u32>(),
             "stages": stage_json,
+            // Each episode's setup before its first step, apart from the steps: the
+            // simulator session, the agent's graph and policy session, the first observation.
+            "setup": summary_of(&self.setup_ms),
             // The process's CPU time (every thread: loop, servers, planning) per step; the
             // host's scheduling and steal move latency far more than they move this.
             "cpu_ms_per_step": self.cpu_s.map(|c| (c * 1000.0 / lat.len().max(1) as f64 * 1000.0).round() / 1000.0),

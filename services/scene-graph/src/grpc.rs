@@ -122,24 +122,36 @@ impl SceneGraphRpc for SceneGraphGrpc {
 
     async fn integrate(&self, r: Request<pb::IntegrateRequest>) -> Result<Response<pb::IntegrateResponse>, Status> {
         let r = r.into_inner();
-        // Checked before anything is integrated, so a bad request changes nothing.
+        // Everything is checked before anything is recorded, so a bad request changes nothing.
         let cfg = subgraph_config(&r.instruction, r.top_k)?;
         let pose = sim::grpc::pose_from_wire(r.pose, "pose").map_err(sim::grpc::to_status)?;
-        let report = match r.input {
-            Some(pb::integrate_request::Input::Observation(f)) => {
-                let features = sim::grpc::features_from_wire(f).map_err(sim::grpc::to_status)?;
-                self.inner.integrate_observation(r.graph_id, &pose, &features)
+        for (i, s) in r.summaries.iter().enumerate() {
+            if s.summary.len() > MAX_SUMMARY_BYTES {
+                return Err(invalid(format!("summaries[{i}].summary"), format!("{} bytes, at most {MAX_SUMMARY_BYTES}", s.summary.len())));
             }
+        }
+        enum Input {
+            Observation(domain::Features),
+            Detections(Vec<ObjectDetection>, FloorScan),
+        }
+        let input = match r.input {
+            Some(pb::integrate_request::Input::Observation(f)) => Input::Observation(sim::grpc::features_from_wire(f).map_err(sim::grpc::to_status)?),
             Some(pb::integrate_request::Input::Detections(b)) => {
                 let dets = b.detections.into_iter().enumerate().map(|(i, d)| detection_from_wire(i, d)).collect::<Result<Vec<_>, _>>()?;
                 let scan = FloorScan { floor: pairs(b.scan_floor, "detections.scan_floor")?, walls: pairs(b.scan_walls, "detections.scan_walls")? };
-                self.inner.integrate_detections(r.graph_id, &pose, &dets, &scan)
+                Input::Detections(dets, scan)
             }
             None => return Err(invalid("input", "set observation or detections")),
+        };
+        let summaries: Vec<(u64, &str)> = r.summaries.iter().map(|s| (s.node_id, s.summary.as_str())).collect();
+        let summaries_recorded = if summaries.is_empty() { 0 } else { self.inner.record_summaries(r.graph_id, &summaries).map_err(status)? };
+        let report = match &input {
+            Input::Observation(features) => self.inner.integrate_observation(r.graph_id, &pose, features),
+            Input::Detections(dets, scan) => self.inner.integrate_detections(r.graph_id, &pose, dets, scan),
         }
         .map_err(status)?;
         let subgraph = if r.instruction.is_empty() { None } else { Some(subgraph_to_wire(&self.inner.subgraph(r.graph_id, &r.instruction, &cfg).map_err(status)?, self.min_obs)) };
-        Ok(Response::new(pb::IntegrateResponse { revision: report.revision, created: report.created, updated: report.updated, subgraph }))
+        Ok(Response::new(pb::IntegrateResponse { revision: report.revision, created: report.created, updated: report.updated, subgraph, summaries_recorded }))
     }
 
     async fn subgraph(&self, r: Request<pb::SubgraphRequest>) -> Result<Response<pb::SubgraphResponse>, Status> {
@@ -164,8 +176,8 @@ impl SceneGraphRpc for SceneGraphGrpc {
 
     async fn set_summary(&self, r: Request<pb::SetSummaryRequest>) -> Result<Response<pb::SetSummaryResponse>, Status> {
         let r = r.into_inner();
-        if r.summary.len() > 256 {
-            return Err(invalid("summary", "longer than 256 bytes"));
+        if r.summary.len() > MAX_SUMMARY_BYTES {
+            return Err(invalid("summary", format!("{} bytes, at most {MAX_SUMMARY_BYTES}", r.summary.len())));
         }
         self.inner.set_summary(r.graph_id, r.node_id, &r.summary).map_err(status)?;
         Ok(Response::new(pb::SetSummaryResponse {}))
@@ -178,6 +190,9 @@ impl SceneGraphRpc for SceneGraphGrpc {
         Ok(Response::new(pb::DropGraphResponse {}))
     }
 }
+
+/// Longest summary accepted, in bytes.
+pub const MAX_SUMMARY_BYTES: usize = 256;
 
 /// A subgraph on the wire.
 pub fn subgraph_to_wire(sub: &Subgraph, min_obs: u32) -> pb::SubgraphResponse {
@@ -215,7 +230,7 @@ pub fn subgraph_from_wire(w: pb::SubgraphResponse, field: &str) -> Result<Subgra
         if position.iter().chain(&n.embedding).any(|v| !v.is_finite()) || !sn.relevance.is_finite() || !sn.score.is_finite() {
             return Err(ServiceError::invalid(f("node"), "position, embedding, relevance and score must be finite"));
         }
-        if n.label.len() > 1024 || n.summary.len() > 256 {
+        if n.label.len() > 1024 || n.summary.len() > MAX_SUMMARY_BYTES {
             return Err(ServiceError::invalid(f("node.label"), "label over 1024 or summary over 256 bytes"));
         }
         let category = if n.category.is_empty() { None } else { Some(n.category.parse::<Category>().map_err(|_| ServiceError::invalid(f("node.category"), format!("unknown category {:?}", n.category)))?) };

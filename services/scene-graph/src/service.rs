@@ -116,6 +116,12 @@ impl GraphService {
         self.with_slot(id, |s| s.graph.set_summary(node, summary))?
     }
 
+    /// Records a plan's summaries, skipping those whose node is gone or is an object (as
+    /// the orchestrator does in process); returns how many were recorded.
+    pub fn record_summaries(&self, id: u64, summaries: &[(u64, &str)]) -> Result<u32> {
+        self.with_slot(id, |s| summaries.iter().filter(|(node, text)| s.graph.set_summary(*node, text).is_ok()).count() as u32)
+    }
+
     pub fn drop_graph(&self, id: u64) -> Result<()> {
         self.graphs.lock().expect("graphs lock").remove(&id).map(|_| ()).ok_or(GraphError::GraphNotFound(id))
     }

@@ -97,6 +97,39 @@ async fn a_slow_planner_is_not_waited_for() {
     }
 }
 
+/// An episode's first observation is made when the agent is begun, before the first
+/// step, and that step uses it: every step observes once, none twice.
+#[tokio::test]
+async fn the_first_observation_is_made_before_the_first_step_and_used_by_it() {
+    use orchestrator::Agent;
+    let s = setup();
+    let lookups = |sim: &SimulatorService| {
+        let c = sim.cache_stats();
+        c.hits + c.misses
+    };
+    let ep = stratified_subset(&load_episodes(s.sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), 1).remove(0);
+    let mut agent = SageNavAgent::new(s.net.clone(), s.enc.clone(), s.planner.clone(), Timing::Steps(0), Default::default(), scenegraph::NoiseConfig::default_level(), false, DEFAULT_SEED);
+    agent.reset(&ep);
+    let mut task = orchestrator::Task::start(&s.sim, ep.clone()).await.unwrap();
+    let before = lookups(&s.sim);
+    agent.begin(&s.sim, task.session(), &ep).await.unwrap();
+    assert_eq!(lookups(&s.sim), before + 1, "begin observes once");
+    let action = agent.act(&s.sim, task.session(), &ep).await.unwrap();
+    assert_eq!(lookups(&s.sim), before + 1, "the first step used begin's observation");
+    task.step(action).await.unwrap();
+    if !task.is_over() {
+        agent.act(&s.sim, task.session(), &ep).await.unwrap();
+        assert_eq!(lookups(&s.sim), before + 2, "the second step observes for itself");
+    }
+    // Through evaluate: one observation per step, and a setup time per episode.
+    let eps = stratified_subset(&load_episodes(s.sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), 3);
+    let before = lookups(&s.sim);
+    let r = evaluate(&s.sim, &mut agent, &eps, options(Benchmark::Ithor), |_, _| {}).await.unwrap();
+    let steps: u32 = r.metrics.iter().map(|m| m.steps).sum();
+    assert_eq!(lookups(&s.sim) - before, steps as u64);
+    assert_eq!((r.setup_ms.len(), r.step_latency_ms.len()), (3, steps as usize));
+}
+
 /// One code path, two transports: the agent with the simulator, the scene graph (and
 /// perception), the planner and the policy each behind a loopback gRPC server ends every
 /// episode exactly as in process, and leaves no graph behind on the server.

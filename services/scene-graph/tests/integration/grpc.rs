@@ -38,6 +38,10 @@ fn batch(dets: Vec<pb::Detection>) -> Option<pb::integrate_request::Input> {
     Some(pb::integrate_request::Input::Detections(pb::DetectionBatch { detections: dets, scan_floor: vec![], scan_walls: vec![] }))
 }
 
+fn summary(node_id: u64, text: &str) -> pb::NodeSummary {
+    pb::NodeSummary { node_id, summary: text.into() }
+}
+
 fn pose() -> Option<proto::sim::Pose> {
     Some(proto::sim::Pose { x: 1.0, z: 1.0, yaw: 0, pitch: 0 })
 }
@@ -100,7 +104,7 @@ async fn observations_run_perception_on_the_server() {
         pose: Some(sim::grpc::pose_to_wire(p)),
         input: Some(pb::integrate_request::Input::Observation(sim::grpc::features_to_wire(&f))),
         instruction: "Toaster".into(),
-        top_k: 0,
+        ..Default::default()
     };
     let joint = c.integrate(req).await.unwrap().into_inner().subgraph.expect("a subgraph with the instruction");
     let alone = c.subgraph(pb::SubgraphRequest { graph_id: id, instruction: "Toaster".into(), top_k: 0 }).await.unwrap().into_inner();
@@ -109,6 +113,36 @@ async fn observations_run_perception_on_the_server() {
     let snap = c.snapshot(pb::SnapshotRequest { graph_id: id }).await.unwrap().into_inner().graph.unwrap();
     assert!(snap.nodes.iter().filter(|n| n.level == pb::Level::Object as i32 && n.confirmed).count() > 15);
     assert_eq!(snap.nodes.iter().filter(|n| n.level == pb::Level::Room as i32).count(), 1, "one kitchen");
+    stop.send(()).unwrap();
+    handle.await.unwrap();
+}
+
+/// A plan's summaries ride with the next integration: recorded before it, as SetSummary
+/// records them, except those of an object or of a node that is gone.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn summaries_sent_with_an_integration_are_recorded_before_it() {
+    let (mut c, stop, handle) = start().await;
+    let id = c.create_graph(pb::CreateGraphRequest { episode_id: "e3".into(), noise: "off".into(), seed: 1 }).await.unwrap().into_inner().graph_id;
+    c.integrate(pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Toaster", 1.0, 0.9, 2.0)]), ..Default::default() }).await.unwrap();
+    let snap = c.snapshot(pb::SnapshotRequest { graph_id: id }).await.unwrap().into_inner().graph.unwrap();
+    let group = snap.nodes.iter().find(|n| n.level == pb::Level::Group as i32).unwrap().id;
+    let object = snap.nodes.iter().find(|n| n.level == pb::Level::Object as i32).unwrap().id;
+    let gone = snap.nodes.iter().map(|n| n.id).max().unwrap() + 100;
+    let req = pb::IntegrateRequest {
+        graph_id: id,
+        pose: pose(),
+        input: batch(vec![det("Toaster", 1.0, 0.9, 2.0)]),
+        instruction: "Toaster".into(),
+        summaries: vec![summary(gone, "merged away"), summary(group, "kitchen counter"), summary(object, "objects have none")],
+        ..Default::default()
+    };
+    let r = c.integrate(req).await.unwrap().into_inner();
+    assert_eq!(r.summaries_recorded, 1);
+    // Recorded before the integration: the subgraph it answers with already carries it.
+    let in_reply = r.subgraph.unwrap().nodes.into_iter().filter_map(|s| s.node).find(|n| n.id == group).expect("the group in the subgraph");
+    assert!(in_reply.summary == "kitchen counter" && !in_reply.summary_stale);
+    let snap = c.snapshot(pb::SnapshotRequest { graph_id: id }).await.unwrap().into_inner().graph.unwrap();
+    assert_eq!(snap.nodes.iter().filter(|n| !n.summary.is_empty()).map(|n| n.id).collect::<Vec<_>>(), vec![group]);
     stop.send(()).unwrap();
     handle.await.unwrap();
 }
@@ -123,13 +157,18 @@ async fn bad_input_is_refused_naming_the_field_and_changes_nothing() {
     let (mut c, stop, handle) = start().await;
     let id = c.create_graph(pb::CreateGraphRequest::default()).await.unwrap().into_inner().graph_id;
     let rev = c.integrate(pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Toaster", 1.0, 0.9, 2.0)]), ..Default::default() }).await.unwrap().into_inner().revision;
+    let snap = c.snapshot(pb::SnapshotRequest { graph_id: id }).await.unwrap().into_inner().graph.unwrap();
+    let group = snap.nodes.iter().find(|n| n.level == pb::Level::Group as i32).unwrap().id;
     let cases: Vec<(pb::IntegrateRequest, &str)> = vec![
         (pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Toaster", 1.0, 0.9, 2.0), det("Toaster", f32::NAN, 0.9, 2.0)]), ..Default::default() }, "`detections[1].centroid`"),
         (pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Hovercraft", 1.0, 0.9, 2.0)]), ..Default::default() }, "`detections[0].category`"),
         (pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![pb::Detection { centroid: vec![1.0], ..det("Bed", 0.0, 0.0, 0.0) }]), ..Default::default() }, "`detections[0].centroid`"),
         (pb::IntegrateRequest { graph_id: id, pose: None, input: batch(vec![]), ..Default::default() }, "`pose`"),
         (pb::IntegrateRequest { graph_id: id, pose: pose(), input: None, ..Default::default() }, "`input`"),
-        (pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Bed", 4.0, 0.5, 4.0)]), instruction: "x".repeat(513), top_k: 0 }, "`instruction`"),
+        (pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Bed", 4.0, 0.5, 4.0)]), instruction: "x".repeat(513), ..Default::default() }, "`instruction`"),
+        (pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Bed", 4.0, 0.5, 4.0)]), summaries: vec![summary(group, "a"), summary(group, &"x".repeat(257))], ..Default::default() }, "`summaries[1].summary`"),
+        // A valid summary does not make a bad integration half happen.
+        (pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Hovercraft", 1.0, 0.9, 2.0)]), summaries: vec![summary(group, "counter")], ..Default::default() }, "`detections[0].category`"),
     ];
     for (req, field) in cases {
         let e = c.integrate(req).await.unwrap_err();
@@ -139,6 +178,7 @@ async fn bad_input_is_refused_naming_the_field_and_changes_nothing() {
     let snap = c.snapshot(pb::SnapshotRequest { graph_id: id }).await.unwrap().into_inner().graph.unwrap();
     assert_eq!(snap.revision, rev, "no rejected request changed the graph");
     assert_eq!(snap.nodes.iter().filter(|n| n.level == pb::Level::Object as i32).count(), 1);
+    assert!(snap.nodes.iter().all(|n| n.summary.is_empty()), "no rejected request recorded a summary");
     let e = c.create_graph(pb::CreateGraphRequest { noise: "loud".into(), ..Default::default() }).await.unwrap_err();
     assert!(e.code() == tonic::Code::InvalidArgument && e.message().contains("`noise`"));
     let e = c.subgraph(pb::SubgraphRequest { graph_id: 999, instruction: "Sink".into(), top_k: 0 }).await.unwrap_err();
