@@ -62,6 +62,11 @@ pub struct LoopBenchArgs {
     pub weights: crate::bench_policy::Weights,
     #[command(flatten)]
     pub planner: crate::plan_cmd::BackendArgs,
+    /// Also write every timed step to this CSV file, one row per step of every
+    /// condition: `transport,planner,episode,step,total_ms,observe_ms,perceive_ms,act_ms,simulate_ms`,
+    /// to see which steps make the p99.
+    #[arg(long, value_name = "FILE")]
+    pub steps: Option<std::path::PathBuf>,
     #[arg(long)]
     pub json: bool,
 }
@@ -163,6 +168,14 @@ pub fn loop_bench(a: LoopBenchArgs) -> anyhow::Result<()> {
         }
     }
     let rows = conditions.iter().map(Condition::summary).collect::<anyhow::Result<Vec<_>>>()?;
+    if let Some(path) = &a.steps {
+        let mut out = String::from("transport,planner,episode,step,total_ms,observe_ms,perceive_ms,act_ms,simulate_ms\n");
+        for c in &conditions {
+            c.write_steps(&mut out)?;
+        }
+        std::fs::write(path, out).with_context(|| format!("writing --steps {}", path.display()))?;
+        eprintln!("bench loop: wrote every timed step to {}", path.display());
+    }
     let _ = stop.send(true);
     let setup = json!({ "weights": weights, "backend": a.planner.backend, "episodes": eps.len(), "rounds": a.rounds, "stop_gate": policy::StopGate::REACH.tag(), "eager_stop": orchestrator::DEFAULT_EAGER_STOP.tag(), "turn_cap": orchestrator::DEFAULT_TURN_CAP, "give_up_waypoints": orchestrator::DEFAULT_WAYPOINT_GIVE_UP, "retry_given_up": orchestrator::DEFAULT_RETRY_GIVEN_UP, "slow_ms": a.slow_ms, "warm_s": warm_s, "llm_threads": std::env::var("CANDLE_NUM_THREADS").unwrap_or_default(), "matmul_threads": std::env::var("RAYON_NUM_THREADS").unwrap_or_default(), "f16_products": format!("{} of {}", net.f16_products().0, net.f16_products().1), "build": crate::bench::build_info() });
     if a.json {
@@ -202,13 +215,15 @@ struct Condition {
     plans: Vec<orchestrator::PlanRecord>,
     planned_steps: usize,
     setup_ms: Vec<f64>,
+    /// Each timed step's episode and index in it.
+    step_of: Vec<(String, u32)>,
     cpu_s: Option<f64>,
     wall_s: f64,
 }
 
 impl Condition {
     fn new(transport: &'static str, planner: &'static str, sim: Box<dyn domain::Simulator>, agent: SageNavAgent, worker: PlanWorker) -> Self {
-        Condition { transport, planner, sim, agent, worker, latency_ms: Vec::new(), plans: Vec::new(), planned_steps: 0, setup_ms: Vec::new(), cpu_s: Some(0.0), wall_s: 0.0 }
+        Condition { transport, planner, sim, agent, worker, latency_ms: Vec::new(), plans: Vec::new(), planned_steps: 0, setup_ms: Vec::new(), step_of: Vec::new(), cpu_s: Some(0.0), wall_s: 0.0 }
     }
 
     /// Plays `eps`, then waits (untimed) until the planning thread has finished or
@@ -220,9 +235,24 @@ impl Condition {
         self.wall_s += wall0.elapsed().as_secs_f64();
         self.latency_ms.extend(&report.step_latency_ms);
         self.setup_ms.extend(&report.setup_ms);
+        for m in &report.metrics {
+            self.step_of.extend((0..m.steps).map(|k| (m.episode.clone(), k)));
+        }
         self.plans.extend(report.traces.iter().flatten().flat_map(|t| t.plans.iter().cloned()));
         self.planned_steps += report.traces.iter().flatten().flat_map(|t| &t.step_plans).filter(|p| p.is_some()).count();
         self.worker.idle();
+        Ok(())
+    }
+
+    /// Appends one CSV row per timed step (see `--steps`).
+    fn write_steps(&self, out: &mut String) -> anyhow::Result<()> {
+        use std::fmt::Write;
+        let stages = self.agent.stage_times();
+        anyhow::ensure!(stages.len() == self.latency_ms.len() && self.step_of.len() == self.latency_ms.len(), "{} stage records and {} step indices for {} steps", stages.len(), self.step_of.len(), self.latency_ms.len());
+        for ((st, total), (episode, k)) in stages.iter().zip(&self.latency_ms).zip(&self.step_of) {
+            let simulate = total - st.observe_ms - st.perceive_ms - st.act_ms;
+            writeln!(out, "{},{},{episode},{k},{total:.3},{:.3},{:.3},{:.3},{simulate:.3}", self.transport, self.planner, st.observe_ms, st.perceive_ms, st.act_ms)?;
+        }
         Ok(())
     }
 

@@ -435,3 +435,35 @@ fn up_serves_the_dashboard_with_episodes_running() {
     again.kill().unwrap();
     again.wait().unwrap();
 }
+
+/// `bench loop` over both transports and the three planner conditions: a row each, an
+/// episode's setup timed apart from its steps, and with `--steps` every timed step in a
+/// CSV file whose rows add up to the rows' step counts.
+#[test]
+fn bench_loop_reports_every_condition_and_writes_its_steps() {
+    let csv = std::env::temp_dir().join(format!("sagenav-bench-loop-{}.csv", std::process::id()));
+    let v = json(&["bench", "loop", "--backend", "heuristic", "--episodes", "2", "--rounds", "1", "--warm", "false", "--slow-ms", "100", "--json", "--steps", csv.to_str().unwrap()]);
+    let rows = v["results"].as_array().unwrap();
+    let conditions: Vec<(String, String)> = rows.iter().map(|r| (r["transport"].as_str().unwrap().into(), r["planner"].as_str().unwrap().into())).collect();
+    for t in ["inproc", "grpc"] {
+        for p in ["normal", "slow", "down"] {
+            assert!(conditions.contains(&(t.into(), p.into())), "no row for {t}/{p}");
+        }
+    }
+    let text = std::fs::read_to_string(&csv).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(lines.next(), Some("transport,planner,episode,step,total_ms,observe_ms,perceive_ms,act_ms,simulate_ms"));
+    let steps: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    for r in rows {
+        let (t, p) = (r["transport"].as_str().unwrap(), r["planner"].as_str().unwrap());
+        let mine: Vec<&Vec<&str>> = steps.iter().filter(|s| s[0] == t && s[1] == p).collect();
+        assert_eq!(mine.len() as u64, r["steps"].as_u64().unwrap(), "{t}/{p}: one CSV row per timed step");
+        assert_eq!(mine.iter().filter(|s| s[3] == "0").count(), 2, "{t}/{p}: each episode's steps start at 0");
+        assert_eq!(r["setup"]["episodes"], 2, "{t}/{p}: a setup per episode");
+        for s in &mine {
+            let ms: Vec<f64> = s[4..].iter().map(|x| x.parse().unwrap()).collect();
+            assert!(ms.iter().all(|x| x.is_finite()) && ms[0] >= ms[1] + ms[2] + ms[3] - 1e-3, "{t}/{p}: {s:?}");
+        }
+    }
+    let _ = std::fs::remove_file(&csv);
+}
