@@ -244,14 +244,19 @@ impl Condition {
         Ok(())
     }
 
+    /// Step `i`'s simulator step: what the agent's stages leave of the step's time.
+    fn simulate_ms(&self, i: usize) -> f64 {
+        let st = &self.agent.stage_times()[i];
+        self.latency_ms[i] - st.observe_ms - st.perceive_ms - st.act_ms
+    }
+
     /// Appends one CSV row per timed step (see `--steps`).
     fn write_steps(&self, out: &mut String) -> anyhow::Result<()> {
         use std::fmt::Write;
         let stages = self.agent.stage_times();
         anyhow::ensure!(stages.len() == self.latency_ms.len() && self.step_of.len() == self.latency_ms.len(), "{} stage records and {} step indices for {} steps", stages.len(), self.step_of.len(), self.latency_ms.len());
-        for ((st, total), (episode, k)) in stages.iter().zip(&self.latency_ms).zip(&self.step_of) {
-            let simulate = total - st.observe_ms - st.perceive_ms - st.act_ms;
-            writeln!(out, "{},{},{episode},{k},{total:.3},{:.3},{:.3},{:.3},{simulate:.3}", self.transport, self.planner, st.observe_ms, st.perceive_ms, st.act_ms)?;
+        for (i, (st, (episode, k))) in stages.iter().zip(&self.step_of).enumerate() {
+            writeln!(out, "{},{},{episode},{k},{:.3},{:.3},{:.3},{:.3},{:.3}", self.transport, self.planner, self.latency_ms[i], st.observe_ms, st.perceive_ms, st.act_ms, self.simulate_ms(i))?;
         }
         Ok(())
     }
@@ -261,32 +266,25 @@ impl Condition {
         // Where the steps' time went; the simulator's step is what the agent's act leaves.
         let stages = self.agent.stage_times();
         anyhow::ensure!(stages.len() == self.latency_ms.len(), "{} stage records for {} steps", stages.len(), self.latency_ms.len());
-        let summary = |f: &dyn Fn(usize) -> f64| -> serde_json::Value {
-            let mut v: Vec<f64> = (0..stages.len()).map(f).collect();
-            v.sort_by(f64::total_cmp);
-            let r = |q| (orchestrator::eval::percentile(&v, q) * 1000.0).round() / 1000.0;
-            json!({ "p50_ms": r(0.5), "p99_ms": r(0.99) })
+        let stage = |f: &dyn Fn(usize) -> f64| {
+            let (p50, p99) = p50_p99((0..stages.len()).map(f).collect());
+            json!({ "p50_ms": p50, "p99_ms": p99 })
         };
         let stage_json = json!({
-            "observe": summary(&|i| stages[i].observe_ms),
-            "perceive": summary(&|i| stages[i].perceive_ms),
-            "act": summary(&|i| stages[i].act_ms),
-            "simulate": summary(&|i| self.latency_ms[i] - stages[i].observe_ms - stages[i].perceive_ms - stages[i].act_ms),
+            "observe": stage(&|i| stages[i].observe_ms),
+            "perceive": stage(&|i| stages[i].perceive_ms),
+            "act": stage(&|i| stages[i].act_ms),
+            "simulate": stage(&|i| self.simulate_ms(i)),
         });
-        let summary_of = |v: &[f64]| {
-            let mut v = v.to_vec();
-            v.sort_by(f64::total_cmp);
-            let r = |q| (orchestrator::eval::percentile(&v, q) * 1000.0).round() / 1000.0;
-            json!({ "p50_ms": r(0.5), "p99_ms": r(0.99), "episodes": v.len() })
-        };
-        let mut lat = self.latency_ms.clone();
-        lat.sort_by(f64::total_cmp);
+        let (p50, p99) = p50_p99(self.latency_ms.clone());
+        let (setup_p50, setup_p99) = p50_p99(self.setup_ms.clone());
+        let steps = self.latency_ms.len();
         Ok(json!({
             "transport": self.transport,
             "planner": self.planner,
-            "p50_ms": (orchestrator::eval::percentile(&lat, 0.5) * 1000.0).round() / 1000.0,
-            "p99_ms": (orchestrator::eval::percentile(&lat, 0.99) * 1000.0).round() / 1000.0,
-            "steps": lat.len(),
+            "p50_ms": p50,
+            "p99_ms": p99,
+            "steps": steps,
             "steps_with_a_plan": self.planned_steps,
             "plans_requested": self.plans.len(),
             "plans_applied": self.plans.iter().filter(|p| p.applied_at.is_some()).count(),
@@ -295,13 +293,20 @@ impl Condition {
             "stages": stage_json,
             // Each episode's setup before its first step, apart from the steps: the
             // simulator session, the agent's graph and policy session, the first observation.
-            "setup": summary_of(&self.setup_ms),
+            "setup": { "p50_ms": setup_p50, "p99_ms": setup_p99, "episodes": self.setup_ms.len() },
             // The process's CPU time (every thread: loop, servers, planning) per step; the
             // host's scheduling and steal move latency far more than they move this.
-            "cpu_ms_per_step": self.cpu_s.map(|c| (c * 1000.0 / lat.len().max(1) as f64 * 1000.0).round() / 1000.0),
+            "cpu_ms_per_step": self.cpu_s.map(|c| (c * 1000.0 / steps.max(1) as f64 * 1000.0).round() / 1000.0),
             "wall_s": (self.wall_s * 100.0).round() / 100.0,
         }))
     }
+}
+
+/// The p50 and p99 of `v`, milliseconds rounded to microseconds (0 when empty).
+fn p50_p99(mut v: Vec<f64>) -> (f64, f64) {
+    v.sort_by(f64::total_cmp);
+    let r = |q| (orchestrator::eval::percentile(&v, q) * 1000.0).round() / 1000.0;
+    (r(0.5), r(0.99))
 }
 
 /// The bench's episodes are iTHOR val's, with default noise.

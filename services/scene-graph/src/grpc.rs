@@ -144,7 +144,7 @@ impl SceneGraphRpc for SceneGraphGrpc {
             None => return Err(invalid("input", "set observation or detections")),
         };
         let summaries: Vec<(u64, &str)> = r.summaries.iter().map(|s| (s.node_id, s.summary.as_str())).collect();
-        let summaries_recorded = if summaries.is_empty() { 0 } else { self.inner.record_summaries(r.graph_id, &summaries).map_err(status)? };
+        let summaries_recorded = self.inner.record_summaries(r.graph_id, &summaries).map_err(status)?;
         let report = match &input {
             Input::Observation(features) => self.inner.integrate_observation(r.graph_id, &pose, features),
             Input::Detections(dets, scan) => self.inner.integrate_detections(r.graph_id, &pose, dets, scan),
