@@ -35,8 +35,9 @@ pub struct EvalReport {
     pub metrics: Vec<EpisodeMetrics>,
     pub wall_s: f64,
     pub step_latency_ms: Vec<f64>,
-    /// Per episode run (not resumed), milliseconds from opening its simulator session to
-    /// its first step: the agent's [`Agent::begin`], with the first observation.
+    /// Per episode, milliseconds from opening its simulator session to its first step:
+    /// the agent's [`Agent::begin`], with the first observation. A resumed episode's is
+    /// the one stored when it ran (none if it ran before setups were stored).
     pub setup_ms: Vec<f64>,
     /// Per episode, the planning agent's plans and which one each step used.
     pub traces: Vec<Option<Trace>>,
@@ -66,6 +67,8 @@ impl EvalReport {
     pub fn to_json(&self) -> Value {
         let mut lat = self.step_latency_ms.clone();
         lat.sort_by(f64::total_cmp);
+        let mut setup = self.setup_ms.clone();
+        setup.sort_by(f64::total_cmp);
         let steps: u64 = self.metrics.iter().map(|m| m.steps as u64).sum();
         let n = self.metrics.len().max(1) as f64;
         let plans = self.traces.iter().flatten().map(|t| t.plans.len()).sum::<usize>() as f64;
@@ -110,6 +113,7 @@ impl EvalReport {
                 "steps": steps,
                 "steps_per_sec": if self.wall_s > 0.0 { (steps as f64 / self.wall_s).round() } else { 0.0 },
                 "step_latency_ms": { "p50": percentile(&lat, 0.5), "p99": percentile(&lat, 0.99) },
+                "setup_ms": { "p50": percentile(&setup, 0.5), "p99": percentile(&setup, 0.99), "episodes": setup.len() },
             },
         })
     }
@@ -198,6 +202,7 @@ pub async fn evaluate_stored(
         if let Some(done) = finished.remove(&ep.id) {
             // Its latencies as measured when it ran: a resumed run reports every step's.
             lat.extend(done.step_ms);
+            setup_ms.extend(done.setup_ms);
             metrics.push(done.metrics);
             traces.push(done.trace);
             resumed += 1;
@@ -208,7 +213,8 @@ pub async fn evaluate_stored(
         let t = Instant::now();
         let mut task = Task::start(sim, ep.clone()).await?;
         agent.begin(sim, task.session(), ep).await?;
-        setup_ms.push(t.elapsed().as_secs_f64() * 1000.0);
+        let setup = t.elapsed().as_secs_f64() * 1000.0;
+        setup_ms.push(setup);
         let mut step_ms = Vec::new();
         while !task.is_over() {
             let t = Instant::now();
@@ -237,6 +243,7 @@ pub async fn evaluate_stored(
                 poses,
                 trace: trace.clone(),
                 step_ms: step_ms.clone(),
+                setup_ms: Some(setup),
                 provenance: provenance.clone(),
                 error: None,
             })?;

@@ -184,6 +184,7 @@ impl Runner {
             poses: Vec::new(),
             trace: None,
             step_ms: Vec::new(),
+            setup_ms: None,
             provenance: self.provenance.clone(),
             error: None,
         }
@@ -293,8 +294,10 @@ impl Runner {
 
     async fn episode(&self, sim: &dyn domain::Simulator, agent: &mut dyn Agent, job: &Job) -> Result<EpisodeRecord, ServiceError> {
         agent.reset(&job.episode);
+        let t = Instant::now();
         let mut task = Task::start(sim, job.episode.clone()).await?;
         agent.begin(sim, task.session(), &job.episode).await?;
+        let setup_ms = t.elapsed().as_secs_f64() * 1000.0;
         let mut step_ms = Vec::new();
         while !task.is_over() && !lock(&self.cancelled).contains(&job.id) {
             let t = Instant::now();
@@ -322,6 +325,7 @@ impl Runner {
         rec.poses = poses;
         rec.trace = trace;
         rec.step_ms = step_ms;
+        rec.setup_ms = Some(setup_ms);
         Ok(rec)
     }
 

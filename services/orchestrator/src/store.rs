@@ -59,6 +59,11 @@ CREATE TABLE episodes (
     UNIQUE (run_key, episode_id)
 );
 CREATE INDEX episodes_by_filter ON episodes (benchmark, split, agent, success);
+"#, r#"
+-- Milliseconds from opening the simulator session to the first step (the agent's
+-- begin: its graph, its policy session, the first observation); NULL in rows written
+-- before it was kept.
+ALTER TABLE episodes ADD COLUMN setup_ms REAL;
 "#];
 
 #[derive(Debug, thiserror::Error)]
@@ -115,6 +120,10 @@ pub struct EpisodeRecord {
     pub trace: Option<Trace>,
     /// Wall-clock milliseconds of each control step.
     pub step_ms: Vec<f64>,
+    /// Wall-clock milliseconds of the episode's setup, before its first step (`None`
+    /// until it has run, and in rows written before it was kept).
+    #[serde(default)]
+    pub setup_ms: Option<f64>,
     pub provenance: Value,
     pub error: Option<String>,
 }
@@ -125,6 +134,8 @@ pub struct Finished {
     pub trace: Option<Trace>,
     /// Its steps' latencies as they were measured when it ran.
     pub step_ms: Vec<f64>,
+    /// Its setup's, if it was kept ([`EpisodeRecord::setup_ms`]).
+    pub setup_ms: Option<f64>,
 }
 
 /// `GET /api/episodes` filters; `None` matches everything.
@@ -234,15 +245,15 @@ impl Store {
     /// The finished (status `done`) episodes of a run, by benchmark episode id.
     pub fn finished(&self, run: &str) -> Result<BTreeMap<String, Finished>> {
         let conn = self.conn();
-        let mut st = conn.prepare("SELECT episode_id, metrics, trace, step_ms FROM episodes WHERE run_key = ?1 AND status = 'done'").map_err(|e| self.sql(e))?;
-        let rows = st.query_map([run], |r| Ok((r.get::<_, String>(0)?, r.get::<_, String>(1)?, r.get::<_, Option<String>>(2)?, r.get::<_, String>(3)?))).map_err(|e| self.sql(e))?;
+        let mut st = conn.prepare("SELECT episode_id, metrics, trace, step_ms, setup_ms FROM episodes WHERE run_key = ?1 AND status = 'done'").map_err(|e| self.sql(e))?;
+        let rows = st.query_map([run], |r| Ok((r.get::<_, String>(0)?, r.get::<_, String>(1)?, r.get::<_, Option<String>>(2)?, r.get::<_, String>(3)?, r.get::<_, Option<f64>>(4)?))).map_err(|e| self.sql(e))?;
         let mut out = BTreeMap::new();
         for row in rows {
-            let (id, m, t, ms) = row.map_err(|e| self.sql(e))?;
+            let (id, m, t, ms, setup_ms) = row.map_err(|e| self.sql(e))?;
             let metrics = serde_json::from_str(&m).map_err(|e| self.corrupt("metrics", e))?;
             let trace = t.map(|t| serde_json::from_str(&t)).transpose().map_err(|e| self.corrupt("trace", e))?;
             let step_ms = serde_json::from_str(&ms).map_err(|e| self.corrupt("step_ms", e))?;
-            out.insert(id, Finished { metrics, trace, step_ms });
+            out.insert(id, Finished { metrics, trace, step_ms, setup_ms });
         }
         Ok(out)
     }
@@ -370,7 +381,7 @@ impl Store {
         let conn = self.conn();
         let row = conn
             .query_row(
-                "SELECT run_key, benchmark, split, agent, planner, status, episode, metrics, trajectory, trace, step_ms, provenance, error FROM episodes WHERE id = ?1",
+                "SELECT run_key, benchmark, split, agent, planner, status, episode, metrics, trajectory, trace, step_ms, provenance, error, setup_ms FROM episodes WHERE id = ?1",
                 [id],
                 |r| {
                     Ok((
@@ -378,12 +389,13 @@ impl Store {
                         [r.get::<_, String>(1)?, r.get::<_, String>(2)?, r.get::<_, String>(3)?, r.get::<_, String>(4)?, r.get::<_, String>(5)?],
                         [r.get::<_, String>(6)?, r.get::<_, String>(8)?, r.get::<_, String>(10)?, r.get::<_, String>(11)?],
                         [r.get::<_, Option<String>>(7)?, r.get::<_, Option<String>>(9)?, r.get::<_, Option<String>>(12)?],
+                        r.get::<_, Option<f64>>(13)?,
                     ))
                 },
             )
             .optional()
             .map_err(|e| self.sql(e))?;
-        let Some((run, [benchmark, split, agent, planner, status], [episode, trajectory, step_ms, provenance], [metrics, trace, error])) = row else {
+        let Some((run, [benchmark, split, agent, planner, status], [episode, trajectory, step_ms, provenance], [metrics, trace, error], setup_ms)) = row else {
             return Ok(None);
         };
         #[derive(Deserialize)]
@@ -406,6 +418,7 @@ impl Store {
             poses: t.poses,
             trace: trace.map(|t| serde_json::from_str(&t)).transpose().map_err(|e| self.corrupt("trace", e))?,
             step_ms: serde_json::from_str(&step_ms).map_err(|e| self.corrupt("step_ms", e))?,
+            setup_ms,
             provenance: serde_json::from_str(&provenance).map_err(|e| self.corrupt("provenance", e))?,
             error,
         }))
@@ -417,8 +430,8 @@ fn write(tx: &rusqlite::Transaction<'_>, id: Option<i64>, rec: &EpisodeRecord) -
     let m = rec.metrics.as_ref();
     tx.execute(
         "INSERT INTO episodes (id, run_key, episode_id, benchmark, split, scene, target, agent, planner, status, success, steps, spl, dts,
-                               episode, metrics, trajectory, trace, step_ms, provenance, error, finished_at)
-         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, ?16, ?17, ?18, ?19, ?20, ?21, ?22)",
+                               episode, metrics, trajectory, trace, step_ms, provenance, error, finished_at, setup_ms)
+         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, ?16, ?17, ?18, ?19, ?20, ?21, ?22, ?23)",
         params![
             id,
             rec.run,
@@ -442,6 +455,7 @@ fn write(tx: &rusqlite::Transaction<'_>, id: Option<i64>, rec: &EpisodeRecord) -
             rec.provenance.to_string(),
             rec.error,
             now(),
+            rec.setup_ms,
         ],
     )?;
     Ok(tx.last_insert_rowid())

@@ -51,6 +51,8 @@ fn a_second_eval_resumes_from_the_database() {
     // The steps' latencies are stored with the episodes, so a read-back reports them.
     assert!(a["timing"]["step_latency_ms"]["p99"].as_f64().unwrap() > 0.0, "{}", a["timing"]);
     assert_eq!(b["timing"]["step_latency_ms"], a["timing"]["step_latency_ms"], "the latencies the episodes were measured with");
+    assert_eq!(a["timing"]["setup_ms"]["episodes"], 12, "{}", a["timing"]);
+    assert_eq!(b["timing"]["setup_ms"], a["timing"]["setup_ms"], "the setups stored with the episodes");
     assert_eq!(without_timing(a), without_timing(b), "resumed results are the same results");
     // --no-db neither reads nor writes it.
     let mut fresh = args.to_vec();

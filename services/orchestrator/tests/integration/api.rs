@@ -97,6 +97,7 @@ async fn episodes_are_queued_run_stored_drawn_and_survive_a_restart() {
     let actions = ep["actions"].as_array().unwrap().len();
     assert_eq!(ep["poses"].as_array().unwrap().len(), actions + 1);
     assert_eq!(ep["step_ms"].as_array().unwrap().len(), actions);
+    assert!(ep["setup_ms"].as_f64().is_some_and(|ms| ms > 0.0), "the setup before the first step is stored: {}", ep["setup_ms"]);
 
     // Listing, filters and paging.
     let (s, page) = get(&c, &format!("{base}/api/episodes?agent=oracle&success=true")).await;
@@ -223,6 +224,7 @@ async fn the_dashboard_draws_an_episode_in_a_real_browser() {
     // Drawn bars have numbers where the page's own script has `${i}`.
     let bars = dom.match_indices("<rect class=\"bar\" x=\"").filter(|(i, m)| dom[i + m.len()..].starts_with(|c: char| c.is_ascii_digit())).count();
     assert_eq!(bars, steps, "one latency bar per step");
+    assert!(dom.contains("setup before the first step: "), "the setup, apart from the steps");
     assert!(dom.contains(&format!("data-id=\"{id}\"")), "the episode listed");
     assert!(dom.contains("1 episodes stored"), "the health line");
     assert!(dom.contains("<b class=\"ok\">success</b>"), "the outcome");

@@ -20,17 +20,21 @@ async fn an_interrupted_run_resumes_without_losing_or_duplicating_episodes() {
     let sim = SimulatorService::default();
     let eps = stratified_subset(&load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), 6);
     let path = db("resume");
+    let first_setups;
     let straight = evaluate(&sim, &mut RandomAgent::new(5), &eps, options(Benchmark::Ithor), |_, _| {}).await.unwrap();
     {
         // The "interrupted" run: it got through the first half before stopping.
         let store = Store::open(&path).unwrap();
         let first = evaluate_stored(&sim, &mut RandomAgent::new(5), &eps[..3], options(Benchmark::Ithor), Some(&store), |_, _| {}).await.unwrap();
         assert_eq!(first.resumed, 0);
+        first_setups = first.setup_ms;
     }
     let store = Store::open(&path).unwrap(); // reopened, as after a restart
     let full = evaluate_stored(&sim, &mut RandomAgent::new(5), &eps, options(Benchmark::Ithor), Some(&store), |_, _| {}).await.unwrap();
     assert_eq!(full.resumed, 3, "the first three came from the database");
     assert_eq!(full.metrics, straight.metrics, "resumed results equal a straight run's");
+    assert_eq!(full.setup_ms.len(), 6, "a setup time per episode, resumed or run");
+    assert_eq!(full.setup_ms[..3], first_setups[..], "the resumed ones as stored when they ran");
     let (total, rows) = store.list(&Filter { run: full.run.clone(), ..Default::default() }, 0, 100).unwrap();
     assert_eq!((total, rows.len()), (6, 6), "each episode stored exactly once");
     // Running it all again writes nothing new.
@@ -77,6 +81,7 @@ async fn an_episode_comes_back_whole_and_filters_page_through_them() {
     assert_eq!(rec.actions.len() as u32, m.steps);
     assert_eq!(rec.poses.len(), rec.actions.len() + 1, "the start pose, then one per action");
     assert_eq!(rec.step_ms.len(), rec.actions.len());
+    assert!(rec.setup_ms.is_some_and(|ms| ms > 0.0), "{:?}", rec.setup_ms);
     assert_eq!(rec.agent, "random");
     let successes = r.metrics.iter().filter(|m| m.success).count() as u64;
     assert_eq!(store.list(&Filter { success: Some(true), ..Default::default() }, 0, 100).unwrap().0, successes);
@@ -87,6 +92,36 @@ async fn an_episode_comes_back_whole_and_filters_page_through_them() {
     for row in &all {
         assert_eq!(row["failure"].is_string(), row["success"] == false, "{row}");
     }
+}
+
+/// A database written before setup times were stored (schema version 1) is brought up
+/// to date on opening: its episodes read back whole, without a setup time, and a run
+/// resumed over it reports the setups it has.
+#[tokio::test]
+async fn a_database_from_before_setup_times_is_migrated_and_keeps_its_episodes() {
+    let sim = SimulatorService::default();
+    let eps = stratified_subset(&load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), 3);
+    let path = db("v1");
+    {
+        let store = Store::open(&path).unwrap();
+        evaluate_stored(&sim, &mut RandomAgent::new(2), &eps[..2], options(Benchmark::Ithor), Some(&store), |_, _| {}).await.unwrap();
+    }
+    // Back to version 1's table, as a build before the column left it.
+    let conn = rusqlite::Connection::open(&path).unwrap();
+    conn.execute_batch("ALTER TABLE episodes DROP COLUMN setup_ms; PRAGMA user_version = 1;").unwrap();
+    drop(conn);
+    let store = Store::open(&path).unwrap();
+    let (total, rows) = store.list(&Filter::default(), 0, 10).unwrap();
+    assert_eq!(total, 2);
+    for row in &rows {
+        let rec = store.get(row["id"].as_i64().unwrap()).unwrap().expect("still there");
+        assert_eq!((rec.status, rec.setup_ms), (Status::Done, None));
+        assert_eq!(rec.step_ms.len(), rec.actions.len());
+    }
+    let r = evaluate_stored(&sim, &mut RandomAgent::new(2), &eps, options(Benchmark::Ithor), Some(&store), |_, _| {}).await.unwrap();
+    assert_eq!((r.resumed, r.setup_ms.len()), (2, 1), "the new episode's setup, none for the two from version 1");
+    let v: i64 = rusqlite::Connection::open(&path).unwrap().pragma_query_value(None, "user_version", |r| r.get(0)).unwrap();
+    assert_eq!(v, 2);
 }
 
 #[test]
