@@ -188,6 +188,8 @@ impl SageNavAgent {
         }
         let seed = sim::fnv1a(episode.id.as_bytes());
         let mut nav = Navigator::new(self.encoder.clone(), episode.target, self.noise.clone(), seed, self.without, self.timing.clone())?.with_exploration(self.explore).with_waypoint_give_up(self.give_up_waypoints).with_retry(self.retry_given_up);
+        // A policy server builds F_v from the cells it is sent.
+        nav = nav.with_dense_visual(matches!(self.net, PolicyHandle::Local(_)));
         if let Some(server) = &mut self.graph_server {
             nav = nav.with_remote_graph(server.create(&self.noise, seed).await?);
         }
@@ -515,7 +517,7 @@ impl Agent for SageNavAgent {
             (PolicyHandle::Remote(r), _) => {
                 // The action is chosen here from the server's probabilities, with this
                 // agent's own draw, so a remote policy acts exactly as a local one.
-                let (_, probs) = r.act(policy::grpc::input_to_wire(&inputs.visual, &inputs.graph, &inputs.waypoint, inputs.memory), false).await?;
+                let (_, probs) = r.act_cells(&inputs.cells, &inputs.reach, &nav.goal_table(), &inputs.graph, &inputs.waypoint, inputs.memory, false).await?;
                 if probs.len() != Action::ALL.len() {
                     return Err(ServiceError::invalid("probabilities", format!("the policy server sent {} probabilities for {} actions", probs.len(), Action::ALL.len())));
                 }

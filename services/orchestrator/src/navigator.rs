@@ -15,7 +15,7 @@ use std::sync::{mpsc, Arc};
 
 use domain::{Action, CellStats, Category, Features, Pose, ServiceError};
 use planner::{Accounting, Plan};
-use policy::{semantic_map, target_reach, GraphInput, LastAction, Memory, SpatialMemory, StopEvidence, TargetReach, WaypointInput, Without};
+use policy::{semantic_map, target_reach, GoalTable, GraphInput, LastAction, Memory, SpatialMemory, StopEvidence, TargetReach, WaypointInput, Without};
 use scenegraph::{Embedder, GraphConfig, Level, NoiseConfig, Perceiver, SceneGraph, Subgraph, SubgraphConfig};
 
 use crate::planning::{PlanJob, PlanRecord, PlanSource, Ticket, Timing, Trigger};
@@ -50,7 +50,8 @@ fn places(sub: &Subgraph, target: Category) -> impl Iterator<Item = u64> + '_ {
 
 /// What the policy sees at one step.
 pub struct Inputs {
-    /// F_v, `CELLS × (dim + 5)` (`policy::semantic_map`).
+    /// F_v, `CELLS × (dim + 5)` (`policy::semantic_map`); empty if the navigator does not
+    /// build it ([`Navigator::with_dense_visual`]).
     pub visual: Vec<f32>,
     /// The observation's cells and reach F_v was built from (kept compact for training).
     pub cells: Vec<CellStats>,
@@ -144,6 +145,8 @@ pub struct Navigator {
     /// The agent's own map: free floor and walls its scans saw, where it stood, the
     /// moves that failed.
     memory: SpatialMemory,
+    /// Whether [`Inputs::visual`] is built ([`Self::with_dense_visual`]).
+    dense_visual: bool,
 }
 
 impl Navigator {
@@ -175,7 +178,21 @@ impl Navigator {
             took: None,
             last_pose: None,
             memory: SpatialMemory::new(),
+            dense_visual: true,
         })
+    }
+
+    /// Whether to build F_v itself ([`Inputs::visual`]; on by default). A policy server
+    /// sent the cells builds it there ([`crate::remote::RemotePolicy::act_cells`]).
+    pub fn with_dense_visual(mut self, on: bool) -> Self {
+        self.dense_visual = on;
+        self
+    }
+
+    /// The categories' embeddings and their relevance to this episode's target, as F_v
+    /// mixes them.
+    pub fn goal_table(&self) -> GoalTable<'_> {
+        GoalTable::new(self.encoder.as_ref(), &self.q)
     }
 
     /// Builds the episode's graph on a scene-graph server instead of in this process.
@@ -300,7 +317,7 @@ impl Navigator {
         let TargetReach { cells: reach, sightings } = target_reach(&features.detections, features.resolution, pose, self.encoder.as_ref(), &self.q).map_err(internal)?;
         Ok(Inputs {
             target_seen,
-            visual: semantic_map(&features.cells, &reach, self.encoder.as_ref(), &self.q).map_err(internal)?,
+            visual: if self.dense_visual { semantic_map(&features.cells, &reach, self.encoder.as_ref(), &self.q).map_err(internal)? } else { Vec::new() },
             cells: features.cells.clone(),
             reach,
             stop: StopEvidence::new(sightings, &memory.map),

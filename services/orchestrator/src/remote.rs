@@ -3,11 +3,13 @@
 //! [`RemotePolicy`] drives a policy server's sessions, and [`RemoteGraph`] builds an
 //! episode's graph on a scene-graph server. Every call has a deadline.
 
+use std::collections::HashSet;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use domain::ServiceError;
+use domain::{Category, CellStats, ServiceError};
 use planner::{Accounting, Plan, PlanRequest};
+use policy::{CategoryTable, GraphInput, Memory, WaypointInput};
 use proto::planner::planner_client::PlannerClient;
 use proto::policy as ppb;
 use proto::policy::policy_client::PolicyClient;
@@ -88,18 +90,20 @@ pub struct RemotePolicy {
     deadline: Duration,
     client: Option<PolicyClient<Channel>>,
     session: Option<u64>,
+    /// The categories whose vectors the session has been sent ([`RemotePolicy::act_cells`]).
+    sent: HashSet<Category>,
 }
 
 impl RemotePolicy {
     /// Connects on first use (in the runtime of the caller that first acts).
     pub fn new(addr: &str, deadline: Duration) -> RemotePolicy {
-        RemotePolicy { addr: addr.to_string(), replicas: None, deadline, client: None, session: None }
+        RemotePolicy { addr: addr.to_string(), replicas: None, deadline, client: None, session: None, sent: HashSet::new() }
     }
 
     /// Picks its replica when it first acts, so that making an agent (to check a
     /// request, say) does not take a turn of the rotation.
     pub fn balanced(replicas: Arc<Replicas>, deadline: Duration) -> RemotePolicy {
-        RemotePolicy { addr: String::new(), replicas: Some(replicas), deadline, client: None, session: None }
+        RemotePolicy { addr: String::new(), replicas: Some(replicas), deadline, client: None, session: None, sent: HashSet::new() }
     }
 
     fn req<T>(&self, msg: T) -> tonic::Request<T> {
@@ -150,6 +154,7 @@ impl RemotePolicy {
         let mut c = self.client().await?;
         let id = self.call(c.open_session(self.req(ppb::OpenSessionRequest {}))).await?.session_id;
         self.session = Some(id);
+        self.sent.clear();
         Ok(id)
     }
 
@@ -160,6 +165,23 @@ impl RemotePolicy {
         let mut c = self.client().await?;
         let r = self.call(c.act(self.req(ppb::ActRequest { session_id: id, input: Some(input), sample }))).await?;
         Ok((r.action as usize, r.probabilities))
+    }
+
+    /// [`RemotePolicy::act`] with F_v sent as the cells it is built from, a few kB
+    /// against 76: each category's vector (from `table`) goes once per session, and
+    /// counts as sent once a step that carried it succeeds.
+    pub async fn act_cells(&mut self, cells: &[CellStats], reach: &[f32], table: &dyn CategoryTable, graph: &GraphInput, waypoint: &WaypointInput, memory: Memory, sample: bool) -> Result<(usize, Vec<f32>), ServiceError> {
+        self.open().await?;
+        let mut added: Vec<(Category, Arc<[f32]>, f32)> = Vec::new();
+        for &(c, _) in cells.iter().flat_map(|cell| &cell.coverage) {
+            if !self.sent.contains(&c) && !added.iter().any(|(k, ..)| *k == c) {
+                let (e, r) = table.entry(c).map_err(|e| ServiceError::Internal(e.to_string()))?;
+                added.push((c, e, r));
+            }
+        }
+        let out = self.act(policy::grpc::input_to_wire_cells(cells, reach, &added, graph, waypoint, memory), sample).await?;
+        self.sent.extend(added.iter().map(|(c, ..)| *c));
+        Ok(out)
     }
 }
 

@@ -3,12 +3,13 @@
 //! inference. Idle sessions are evicted; health, reflection, size limits and graceful
 //! shutdown as every SageNav server.
 
+use std::borrow::Cow;
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use domain::{Action, ServiceError};
+use domain::{Action, Category, CellStats, ServiceError};
 use proto::policy as pb;
 use proto::policy::policy_server::{Policy as PolicyRpc, PolicyServer};
 use proto::scenegraph as sgpb;
@@ -17,7 +18,7 @@ use rand_chacha::ChaCha8Rng;
 use scenegraph::{Level, Relation};
 use tonic::{Request, Response, Status};
 
-use crate::input::{EgoMap, GraphInput, GraphNode, LastAction, Memory, WaypointInput, CELLS, EGO_CELLS};
+use crate::input::{semantic_map_with, CategoryTable, EgoMap, GraphInput, GraphNode, LastAction, Memory, WaypointInput, CELLS, EGO_CELLS};
 use crate::model::{Policy, Recurrent, StepInput};
 
 /// A batch of 64 requests with 32-node graphs is about 5 MB.
@@ -37,6 +38,14 @@ struct Session {
     state: Recurrent,
     rng: ChaCha8Rng,
     last_used: Instant,
+    /// The category vectors its client has sent ([`Visual::Cells`]), with their relevance.
+    categories: HashMap<Category, (Arc<[f32]>, f32)>,
+}
+
+impl Session {
+    fn new(state: Recurrent, id: u64) -> Self {
+        Session { state, rng: ChaCha8Rng::seed_from_u64(id), last_used: Instant::now(), categories: HashMap::new() }
+    }
 }
 
 /// The service: the network, what it was loaded from, the sessions, and the thread
@@ -117,7 +126,14 @@ fn finite(field: &str, xs: &[f32], len: usize) -> Result<(), Status> {
 pub fn input_from_wire(prefix: &str, w: Option<pb::PolicyInput>, net: &Policy) -> Result<WireInput, Status> {
     let c = &net.config;
     let w = w.ok_or_else(|| invalid(format!("{prefix}input"), "missing"))?;
-    finite(&format!("{prefix}input.visual"), &w.visual, CELLS * c.visual_dim())?;
+    let visual = match w.cells {
+        Some(_) if !w.visual.is_empty() => return Err(invalid(format!("{prefix}input.visual"), "send visual or cells, not both")),
+        Some(cells) => cells_from_wire(&format!("{prefix}input.cells"), cells, c.embed_dim)?,
+        None => {
+            finite(&format!("{prefix}input.visual"), &w.visual, CELLS * c.visual_dim())?;
+            Visual::Dense(w.visual)
+        }
+    };
     finite(&format!("{prefix}input.waypoint"), &w.waypoint, c.node_dim())?;
     if w.nodes.len() > MAX_NODES {
         return Err(invalid(format!("{prefix}input.nodes"), format!("{} nodes, at most {MAX_NODES}", w.nodes.len())));
@@ -152,11 +168,101 @@ pub fn input_from_wire(prefix: &str, w: Option<pb::PolicyInput>, net: &Policy) -
         }
         map.0.copy_from_slice(&w.ego_map);
     }
-    Ok((w.visual, GraphInput { nodes, edges }, WaypointInput { x: w.waypoint }, Memory { last, map }))
+    Ok((visual, GraphInput { nodes, edges }, WaypointInput { x: w.waypoint }, Memory { last, map }))
+}
+
+/// F_v as a request carries it.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Visual {
+    /// Ready-made, `CELLS × visual_dim`.
+    Dense(Vec<f32>),
+    /// The cells to build it from, with the category vectors this step adds to the
+    /// session's; `field` names them in errors.
+    Cells { field: String, cells: Vec<CellStats>, reach: Vec<f32>, categories: Vec<(Category, Arc<[f32]>, f32)> },
+}
+
+/// The categories F_v may mix at one step: the step's own vectors, then the session's.
+struct SessionTable<'a> {
+    added: &'a [(Category, Arc<[f32]>, f32)],
+    kept: &'a HashMap<Category, (Arc<[f32]>, f32)>,
+    dim: usize,
+}
+
+impl SessionTable<'_> {
+    fn get(&self, c: Category) -> Option<(Arc<[f32]>, f32)> {
+        match self.added.iter().rev().find(|(k, ..)| *k == c) {
+            Some((_, e, r)) => Some((e.clone(), *r)),
+            None => self.kept.get(&c).cloned(),
+        }
+    }
+}
+
+impl CategoryTable for SessionTable<'_> {
+    fn entry(&self, c: Category) -> scenegraph::Result<(Arc<[f32]>, f32)> {
+        self.get(c).ok_or_else(|| scenegraph::GraphError::invalid("categories", format!("no vector for {}", c.name())))
+    }
+    fn dim(&self) -> usize {
+        self.dim
+    }
+}
+
+impl Visual {
+    /// F_v, built with `session`'s vectors where it comes as cells.
+    fn resolve<'a>(&'a self, session: &Session, dim: usize) -> Result<Cow<'a, [f32]>, Status> {
+        match self {
+            Visual::Dense(v) => Ok(Cow::Borrowed(v)),
+            Visual::Cells { field, cells, reach, categories } => {
+                let table = SessionTable { added: categories, kept: &session.categories, dim };
+                for (i, cell) in cells.iter().enumerate() {
+                    for (j, (c, _)) in cell.coverage.iter().enumerate() {
+                        if table.get(*c).is_none() {
+                            return Err(invalid(format!("{field}.cells[{i}].coverage[{j}].category"), format!("{} has no vector in this session: send it once in {field}.categories", c.name())));
+                        }
+                    }
+                }
+                semantic_map_with(cells, reach, &table).map(Cow::Owned).map_err(internal)
+            }
+        }
+    }
+
+    /// The vectors to keep in the session once the step succeeds.
+    fn added(&self) -> &[(Category, Arc<[f32]>, f32)] {
+        match self {
+            Visual::Cells { categories, .. } => categories,
+            Visual::Dense(_) => &[],
+        }
+    }
+}
+
+fn cells_from_wire(field: &str, w: pb::VisualCells, embed_dim: usize) -> Result<Visual, Status> {
+    if w.cells.len() > CELLS {
+        return Err(invalid(format!("{field}.cells"), format!("{} cells, at most {CELLS}", w.cells.len())));
+    }
+    let category = |f: String, name: &str| name.parse::<Category>().map_err(|_| invalid(f, format!("unknown category {name:?}")));
+    let number = |f: String, v: f32| if v.is_finite() { Ok(v) } else { Err(invalid(f, "must be finite")) };
+    let mut cells = Vec::with_capacity(w.cells.len());
+    for (i, c) in w.cells.into_iter().enumerate() {
+        let f = format!("{field}.cells[{i}]");
+        let mut coverage = Vec::with_capacity(c.coverage.len());
+        for (j, cv) in c.coverage.iter().enumerate() {
+            coverage.push((category(format!("{f}.coverage[{j}].category"), &cv.category)?, number(format!("{f}.coverage[{j}].fraction"), cv.fraction)?));
+        }
+        cells.push(CellStats { coverage, depth_mean: number(format!("{f}.depth_mean"), c.depth_mean)?, depth_min: number(format!("{f}.depth_min"), c.depth_min)? });
+    }
+    if !w.reach.is_empty() {
+        finite(&format!("{field}.reach"), &w.reach, CELLS)?;
+    }
+    let mut categories = Vec::with_capacity(w.categories.len());
+    for (i, v) in w.categories.into_iter().enumerate() {
+        let f = format!("{field}.categories[{i}]");
+        finite(&format!("{f}.embedding"), &v.embedding, embed_dim)?;
+        categories.push((category(format!("{f}.category"), &v.category)?, Arc::from(v.embedding), number(format!("{f}.relevance"), v.relevance)?));
+    }
+    Ok(Visual::Cells { field: field.to_string(), cells, reach: w.reach, categories })
 }
 
 /// One request's validated inputs, owned: F_v, the graph, the waypoint, the memory.
-pub type WireInput = (Vec<f32>, GraphInput, WaypointInput, Memory);
+pub type WireInput = (Visual, GraphInput, WaypointInput, Memory);
 
 fn internal(e: impl std::fmt::Display) -> Status {
     Status::internal(format!("policy step failed: {e}"))
@@ -191,9 +297,12 @@ fn act_batch(
             }
         }
     }
-    let inputs: Vec<StepInput<'_>> = reqs.iter().map(|(_, _, (v, g, w, l))| (v.as_slice(), g, w, *l)).collect();
-    let states: Vec<&Recurrent> = taken.iter().map(|(_, s)| &s.state).collect();
-    let outs = net.step_batch(&inputs, &states);
+    let visuals = reqs.iter().zip(&taken).map(|((_, _, (v, ..)), (_, sess))| v.resolve(sess, net.config.embed_dim)).collect::<Result<Vec<_>, Status>>();
+    let outs = visuals.and_then(|visuals| {
+        let inputs: Vec<StepInput<'_>> = reqs.iter().zip(&visuals).map(|((_, _, (_, g, w, l)), v)| (v.as_ref(), g, w, *l)).collect();
+        let states: Vec<&Recurrent> = taken.iter().map(|(_, s)| &s.state).collect();
+        net.step_batch(&inputs, &states).map_err(internal)
+    });
     let mut s = sessions.lock().expect("sessions lock");
     let outs = match outs {
         Ok(o) => o,
@@ -201,16 +310,17 @@ fn act_batch(
             for (j, sess) in taken {
                 s.insert(j, sess);
             }
-            return Err(internal(e));
+            return Err(e);
         }
     };
     let mut responses = Vec::with_capacity(outs.len());
-    for ((id, mut sess), (out, (_, sample, _))) in taken.into_iter().zip(outs.into_iter().zip(reqs.iter())) {
+    for ((id, mut sess), (out, (_, sample, (visual, ..)))) in taken.into_iter().zip(outs.into_iter().zip(reqs.iter())) {
         let probs = crate::model::probabilities(&out.logits).map_err(internal)?;
         let value = out.value.flatten_all().and_then(|v| v.to_vec1::<f32>()).map_err(internal)?[0];
         let action = crate::stop::pick(&probs, sample.then(|| sess.rng.random()));
         sess.state = out.state;
         sess.last_used = Instant::now();
+        sess.categories.extend(visual.added().iter().map(|(c, e, r)| (*c, (e.clone(), *r))));
         s.insert(id, sess);
         responses.push(pb::ActResponse { action: action as u32, action_name: Action::ALL[action].name().to_string(), probabilities: probs, value });
     }
@@ -309,7 +419,7 @@ impl PolicyRpc for PolicyGrpc {
             return Err(Status::resource_exhausted(format!("{MAX_SESSIONS} sessions are open; close some or wait {} s for idle ones to be evicted", self.idle.as_secs())));
         }
         let id = self.next_id.fetch_add(1, Ordering::Relaxed);
-        s.insert(id, Session { state, rng: ChaCha8Rng::seed_from_u64(id), last_used: Instant::now() });
+        s.insert(id, Session::new(state, id));
         tracing::info!(session = id, open = s.len(), "session opened");
         Ok(Response::new(pb::OpenSessionResponse { session_id: id }))
     }
@@ -388,7 +498,19 @@ pub fn input_to_wire(visual: &[f32], graph: &GraphInput, waypoint: &WaypointInpu
         waypoint: waypoint.x.clone(),
         last: last.action.map(|a| pb::LastAction { action: a as u32, no_effect: last.no_effect }),
         ego_map: memory.map.0.to_vec(),
+        cells: None,
     }
+}
+
+/// The policy's inputs as the wire carries them, with F_v as its cells: `categories`
+/// are the vectors the session has not been sent yet ([`pb::VisualCells`]).
+pub fn input_to_wire_cells(cells: &[CellStats], reach: &[f32], categories: &[(Category, Arc<[f32]>, f32)], graph: &GraphInput, waypoint: &WaypointInput, memory: Memory) -> pb::PolicyInput {
+    let cells = pb::VisualCells {
+        cells: cells.iter().map(sim::grpc::cell_to_wire).collect(),
+        reach: reach.to_vec(),
+        categories: categories.iter().map(|(c, e, r)| pb::CategoryVector { category: c.name().to_string(), embedding: e.to_vec(), relevance: *r }).collect(),
+    };
+    pb::PolicyInput { cells: Some(cells), ..input_to_wire(&[], graph, waypoint, memory) }
 }
 
 #[cfg(test)]
@@ -408,11 +530,11 @@ mod tests {
             nodes: (0..nodes).map(|i| GraphNode { level: levels[i % 3], x: wave(c.node_dim(), seed + i as f32) }).collect(),
             edges: (1..nodes).map(|i| (i, i - 1, Relation::Near)).collect(),
         };
-        (wave(CELLS * c.visual_dim(), seed), graph, WaypointInput { x: wave(c.node_dim(), seed + 0.5) }, Memory { last: LastAction { action: Some(seed as usize % 6), no_effect: false }, map: EgoMap::default() })
+        (Visual::Dense(wave(CELLS * c.visual_dim(), seed)), graph, WaypointInput { x: wave(c.node_dim(), seed + 0.5) }, Memory { last: LastAction { action: Some(seed as usize % 6), no_effect: false }, map: EgoMap::default() })
     }
 
     fn sessions(net: &Policy, ids: &[u64]) -> Mutex<HashMap<u64, Session>> {
-        Mutex::new(ids.iter().map(|&id| (id, Session { state: net.initial_state().unwrap(), rng: ChaCha8Rng::seed_from_u64(id), last_used: Instant::now() })).collect())
+        Mutex::new(ids.iter().map(|&id| (id, Session::new(net.initial_state().unwrap(), id))).collect())
     }
 
     type Answer = tokio::sync::oneshot::Receiver<Result<Vec<pb::ActResponse>, Status>>;
@@ -466,9 +588,9 @@ mod tests {
     fn a_network_that_reads_the_ego_map_takes_it_from_the_wire_and_refuses_a_wrong_length_by_name() {
         let c = PolicyConfig { embed_dim: 16, hidden: 24, e_w_dim: 12, fusion_width: 20, fused_dim: 10, lstm_dim: 18, dropout: 0.0, last_action: true, ego_map: true, ..PolicyConfig::default() };
         let (net, _vm) = fresh(c.clone(), &Device::Cpu, 0).unwrap();
-        let (v, g, w, mut memory) = input(&c, 0.5, 3);
+        let (_, g, w, mut memory) = input(&c, 0.5, 3);
         memory.map.0[7] = 0b1001_1011;
-        let wire = input_to_wire(&v, &g, &w, memory);
+        let wire = input_to_wire(&wave(CELLS * c.visual_dim(), 0.5), &g, &w, memory);
         assert_eq!(wire.ego_map.len(), EGO_CELLS);
         assert_eq!(input_from_wire("", Some(wire.clone()), &net).unwrap().3, memory, "the memory round-trips");
         for len in [0, EGO_CELLS - 1, EGO_CELLS + 1] {

@@ -6,7 +6,9 @@
 //! DESIGN.md §6 asks: absolute room coordinates tell a step nothing about which way to
 //! turn, while "1.2 m ahead, 0.5 m to the left" does.
 
-use domain::{CellStats, Detection, Pose, FEATURE_GRID};
+use std::sync::Arc;
+
+use domain::{Category, CellStats, Detection, Pose, FEATURE_GRID};
 use scenegraph::{Embedder, Level, Relation, Subgraph};
 
 /// Width of ψ(p).
@@ -206,19 +208,57 @@ pub fn target_reach(detections: &[Detection], resolution: u32, pose: &Pose, embe
 /// navigators compute from it; the fourth power keeps a related category (cosine ≈ 0.5
 /// → 0.06) well below the target itself (1.0).
 pub fn semantic_map(cells: &[CellStats], reach: &[f32], embedder: &dyn Embedder, goal: &[f32]) -> scenegraph::Result<Vec<f32>> {
-    let dim = embedder.dim();
-    let goal_norm = norm(goal);
+    semantic_map_with(cells, reach, &GoalTable::new(embedder, goal))
+}
+
+/// What F_v mixes for each category: its embedding, and its relevance to the target,
+/// `max(cos(e_c, q), 0)⁴`.
+pub trait CategoryTable: Sync {
+    fn entry(&self, category: Category) -> scenegraph::Result<(Arc<[f32]>, f32)>;
+    /// Width of the embeddings.
+    fn dim(&self) -> usize;
+}
+
+/// The categories' entries for one target, from the text encoder.
+pub struct GoalTable<'a> {
+    embedder: &'a dyn Embedder,
+    goal: &'a [f32],
+    goal_norm: f32,
+}
+
+impl<'a> GoalTable<'a> {
+    pub fn new(embedder: &'a dyn Embedder, goal: &'a [f32]) -> Self {
+        GoalTable { embedder, goal, goal_norm: norm(goal) }
+    }
+}
+
+impl CategoryTable for GoalTable<'_> {
+    fn entry(&self, category: Category) -> scenegraph::Result<(Arc<[f32]>, f32)> {
+        let e = self.embedder.embed(category.name())?;
+        let relevance = goal_relevance(&e, self.goal, self.goal_norm);
+        Ok((e, relevance))
+    }
+    fn dim(&self) -> usize {
+        self.embedder.dim()
+    }
+}
+
+/// [`semantic_map`] with the categories' entries from `table`: the policy server builds
+/// F_v with it from the cells a client sends and the vectors it sent with them, so the
+/// server's F_v is the client's, bit for bit.
+pub fn semantic_map_with(cells: &[CellStats], reach: &[f32], table: &dyn CategoryTable) -> scenegraph::Result<Vec<f32>> {
+    let dim = table.dim();
     let mut out = Vec::with_capacity(CELLS * (dim + CELL_STATS));
     for i in 0..CELLS {
         let mut v = vec![0.0f32; dim];
         let (mut covered, mut relevance, mut depth_mean, mut depth_min) = (0.0f32, 0.0f32, 0.0, 0.0);
         if let Some(cell) = cells.get(i) {
             for &(cat, share) in &cell.coverage {
-                let e = embedder.embed(cat.name())?;
+                let (e, r) = table.entry(cat)?;
                 for (a, b) in v.iter_mut().zip(e.iter()) {
                     *a += share * b;
                 }
-                relevance += share * goal_relevance(&e, goal, goal_norm);
+                relevance += share * r;
                 covered += share;
             }
             if covered > 0.0 {

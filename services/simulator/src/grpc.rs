@@ -129,17 +129,17 @@ pub fn features_to_wire(f: &Features) -> pb::Features {
                 extent: d.extent.to_vec(),
             })
             .collect(),
-        cells: f
-            .cells
-            .iter()
-            .map(|c| pb::CellStats {
-                coverage: c.coverage.iter().map(|(cat, fr)| pb::CategoryCoverage { category: cat.name().to_string(), fraction: *fr }).collect(),
-                depth_mean: c.depth_mean,
-                depth_min: c.depth_min,
-            })
-            .collect(),
+        cells: f.cells.iter().map(cell_to_wire).collect(),
         scan_floor: f.scan.floor.iter().flatten().copied().collect(),
         scan_walls: f.scan.walls.iter().flatten().copied().collect(),
+    }
+}
+
+pub fn cell_to_wire(c: &CellStats) -> pb::CellStats {
+    pb::CellStats {
+        coverage: c.coverage.iter().map(|(cat, fr)| pb::CategoryCoverage { category: cat.name().to_string(), fraction: *fr }).collect(),
+        depth_mean: c.depth_mean,
+        depth_min: c.depth_min,
     }
 }
 

@@ -11,6 +11,10 @@ use proto::policy as pb;
 use proto::policy::policy_client::PolicyClient;
 use tonic::Code;
 
+use domain::{Category, CellStats};
+use policy::{Memory, WaypointInput};
+use scenegraph::Embedder;
+
 use super::{graph, pattern, small};
 
 fn input(c: &policy::PolicyConfig, seed: f32) -> pb::PolicyInput {
@@ -22,7 +26,83 @@ fn input(c: &policy::PolicyConfig, seed: f32) -> pb::PolicyInput {
         waypoint: pattern(c.node_dim(), seed + 3.0),
         last: Some(pb::LastAction { action: (seed as u32) % 6, no_effect: seed as u32 % 2 == 0 }),
         ego_map: vec![(seed as u8) & 7; policy::EGO_CELLS],
+        cells: None,
     }
+}
+
+/// A text encoder for the tests: a fixed unit vector per name.
+struct Words(usize);
+
+impl scenegraph::Embedder for Words {
+    fn embed(&self, text: &str) -> scenegraph::Result<Arc<[f32]>> {
+        let v = pattern(self.0, text.bytes().map(f32::from).sum::<f32>() * 0.01);
+        let n = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+        Ok(v.iter().map(|x| x / n).collect())
+    }
+    fn dim(&self) -> usize {
+        self.0
+    }
+}
+
+/// An observation's cells: walls and floor everywhere, other categories in some cells.
+fn cells(seed: usize, others: &[Category]) -> Vec<CellStats> {
+    (0..policy::CELLS)
+        .map(|i| {
+            let mut coverage = vec![(Category::Wall, 0.3 + 0.01 * (i % 7) as f32), (Category::Floor, 0.2)];
+            if (i + seed) % 3 == 0 {
+                coverage.push((others[(i + seed) % others.len()], 0.25 + 0.03 * (i % 5) as f32));
+            }
+            CellStats { coverage, depth_mean: 1.0 + 0.1 * (i % 4) as f32, depth_min: 0.5 + 0.05 * (i % 3) as f32 }
+        })
+        .collect()
+}
+
+#[tokio::test]
+async fn cells_give_the_clients_f_v_bit_for_bit_and_each_vector_goes_once_per_session() {
+    let (mut client, c, _stop) = start(Duration::from_secs(300)).await;
+    let words = Words(c.embed_dim);
+    let goal = words.embed("Microwave").unwrap();
+    let table = policy::GoalTable::new(&words, &goal);
+    let reach: Vec<f32> = (0..policy::CELLS).map(|i| if i % 11 == 0 { 0.5 } else { 0.0 }).collect();
+    // Three steps; the second sees nothing new, the third adds a toaster.
+    let steps = [cells(0, &[Category::Microwave]), cells(1, &[Category::Microwave]), cells(2, &[Category::Microwave, Category::Toaster])];
+    let base = input(&c, 0.0);
+    let dense_session = client.open_session(pb::OpenSessionRequest {}).await.unwrap().into_inner().session_id;
+    let cells_session = client.open_session(pb::OpenSessionRequest {}).await.unwrap().into_inner().session_id;
+    let mut sent: Vec<Category> = Vec::new();
+    for (k, step) in steps.iter().enumerate() {
+        let visual = policy::semantic_map(step, &reach, &words, &goal).unwrap();
+        let dense = client.act(pb::ActRequest { session_id: dense_session, input: Some(pb::PolicyInput { visual, ..base.clone() }), sample: false }).await.unwrap().into_inner();
+        let mut added: Vec<(Category, Arc<[f32]>, f32)> = Vec::new();
+        for &(cat, _) in step.iter().flat_map(|cell| &cell.coverage) {
+            if !sent.contains(&cat) && !added.iter().any(|(k, ..)| *k == cat) {
+                let (e, r) = policy::CategoryTable::entry(&table, cat).unwrap();
+                added.push((cat, e, r));
+            }
+        }
+        let names: Vec<&str> = added.iter().map(|(cat, ..)| cat.name()).collect();
+        assert_eq!(names, [&["Wall", "Floor", "Microwave"][..], &[], &["Toaster"]][k], "step {k}");
+        sent.extend(added.iter().map(|(cat, ..)| *cat));
+        let wire = pb::PolicyInput { visual: Vec::new(), cells: policy::grpc::input_to_wire_cells(step, &reach, &added, &graph(&c, 0.0), &WaypointInput { x: Vec::new() }, Memory::default()).cells, ..base.clone() };
+        let compact = client.act(pb::ActRequest { session_id: cells_session, input: Some(wire), sample: false }).await.unwrap().into_inner();
+        assert_eq!((compact.probabilities, compact.value), (dense.probabilities, dense.value), "step {k}: the server's F_v is not the client's");
+    }
+    // A step that fails keeps none of its vectors: a microwave without its vector fails
+    // after Wall's was sent with it, and Wall then still has none.
+    let fresh = client.open_session(pb::OpenSessionRequest {}).await.unwrap().into_inner().session_id;
+    let step = cells(0, &[Category::Microwave]);
+    let wall = policy::CategoryTable::entry(&table, Category::Wall).unwrap();
+    let floor = policy::CategoryTable::entry(&table, Category::Floor).unwrap();
+    let with_vectors = |vs: &[(Category, (Arc<[f32]>, f32))]| {
+        let added: Vec<_> = vs.iter().map(|(cat, (e, r))| (*cat, e.clone(), *r)).collect();
+        let cells = policy::grpc::input_to_wire_cells(&step, &reach, &added, &graph(&c, 0.0), &WaypointInput { x: Vec::new() }, Memory::default()).cells;
+        pb::ActRequest { session_id: fresh, input: Some(pb::PolicyInput { visual: Vec::new(), cells, ..base.clone() }), sample: false }
+    };
+    let e = client.act(with_vectors(&[(Category::Wall, wall.clone()), (Category::Floor, floor.clone())])).await.unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().contains("input.cells.cells[0].coverage[2].category") && e.message().contains("Microwave has no vector"), "{}", e.message());
+    let e = client.act(with_vectors(&[(Category::Floor, floor.clone()), (Category::Microwave, policy::CategoryTable::entry(&table, Category::Microwave).unwrap())])).await.unwrap_err();
+    assert!(e.message().contains("input.cells.cells[0].coverage[0].category") && e.message().contains("Wall has no vector"), "{}", e.message());
 }
 
 async fn start(idle: Duration) -> (PolicyClient<tonic::transport::Channel>, policy::PolicyConfig, tokio::sync::oneshot::Sender<()>) {
@@ -97,7 +177,31 @@ async fn bad_input_names_the_field_and_loses_no_session() {
         (with(&|i| i.edges[3].relation = 9), "input.edges[3].relation"),
         (with(&|i| i.last = Some(pb::LastAction { action: 6, no_effect: false })), "input.last.action"),
         (pb::ActRequest { session_id: id, input: None, sample: false }, "input"),
+        (with(&|i| i.cells = Some(pb::VisualCells::default())), "input.visual"),
     ];
+    // F_v sent as cells, each field wrong in turn.
+    let cell = |category: &str| proto::sim::CellStats { coverage: vec![proto::sim::CategoryCoverage { category: category.into(), fraction: 0.5 }], depth_mean: 1.0, depth_min: 0.5 };
+    let vector = |category: &str, len: usize, relevance: f32| pb::CategoryVector { category: category.into(), embedding: vec![0.1; len], relevance };
+    let good = pb::VisualCells { cells: vec![cell("Wall"), cell("Floor")], reach: vec![0.0; policy::CELLS], categories: vec![vector("Wall", c.embed_dim, 0.0), vector("Floor", c.embed_dim, 0.0)] };
+    let with_cells = |f: &dyn Fn(&mut pb::VisualCells)| {
+        let mut v = good.clone();
+        f(&mut v);
+        with(&|i| {
+            i.visual.clear();
+            i.cells = Some(v.clone());
+        })
+    };
+    let cases = cases.into_iter().chain([
+        (with_cells(&|v| v.cells[1].coverage[0].category = "Unicorn".into()), "input.cells.cells[1].coverage[0].category"),
+        (with_cells(&|v| v.cells[0].coverage[0].fraction = f32::NAN), "input.cells.cells[0].coverage[0].fraction"),
+        (with_cells(&|v| v.cells[1].depth_min = f32::INFINITY), "input.cells.cells[1].depth_min"),
+        (with_cells(&|v| v.cells = vec![cell("Wall"); policy::CELLS + 1]), "input.cells.cells"),
+        (with_cells(&|v| v.reach.pop().map(|_| ()).unwrap()), "input.cells.reach"),
+        (with_cells(&|v| v.categories[1].embedding.pop().map(|_| ()).unwrap()), "input.cells.categories[1].embedding"),
+        (with_cells(&|v| v.categories[0].relevance = f32::NAN), "input.cells.categories[0].relevance"),
+        (with_cells(&|v| v.categories[0].category = "Wal".into()), "input.cells.categories[0].category"),
+        (with_cells(&|v| v.categories.truncate(1)), "input.cells.cells[1].coverage[0].category"),
+    ]);
     for (req, field) in cases {
         let e = client.act(req).await.unwrap_err();
         assert_eq!(e.code(), Code::InvalidArgument, "{field}: {e:?}");
@@ -112,6 +216,10 @@ async fn bad_input_names_the_field_and_loses_no_session() {
     assert!(e.message().contains("appears twice"), "{}", e.message());
     client.act(ok).await.expect("the session outlived the failed batches");
     client.act(with(&|_| ())).await.expect("the session outlived the bad requests");
+    let mut i = input(&c, 0.0);
+    i.visual.clear();
+    i.cells = Some(good);
+    client.act(pb::ActRequest { session_id: id, input: Some(i), sample: false }).await.expect("the good cells act");
 }
 
 #[tokio::test]
