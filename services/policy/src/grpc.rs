@@ -38,7 +38,8 @@ struct Session {
     state: Recurrent,
     rng: ChaCha8Rng,
     last_used: Instant,
-    /// The category vectors its client has sent ([`Visual::Cells`]), with their relevance.
+    /// The category vectors its client has sent ([`Visual::Cells`]), with their relevance:
+    /// at most one per category of the simulator's list.
     categories: HashMap<Category, (Arc<[f32]>, f32)>,
 }
 
