@@ -214,14 +214,14 @@ impl Visual {
             Visual::Dense(v) => Ok(Cow::Borrowed(v)),
             Visual::Cells { field, cells, reach, categories } => {
                 let table = SessionTable { added: categories, kept: &session.categories, dim };
-                for (i, cell) in cells.iter().enumerate() {
-                    for (j, (c, _)) in cell.coverage.iter().enumerate() {
-                        if table.get(*c).is_none() {
-                            return Err(invalid(format!("{field}.cells[{i}].coverage[{j}].category"), format!("{} has no vector in this session: send it once in {field}.categories", c.name())));
-                        }
+                semantic_map_with(cells, reach, &table).map(Cow::Owned).map_err(|e| {
+                    // The table fails only on a category without a vector: name where it is.
+                    let missing = cells.iter().enumerate().flat_map(|(i, cell)| cell.coverage.iter().enumerate().map(move |(j, (c, _))| (i, j, *c))).find(|(.., c)| table.get(*c).is_none());
+                    match missing {
+                        Some((i, j, c)) => invalid(format!("{field}.cells[{i}].coverage[{j}].category"), format!("{} has no vector in this session: send it once in {field}.categories", c.name())),
+                        None => internal(e),
                     }
-                }
-                semantic_map_with(cells, reach, &table).map(Cow::Owned).map_err(internal)
+                })
             }
         }
     }

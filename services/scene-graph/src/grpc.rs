@@ -231,7 +231,7 @@ pub fn subgraph_from_wire(w: pb::SubgraphResponse, field: &str) -> Result<Subgra
             return Err(ServiceError::invalid(f("node"), "position, embedding, relevance and score must be finite"));
         }
         if n.label.len() > 1024 || n.summary.len() > MAX_SUMMARY_BYTES {
-            return Err(ServiceError::invalid(f("node.label"), "label over 1024 or summary over 256 bytes"));
+            return Err(ServiceError::invalid(f("node.label"), format!("label over 1024 or summary over {MAX_SUMMARY_BYTES} bytes")));
         }
         let category = if n.category.is_empty() { None } else { Some(n.category.parse::<Category>().map_err(|_| ServiceError::invalid(f("node.category"), format!("unknown category {:?}", n.category)))?) };
         let node = Node {
