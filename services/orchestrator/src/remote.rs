@@ -3,7 +3,7 @@
 //! [`RemotePolicy`] drives a policy server's sessions, and [`RemoteGraph`] builds an
 //! episode's graph on a scene-graph server. Every call has a deadline.
 
-use std::collections::HashSet;
+use std::collections::{HashMap, HashSet};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -170,16 +170,37 @@ impl RemotePolicy {
     /// [`RemotePolicy::act`] with F_v sent as the cells it is built from (2.0 kB at the
     /// median of a step, against 76 kB dense): each category's vector (from `table`)
     /// goes once per session, and counts as sent once a step that carried it succeeds.
+    /// An object node whose f is, bit for bit, its category's vector in `table` goes as
+    /// its category and position.
     pub async fn act_cells(&mut self, cells: &[CellStats], reach: &[f32], table: &dyn CategoryTable, graph: &GraphInput, waypoint: &WaypointInput, memory: Memory, sample: bool) -> Result<(usize, Vec<f32>), ServiceError> {
         self.open().await?;
         let mut added: Vec<(Category, Arc<[f32]>, f32)> = Vec::new();
+        let add = |c: Category, added: &mut Vec<(Category, Arc<[f32]>, f32)>| -> Result<Arc<[f32]>, ServiceError> {
+            if let Some((_, e, _)) = added.iter().find(|(k, ..)| *k == c) {
+                return Ok(e.clone());
+            }
+            let (e, r) = table.entry(c).map_err(|e| ServiceError::Internal(e.to_string()))?;
+            if !self.sent.contains(&c) {
+                added.push((c, e.clone(), r));
+            }
+            Ok(e)
+        };
         for &(c, _) in cells.iter().flat_map(|cell| &cell.coverage) {
-            if !self.sent.contains(&c) && !added.iter().any(|(k, ..)| *k == c) {
-                let (e, r) = table.entry(c).map_err(|e| ServiceError::Internal(e.to_string()))?;
-                added.push((c, e, r));
+            if !self.sent.contains(&c) {
+                add(c, &mut added)?;
             }
         }
-        let out = self.act(policy::grpc::input_to_wire_cells(cells, reach, &added, graph, waypoint, memory), sample).await?;
+        let mut by_category = vec![false; graph.nodes.len()];
+        for ((node, known), by) in graph.nodes.iter().zip(&graph.objects).zip(&mut by_category) {
+            if let Some((c, _)) = known {
+                let e = table.entry(*c).map_err(|e| ServiceError::Internal(e.to_string()))?;
+                if node.x.len() >= e.0.len() && e.0.iter().zip(&node.x).all(|(a, b)| a.to_bits() == b.to_bits()) {
+                    add(*c, &mut added)?;
+                    *by = true;
+                }
+            }
+        }
+        let out = self.act(policy::grpc::input_to_wire_cells(cells, reach, &added, graph, &by_category, waypoint, memory), sample).await?;
         self.sent.extend(added.iter().map(|(c, ..)| *c));
         Ok(out)
     }
@@ -232,7 +253,7 @@ impl GraphServer {
         let mut client = self.client.clone().expect("connected");
         let request = sim::grpc::traced(gpb::CreateGraphRequest { episode_id: domain::trace::current().map(|t| t.to_string()).unwrap_or_default(), noise: name.into(), seed }, self.deadline);
         let id = self.call(client.create_graph(request)).await?.graph_id;
-        Ok(RemoteGraph { server: GraphServer { client: Some(client), ..self.clone() }, id, summaries: Vec::new(), closed: false })
+        Ok(RemoteGraph { server: GraphServer { client: Some(client), ..self.clone() }, id, summaries: Vec::new(), vectors: HashMap::new(), closed: false })
     }
 }
 
@@ -242,6 +263,9 @@ pub struct RemoteGraph {
     server: GraphServer,
     id: u64,
     summaries: Vec<(u64, String)>,
+    /// The category vectors this graph's replies have brought (`Node.category_embedding`):
+    /// its objects of these categories come without their embedding.
+    vectors: HashMap<Category, Vec<f32>>,
     closed: bool,
 }
 
@@ -266,10 +290,27 @@ impl RemoteGraph {
         // A summary of a node the graph has since merged away is skipped, as in process.
         let summaries = std::mem::take(&mut self.summaries).into_iter().map(|(node_id, summary)| gpb::NodeSummary { node_id, summary }).collect();
         let observation = gpb::integrate_request::Input::Observation(sim::grpc::features_to_wire(features));
-        let request = gpb::IntegrateRequest { graph_id: self.id, pose: Some(sim::grpc::pose_to_wire(*pose)), input: Some(observation), instruction: instruction.into(), top_k: 0, summaries };
+        let known_categories = self.vectors.keys().map(|c| c.name().to_string()).collect();
+        let request = gpb::IntegrateRequest { graph_id: self.id, pose: Some(sim::grpc::pose_to_wire(*pose)), input: Some(observation), instruction: instruction.into(), top_k: 0, summaries, known_categories };
         let reply = self.server.call(c.integrate(self.req(request))).await?;
-        let wire = reply.subgraph.ok_or_else(|| ServiceError::invalid("subgraph", format!("the scene graph at {} sent no subgraph with the integration", self.server.addr)))?;
+        let mut wire = reply.subgraph.ok_or_else(|| ServiceError::invalid("subgraph", format!("the scene graph at {} sent no subgraph with the integration", self.server.addr)))?;
+        // Fill in the vectors left out, and note the ones to keep once the reply checks.
+        let mut learned = Vec::new();
+        for (i, n) in wire.nodes.iter_mut().enumerate().filter_map(|(i, sn)| Some((i, sn.node.as_mut()?))) {
+            if !n.category_embedding {
+                continue;
+            }
+            let c = n.category.parse::<Category>().map_err(|_| ServiceError::invalid(format!("subgraph.nodes[{i}].node.category"), format!("unknown category {:?}", n.category)))?;
+            match (n.embedding.is_empty(), self.vectors.get(&c)) {
+                (true, Some(v)) => n.embedding = v.clone(),
+                (true, None) => return Err(ServiceError::invalid(format!("subgraph.nodes[{i}].node.embedding"), format!("the scene graph at {} left out {}'s vector, which this graph's replies never brought", self.server.addr, c.name()))),
+                (false, _) => learned.push((i, c)),
+            }
+        }
         let mut sub = scenegraph::grpc::subgraph_from_wire(wire, "subgraph")?;
+        for (i, c) in learned {
+            self.vectors.entry(c).or_insert_with(|| sub.nodes[i].node.embedding.clone());
+        }
         sub.instruction = instruction.to_string();
         Ok(sub)
     }

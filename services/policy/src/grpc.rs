@@ -140,10 +140,21 @@ pub fn input_from_wire(prefix: &str, w: Option<pb::PolicyInput>, net: &Policy) -
         return Err(invalid(format!("{prefix}input.nodes"), format!("{} nodes, at most {MAX_NODES}", w.nodes.len())));
     }
     let mut nodes = Vec::with_capacity(w.nodes.len());
+    let mut refs = Vec::new();
     for (i, n) in w.nodes.into_iter().enumerate() {
         let f = format!("{prefix}input.nodes[{i}]");
-        finite(&format!("{f}.x"), &n.x, c.node_dim())?;
-        nodes.push(GraphNode { level: level_from_wire(&format!("{f}.level"), n.level)?, x: n.x });
+        let level = level_from_wire(&format!("{f}.level"), n.level)?;
+        if n.category.is_empty() {
+            finite(&format!("{f}.x"), &n.x, c.node_dim())?;
+        } else {
+            if !n.x.is_empty() {
+                return Err(invalid(format!("{f}.x"), "send x or category and position, not both"));
+            }
+            let category = n.category.parse::<Category>().map_err(|_| invalid(format!("{f}.category"), format!("unknown category {:?}", n.category)))?;
+            finite(&format!("{f}.position"), &n.position, 3)?;
+            refs.push((i, category, [n.position[0], n.position[1], n.position[2]]));
+        }
+        nodes.push(GraphNode { level, x: n.x });
     }
     let mut edges = Vec::with_capacity(w.edges.len());
     for (i, e) in w.edges.into_iter().enumerate() {
@@ -169,7 +180,41 @@ pub fn input_from_wire(prefix: &str, w: Option<pb::PolicyInput>, net: &Policy) -
         }
         map.0.copy_from_slice(&w.ego_map);
     }
-    Ok((visual, GraphInput { nodes, edges }, WaypointInput { x: w.waypoint }, Memory { last, map }))
+    let graph = WireGraph { field: format!("{prefix}input.nodes"), graph: GraphInput { nodes, edges, objects: Vec::new() }, refs };
+    Ok((visual, graph, WaypointInput { x: w.waypoint }, Memory { last, map }))
+}
+
+/// The graph as a request carries it: nodes sent by category have no x until the
+/// session's vectors fill it in ([`WireGraph::resolve`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct WireGraph {
+    /// Names the nodes in errors.
+    pub field: String,
+    pub graph: GraphInput,
+    /// The nodes sent by category: index, category, egocentric position.
+    pub refs: Vec<(usize, Category, [f32; 3])>,
+}
+
+impl From<GraphInput> for WireGraph {
+    fn from(graph: GraphInput) -> Self {
+        WireGraph { field: "input.nodes".into(), graph, refs: Vec::new() }
+    }
+}
+
+impl WireGraph {
+    /// The graph with every node's x, `[f; ψ(p)]` with f from `table` for the nodes sent
+    /// by category.
+    fn resolve<'a>(&'a self, table: &SessionTable<'_>) -> Result<Cow<'a, GraphInput>, Status> {
+        if self.refs.is_empty() {
+            return Ok(Cow::Borrowed(&self.graph));
+        }
+        let mut graph = self.graph.clone();
+        for &(i, c, p) in &self.refs {
+            let (e, _) = table.get(c).ok_or_else(|| invalid(format!("{}[{i}].category", self.field), format!("{} has no vector in this session: send it once in input.cells.categories", c.name())))?;
+            graph.nodes[i].x = crate::input::node_input(&e, p);
+        }
+        Ok(Cow::Owned(graph))
+    }
 }
 
 /// F_v as a request carries it.
@@ -208,13 +253,13 @@ impl CategoryTable for SessionTable<'_> {
 }
 
 impl Visual {
-    /// F_v, built with `session`'s vectors where it comes as cells.
-    fn resolve<'a>(&'a self, session: &Session, dim: usize) -> Result<Cow<'a, [f32]>, Status> {
+    /// F_v, built with the step's and the session's vectors (`table`) where it comes as
+    /// cells.
+    fn resolve<'a>(&'a self, table: &SessionTable<'_>) -> Result<Cow<'a, [f32]>, Status> {
         match self {
             Visual::Dense(v) => Ok(Cow::Borrowed(v)),
-            Visual::Cells { field, cells, reach, categories } => {
-                let table = SessionTable { added: categories, kept: &session.categories, dim };
-                semantic_map_with(cells, reach, &table).map(Cow::Owned).map_err(|e| {
+            Visual::Cells { field, cells, reach, .. } => {
+                semantic_map_with(cells, reach, table).map(Cow::Owned).map_err(|e| {
                     // The table fails only on a category without a vector: name where it is.
                     let missing = cells.iter().enumerate().flat_map(|(i, cell)| cell.coverage.iter().enumerate().map(move |(j, (c, _))| (i, j, *c))).find(|(.., c)| table.get(*c).is_none());
                     match missing {
@@ -263,7 +308,7 @@ fn cells_from_wire(field: &str, w: pb::VisualCells, embed_dim: usize) -> Result<
 }
 
 /// One request's validated inputs, owned: F_v, the graph, the waypoint, the memory.
-pub type WireInput = (Visual, GraphInput, WaypointInput, Memory);
+pub type WireInput = (Visual, WireGraph, WaypointInput, Memory);
 
 fn internal(e: impl std::fmt::Display) -> Status {
     Status::internal(format!("policy step failed: {e}"))
@@ -298,11 +343,28 @@ fn act_batch(
             }
         }
     }
-    let visuals = reqs.iter().zip(&taken).map(|((_, _, (v, ..)), (_, sess))| v.resolve(sess, net.config.embed_dim)).collect::<Result<Vec<_>, Status>>();
-    let outs = visuals.and_then(|visuals| {
-        let inputs: Vec<StepInput<'_>> = reqs.iter().zip(&visuals).map(|((_, _, (_, g, w, l)), v)| (v.as_ref(), g, w, *l)).collect();
+    let resolved = reqs
+        .iter()
+        .zip(&taken)
+        .map(|((_, _, (v, g, ..)), (_, sess))| {
+            let table = SessionTable { added: v.added(), kept: &sess.categories, dim: net.config.embed_dim };
+            Ok((v.resolve(&table)?, g.resolve(&table)?))
+        })
+        .collect::<Result<Vec<_>, Status>>();
+    let outs = resolved.and_then(|resolved| {
+        let inputs: Vec<StepInput<'_>> = reqs.iter().zip(&resolved).map(|((_, _, (_, _, w, l)), (v, g))| (v.as_ref(), g.as_ref(), w, *l)).collect();
         let states: Vec<&Recurrent> = taken.iter().map(|(_, s)| &s.state).collect();
         net.step_batch(&inputs, &states).map_err(internal)
+    });
+    // Every answer is read before a session is touched, so a failure loses none.
+    let outs = outs.and_then(|outs| {
+        outs.into_iter()
+            .map(|out| {
+                let probs = crate::model::probabilities(&out.logits).map_err(internal)?;
+                let value = out.value.flatten_all().and_then(|v| v.to_vec1::<f32>()).map_err(internal)?[0];
+                Ok((out, probs, value))
+            })
+            .collect::<Result<Vec<_>, Status>>()
     });
     let mut s = sessions.lock().expect("sessions lock");
     let outs = match outs {
@@ -315,9 +377,7 @@ fn act_batch(
         }
     };
     let mut responses = Vec::with_capacity(outs.len());
-    for ((id, mut sess), (out, (_, sample, (visual, ..)))) in taken.into_iter().zip(outs.into_iter().zip(reqs.iter())) {
-        let probs = crate::model::probabilities(&out.logits).map_err(internal)?;
-        let value = out.value.flatten_all().and_then(|v| v.to_vec1::<f32>()).map_err(internal)?[0];
+    for ((id, mut sess), ((out, probs, value), (_, sample, (visual, ..)))) in taken.into_iter().zip(outs.into_iter().zip(reqs.iter())) {
         let action = crate::stop::pick(&probs, sample.then(|| sess.rng.random()));
         sess.state = out.state;
         sess.last_used = Instant::now();
@@ -494,7 +554,7 @@ pub fn input_to_wire(visual: &[f32], graph: &GraphInput, waypoint: &WaypointInpu
     let last = memory.last;
     pb::PolicyInput {
         visual: visual.to_vec(),
-        nodes: graph.nodes.iter().map(|n| pb::GraphNode { level: level_to_wire(n.level), x: n.x.clone() }).collect(),
+        nodes: graph.nodes.iter().map(|n| pb::GraphNode { level: level_to_wire(n.level), x: n.x.clone(), ..Default::default() }).collect(),
         edges: graph.edges.iter().map(|&(f, t, r)| pb::GraphEdge { from: f as u32, to: t as u32, relation: relation_to_wire(r) }).collect(),
         waypoint: waypoint.x.clone(),
         last: last.action.map(|a| pb::LastAction { action: a as u32, no_effect: last.no_effect }),
@@ -504,14 +564,23 @@ pub fn input_to_wire(visual: &[f32], graph: &GraphInput, waypoint: &WaypointInpu
 }
 
 /// The policy's inputs as the wire carries them, with F_v as its cells: `categories`
-/// are the vectors the session has not been sent yet ([`pb::VisualCells`]).
-pub fn input_to_wire_cells(cells: &[CellStats], reach: &[f32], categories: &[(Category, Arc<[f32]>, f32)], graph: &GraphInput, waypoint: &WaypointInput, memory: Memory) -> pb::PolicyInput {
+/// are the vectors the session has not been sent yet ([`pb::VisualCells`]). Node `i`
+/// goes by category where `by_category[i]` is set and `graph.objects[i]` known: the
+/// caller vouches that the node's f is that category's vector, sent to the session
+/// before or in `categories`.
+pub fn input_to_wire_cells(cells: &[CellStats], reach: &[f32], categories: &[(Category, Arc<[f32]>, f32)], graph: &GraphInput, by_category: &[bool], waypoint: &WaypointInput, memory: Memory) -> pb::PolicyInput {
     let cells = pb::VisualCells {
         cells: cells.iter().map(sim::grpc::cell_to_wire).collect(),
         reach: reach.to_vec(),
         categories: categories.iter().map(|(c, e, r)| pb::CategoryVector { category: c.name().to_string(), embedding: e.to_vec(), relevance: *r }).collect(),
     };
-    pb::PolicyInput { cells: Some(cells), ..input_to_wire(&[], graph, waypoint, memory) }
+    let mut input = input_to_wire(&[], graph, waypoint, memory);
+    for (i, node) in input.nodes.iter_mut().enumerate() {
+        if let (Some(true), Some(Some((c, p)))) = (by_category.get(i), graph.objects.get(i)) {
+            *node = pb::GraphNode { level: node.level, x: Vec::new(), category: c.name().to_string(), position: p.to_vec() };
+        }
+    }
+    pb::PolicyInput { cells: Some(cells), ..input }
 }
 
 #[cfg(test)]
@@ -530,8 +599,9 @@ mod tests {
         let graph = GraphInput {
             nodes: (0..nodes).map(|i| GraphNode { level: levels[i % 3], x: wave(c.node_dim(), seed + i as f32) }).collect(),
             edges: (1..nodes).map(|i| (i, i - 1, Relation::Near)).collect(),
+            objects: Vec::new(),
         };
-        (Visual::Dense(wave(CELLS * c.visual_dim(), seed)), graph, WaypointInput { x: wave(c.node_dim(), seed + 0.5) }, Memory { last: LastAction { action: Some(seed as usize % 6), no_effect: false }, map: EgoMap::default() })
+        (Visual::Dense(wave(CELLS * c.visual_dim(), seed)), graph.into(), WaypointInput { x: wave(c.node_dim(), seed + 0.5) }, Memory { last: LastAction { action: Some(seed as usize % 6), no_effect: false }, map: EgoMap::default() })
     }
 
     fn sessions(net: &Policy, ids: &[u64]) -> Mutex<HashMap<u64, Session>> {
@@ -591,7 +661,7 @@ mod tests {
         let (net, _vm) = fresh(c.clone(), &Device::Cpu, 0).unwrap();
         let (_, g, w, mut memory) = input(&c, 0.5, 3);
         memory.map.0[7] = 0b1001_1011;
-        let wire = input_to_wire(&wave(CELLS * c.visual_dim(), 0.5), &g, &w, memory);
+        let wire = input_to_wire(&wave(CELLS * c.visual_dim(), 0.5), &g.graph, &w, memory);
         assert_eq!(wire.ego_map.len(), EGO_CELLS);
         assert_eq!(input_from_wire("", Some(wire.clone()), &net).unwrap().3, memory, "the memory round-trips");
         for len in [0, EGO_CELLS - 1, EGO_CELLS + 1] {

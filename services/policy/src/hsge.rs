@@ -424,7 +424,7 @@ mod tests {
                     let nodes = (0..real).map(|_| crate::GraphNode { level: Level::Object, x: vec![] }).collect();
                     let rel = [Relation::Near, Relation::ChildOf, Relation::ParentOf];
                     let edges = (0..rng.random_range(0..4 * real)).map(|_| (rng.random_range(0..real), rng.random_range(0..real), rel[rng.random_range(0..3)])).collect();
-                    GraphInput { nodes, edges }
+                    GraphInput { nodes, edges, objects: Vec::new() }
                 })
                 .collect();
             let adj: Vec<f32> = graphs.iter().flat_map(|g| adjacency_rows(g, n)).collect();

@@ -62,9 +62,15 @@ pub struct GraphNode {
 pub struct GraphInput {
     pub nodes: Vec<GraphNode>,
     pub edges: Vec<(usize, usize, Relation)>,
+    /// Per node, where known: an object's category and its egocentric position, so that
+    /// a transport can send the node as these two when its f is its category's vector
+    /// ([`crate::grpc::input_to_wire_cells`]). Empty, or one per node; the network does
+    /// not read it.
+    pub objects: Vec<Option<(Category, [f32; 3])>>,
 }
 
-fn node_input(f: &[f32], p_ego: [f32; 3]) -> Vec<f32> {
+/// `[f; ψ(p_ego)]`.
+pub fn node_input(f: &[f32], p_ego: [f32; 3]) -> Vec<f32> {
     let mut x = f.to_vec();
     x.extend_from_slice(&position_code(p_ego));
     x
@@ -74,16 +80,18 @@ impl GraphInput {
     /// The subgraph seen from `pose`. Nodes whose embedding width is not `dim` are skipped.
     pub fn from_subgraph(sub: &Subgraph, pose: &Pose, dim: usize) -> Self {
         let mut index = std::collections::BTreeMap::new();
-        let mut nodes = Vec::new();
+        let (mut nodes, mut objects) = (Vec::new(), Vec::new());
         for n in &sub.nodes {
             if n.node.embedding.len() != dim {
                 continue;
             }
             index.insert(n.node.id, nodes.len());
-            nodes.push(GraphNode { level: n.node.level, x: node_input(&n.node.embedding, egocentric(pose, n.node.position)) });
+            let ego = egocentric(pose, n.node.position);
+            nodes.push(GraphNode { level: n.node.level, x: node_input(&n.node.embedding, ego) });
+            objects.push(n.node.category.filter(|_| n.node.level == Level::Object).map(|c| (c, ego)));
         }
         let edges = sub.edges.iter().filter_map(|e| Some((*index.get(&e.from)?, *index.get(&e.to)?, e.relation))).collect();
-        GraphInput { nodes, edges }
+        GraphInput { nodes, edges, objects }
     }
 }
 

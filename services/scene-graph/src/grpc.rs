@@ -44,6 +44,7 @@ pub fn node_to_wire(n: &Node, min_obs: u32) -> pb::Node {
         category: n.category.map(|c| c.name().to_string()).unwrap_or_default(),
         observations: n.observations,
         confirmed: n.is_confirmed(min_obs),
+        category_embedding: false,
     }
 }
 
@@ -107,6 +108,25 @@ impl SceneGraphGrpc {
     pub fn new(inner: Arc<GraphService>, min_obs: u32) -> Self {
         SceneGraphGrpc { inner, min_obs }
     }
+
+    /// Marks the objects whose embedding is, bit for bit, their category's vector, and
+    /// leaves out the embeddings of those whose category the client holds (`known`).
+    fn by_category<'a>(&self, nodes: impl Iterator<Item = &'a mut pb::Node>, known: &[Category]) -> crate::Result<()> {
+        for n in nodes {
+            let Ok(c) = n.category.parse::<Category>() else { continue };
+            if n.level != pb::Level::Object as i32 {
+                continue;
+            }
+            let e = self.inner.embedder().embed(c.name())?;
+            if e.len() == n.embedding.len() && e.iter().zip(&n.embedding).all(|(a, b)| a.to_bits() == b.to_bits()) {
+                n.category_embedding = true;
+                if known.contains(&c) {
+                    n.embedding = Vec::new();
+                }
+            }
+        }
+        Ok(())
+    }
 }
 
 #[tonic::async_trait]
@@ -143,6 +163,10 @@ impl SceneGraphRpc for SceneGraphGrpc {
             }
             None => return Err(invalid("input", "set observation or detections")),
         };
+        if r.known_categories.len() > Category::ALL.len() {
+            return Err(invalid("known_categories", format!("{} categories, there are {}", r.known_categories.len(), Category::ALL.len())));
+        }
+        let known = r.known_categories.iter().enumerate().map(|(i, c)| c.parse::<Category>().map_err(|_| invalid(format!("known_categories[{i}]"), format!("unknown category {c:?}")))).collect::<Result<Vec<_>, _>>()?;
         let summaries: Vec<(u64, &str)> = r.summaries.iter().map(|s| (s.node_id, s.summary.as_str())).collect();
         let summaries_recorded = self.inner.record_summaries(r.graph_id, &summaries).map_err(status)?;
         let report = match &input {
@@ -150,7 +174,14 @@ impl SceneGraphRpc for SceneGraphGrpc {
             Input::Detections(dets, scan) => self.inner.integrate_detections(r.graph_id, &pose, dets, scan),
         }
         .map_err(status)?;
-        let subgraph = if r.instruction.is_empty() { None } else { Some(subgraph_to_wire(&self.inner.subgraph(r.graph_id, &r.instruction, &cfg).map_err(status)?, self.min_obs)) };
+        let subgraph = match r.instruction.is_empty() {
+            true => None,
+            false => {
+                let mut wire = subgraph_to_wire(&self.inner.subgraph(r.graph_id, &r.instruction, &cfg).map_err(status)?, self.min_obs);
+                self.by_category(wire.nodes.iter_mut().filter_map(|sn| sn.node.as_mut()), &known).map_err(status)?;
+                Some(wire)
+            }
+        };
         Ok(Response::new(pb::IntegrateResponse { revision: report.revision, created: report.created, updated: report.updated, subgraph, summaries_recorded }))
     }
 
@@ -158,12 +189,14 @@ impl SceneGraphRpc for SceneGraphGrpc {
         let r = r.into_inner();
         let cfg = subgraph_config(&r.instruction, r.top_k)?;
         let sub = self.inner.subgraph(r.graph_id, &r.instruction, &cfg).map_err(status)?;
-        Ok(Response::new(subgraph_to_wire(&sub, self.min_obs)))
+        let mut wire = subgraph_to_wire(&sub, self.min_obs);
+        self.by_category(wire.nodes.iter_mut().filter_map(|sn| sn.node.as_mut()), &[]).map_err(status)?;
+        Ok(Response::new(wire))
     }
 
     async fn snapshot(&self, r: Request<pb::SnapshotRequest>) -> Result<Response<pb::SnapshotResponse>, Status> {
         let min = self.min_obs;
-        let graph = self
+        let mut graph = self
             .inner
             .with_graph(r.into_inner().graph_id, |g| pb::Graph {
                 revision: g.revision(),
@@ -171,6 +204,7 @@ impl SceneGraphRpc for SceneGraphGrpc {
                 edges: g.edges().iter().map(edge_to_wire).collect(),
             })
             .map_err(status)?;
+        self.by_category(graph.nodes.iter_mut(), &[]).map_err(status)?;
         Ok(Response::new(pb::SnapshotResponse { graph: Some(graph) }))
     }
 

@@ -62,6 +62,11 @@ impl GraphService {
     }
 
     /// Graphs held now.
+    /// The text encoder every graph of the service embeds with.
+    pub fn embedder(&self) -> &Arc<dyn Embedder> {
+        &self.embedder
+    }
+
     pub fn len(&self) -> usize {
         self.graphs.lock().expect("graphs lock").len()
     }

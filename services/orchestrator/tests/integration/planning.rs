@@ -28,11 +28,16 @@ fn setup() -> Setup {
 }
 
 async fn run(s: &Setup, timing: Timing, n: usize) -> (Vec<u32>, Vec<Trace>) {
+    let (metrics, traces) = run_metrics(s, timing, n).await;
+    (metrics.iter().map(|m| m.steps).collect(), traces)
+}
+
+async fn run_metrics(s: &Setup, timing: Timing, n: usize) -> (Vec<orchestrator::EpisodeMetrics>, Vec<Trace>) {
     let eps = stratified_subset(&load_episodes(s.sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), n);
     let mut agent = SageNavAgent::new(s.net.clone(), s.enc.clone(), s.planner.clone(), timing, Default::default(), scenegraph::NoiseConfig::default_level(), false, DEFAULT_SEED);
     let r = evaluate(&s.sim, &mut agent, &eps, options(Benchmark::Ithor), |_, _| {}).await.unwrap();
     assert_eq!(r.metrics.len(), n, "every episode finished");
-    (r.metrics.iter().map(|m| m.steps).collect(), r.traces.into_iter().map(Option::unwrap).collect())
+    (r.metrics, r.traces.into_iter().map(Option::unwrap).collect())
 }
 
 #[tokio::test]
@@ -137,7 +142,7 @@ async fn the_first_observation_is_made_before_the_first_step_and_used_by_it() {
 async fn over_grpc_the_agent_acts_exactly_as_in_process() {
     use orchestrator::remote::{GraphServer, RemotePlanner, RemotePolicy};
     let s = setup();
-    let (local_steps, local) = run(&s, Timing::Steps(2), 2).await;
+    let (local_metrics, local) = run_metrics(&s, Timing::Steps(2), 2).await;
     let bind = || async { tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap() };
     let (ls, lp, lq, lg) = (bind().await, bind().await, bind().await, bind().await);
     let [sim_addr, planner_addr, policy_addr, graph_addr] = [&ls, &lp, &lq, &lg].map(|l| format!("http://{}", l.local_addr().unwrap()));
@@ -161,8 +166,7 @@ async fn over_grpc_the_agent_acts_exactly_as_in_process() {
     )
     .with_graph_server(GraphServer::new(&graph_addr, Duration::from_secs(30)));
     let r = evaluate(&remote_sim, &mut agent, &eps, options(Benchmark::Ithor), |_, _| {}).await.unwrap();
-    let steps: Vec<u32> = r.metrics.iter().map(|m| m.steps).collect();
-    assert_eq!(steps, local_steps, "the same episodes, step for step");
+    assert_eq!(r.metrics, local_metrics, "the same episodes: steps, path, distance to success");
     assert!(graphs.with_graph(1, |g| g.nodes().count()).is_err() && graphs.with_graph(2, |g| g.nodes().count()).is_err(), "each episode's graph is dropped when it ends");
     assert_eq!(graphs.create(scenegraph::NoiseConfig::off(), 0), 3, "the server made one graph per episode, so the agent built them there");
     let remote: Vec<Trace> = r.traces.into_iter().map(Option::unwrap).collect();

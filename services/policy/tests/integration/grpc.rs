@@ -21,7 +21,7 @@ fn input(c: &policy::PolicyConfig, seed: f32) -> pb::PolicyInput {
     let g = graph(c, seed);
     pb::PolicyInput {
         visual: pattern(policy::CELLS * c.visual_dim(), seed),
-        nodes: g.nodes.iter().map(|n| pb::GraphNode { level: n.level as i32 + 1, x: n.x.clone() }).collect(),
+        nodes: g.nodes.iter().map(|n| pb::GraphNode { level: n.level as i32 + 1, x: n.x.clone(), ..Default::default() }).collect(),
         edges: g.edges.iter().map(|&(f, t, r)| pb::GraphEdge { from: f as u32, to: t as u32, relation: r.index() as i32 + 1 }).collect(),
         waypoint: pattern(c.node_dim(), seed + 3.0),
         last: Some(pb::LastAction { action: (seed as u32) % 6, no_effect: seed as u32 % 2 == 0 }),
@@ -83,7 +83,7 @@ async fn cells_give_the_clients_f_v_bit_for_bit_and_each_vector_goes_once_per_se
         let names: Vec<&str> = added.iter().map(|(cat, ..)| cat.name()).collect();
         assert_eq!(names, [&["Wall", "Floor", "Microwave"][..], &[], &["Toaster"]][k], "step {k}");
         sent.extend(added.iter().map(|(cat, ..)| *cat));
-        let wire = pb::PolicyInput { visual: Vec::new(), cells: policy::grpc::input_to_wire_cells(step, &reach, &added, &graph(&c, 0.0), &WaypointInput { x: Vec::new() }, Memory::default()).cells, ..base.clone() };
+        let wire = pb::PolicyInput { visual: Vec::new(), cells: policy::grpc::input_to_wire_cells(step, &reach, &added, &graph(&c, 0.0), &[], &WaypointInput { x: Vec::new() }, Memory::default()).cells, ..base.clone() };
         let compact = client.act(pb::ActRequest { session_id: cells_session, input: Some(wire), sample: false }).await.unwrap().into_inner();
         assert_eq!((compact.probabilities, compact.value), (dense.probabilities, dense.value), "step {k}: the server's F_v is not the client's");
     }
@@ -95,7 +95,7 @@ async fn cells_give_the_clients_f_v_bit_for_bit_and_each_vector_goes_once_per_se
     let floor = policy::CategoryTable::entry(&table, Category::Floor).unwrap();
     let with_vectors = |vs: &[(Category, (Arc<[f32]>, f32))]| {
         let added: Vec<_> = vs.iter().map(|(cat, (e, r))| (*cat, e.clone(), *r)).collect();
-        let cells = policy::grpc::input_to_wire_cells(&step, &reach, &added, &graph(&c, 0.0), &WaypointInput { x: Vec::new() }, Memory::default()).cells;
+        let cells = policy::grpc::input_to_wire_cells(&step, &reach, &added, &graph(&c, 0.0), &[], &WaypointInput { x: Vec::new() }, Memory::default()).cells;
         pb::ActRequest { session_id: fresh, input: Some(pb::PolicyInput { visual: Vec::new(), cells, ..base.clone() }), sample: false }
     };
     let e = client.act(with_vectors(&[(Category::Wall, wall.clone()), (Category::Floor, floor.clone())])).await.unwrap_err();
@@ -103,6 +103,53 @@ async fn cells_give_the_clients_f_v_bit_for_bit_and_each_vector_goes_once_per_se
     assert!(e.message().contains("input.cells.cells[0].coverage[2].category") && e.message().contains("Microwave has no vector"), "{}", e.message());
     let e = client.act(with_vectors(&[(Category::Floor, floor.clone()), (Category::Microwave, policy::CategoryTable::entry(&table, Category::Microwave).unwrap())])).await.unwrap_err();
     assert!(e.message().contains("input.cells.cells[0].coverage[0].category") && e.message().contains("Wall has no vector"), "{}", e.message());
+}
+
+/// Object nodes sent as their category and position give the server the x the client
+/// built, bit for bit; groups and rooms still go whole. A node's vector may come with the
+/// step (a toaster seen only in the graph) or from an earlier one.
+#[tokio::test]
+async fn object_nodes_sent_by_category_give_the_clients_x_bit_for_bit() {
+    let (mut client, c, _stop) = start(Duration::from_secs(300)).await;
+    let words = Words(c.embed_dim);
+    let goal = words.embed("Microwave").unwrap();
+    let table = policy::GoalTable::new(&words, &goal);
+    let reach = vec![0.0; policy::CELLS];
+    let base = input(&c, 0.0);
+    let dense_session = client.open_session(pb::OpenSessionRequest {}).await.unwrap().into_inner().session_id;
+    let ref_session = client.open_session(pb::OpenSessionRequest {}).await.unwrap().into_inner().session_id;
+    let objects = [Category::Microwave, Category::Toaster, Category::Microwave];
+    let mut sent: Vec<Category> = Vec::new();
+    for k in 0..3 {
+        // The graph seen from a pose that moves: objects are [e_c; ψ(p)], the rest patterned.
+        let mut g = graph(&c, k as f32);
+        g.objects = vec![None; g.nodes.len()];
+        for (i, &cat) in objects.iter().enumerate() {
+            let p = [0.3 * i as f32 - 0.2 * k as f32, 0.9, 1.5 + 0.4 * k as f32];
+            let mut x = words.embed(cat.name()).unwrap().to_vec();
+            x.extend_from_slice(&policy::position_code(p));
+            g.nodes[i].x = x;
+            g.objects[i] = Some((cat, p));
+        }
+        let step = cells(k, &[Category::Microwave]);
+        let visual = policy::semantic_map(&step, &reach, &words, &goal).unwrap();
+        let dense = pb::PolicyInput { visual, ..policy::grpc::input_to_wire(&[], &g, &WaypointInput { x: base.waypoint.clone() }, Memory::default()) };
+        let dense = client.act(pb::ActRequest { session_id: dense_session, input: Some(dense), sample: false }).await.unwrap().into_inner();
+        let mut added: Vec<(Category, Arc<[f32]>, f32)> = Vec::new();
+        for cat in step.iter().flat_map(|cell| cell.coverage.iter().map(|(c, _)| *c)).chain(objects) {
+            if !sent.contains(&cat) && !added.iter().any(|(k, ..)| *k == cat) {
+                let (e, r) = policy::CategoryTable::entry(&table, cat).unwrap();
+                added.push((cat, e, r));
+            }
+        }
+        sent.extend(added.iter().map(|(cat, ..)| *cat));
+        let by_category = [true, true, true, false, false, false];
+        let wire = policy::grpc::input_to_wire_cells(&step, &reach, &added, &g, &by_category, &WaypointInput { x: base.waypoint.clone() }, Memory::default());
+        let sent_whole: Vec<bool> = wire.nodes.iter().map(|n| n.category.is_empty() && n.x.len() == c.node_dim()).collect();
+        assert_eq!(sent_whole, [false, false, false, true, true, true], "step {k}: only the groups and the room go whole");
+        let compact = client.act(pb::ActRequest { session_id: ref_session, input: Some(wire), sample: false }).await.unwrap().into_inner();
+        assert_eq!((compact.probabilities, compact.value), (dense.probabilities, dense.value), "step {k}: the server's graph is not the client's");
+    }
 }
 
 async fn start(idle: Duration) -> (PolicyClient<tonic::transport::Channel>, policy::PolicyConfig, tokio::sync::oneshot::Sender<()>) {
@@ -201,6 +248,19 @@ async fn bad_input_names_the_field_and_loses_no_session() {
         (with_cells(&|v| v.categories[0].relevance = f32::NAN), "input.cells.categories[0].relevance"),
         (with_cells(&|v| v.categories[0].category = "Wal".into()), "input.cells.categories[0].category"),
         (with_cells(&|v| v.categories.truncate(1)), "input.cells.cells[1].coverage[0].category"),
+    ]);
+    // A node sent by category, each field wrong in turn.
+    let by_category = |category: &str, x: usize, position: Vec<f32>| {
+        let mut r = with_cells(&|_| ());
+        r.input.as_mut().unwrap().nodes[1] = pb::GraphNode { level: 1, x: vec![0.5; x], category: category.into(), position };
+        r
+    };
+    let cases = cases.into_iter().chain([
+        (by_category("Unicorn", 0, vec![0.0; 3]), "input.nodes[1].category"),
+        (by_category("Wall", c.node_dim(), vec![0.0; 3]), "input.nodes[1].x"),
+        (by_category("Wall", 0, vec![0.0; 2]), "input.nodes[1].position"),
+        (by_category("Wall", 0, vec![0.0, f32::NAN, 0.0]), "input.nodes[1].position[1]"),
+        (by_category("Toaster", 0, vec![0.0; 3]), "input.nodes[1].category"),
     ]);
     for (req, field) in cases {
         let e = client.act(req).await.unwrap_err();

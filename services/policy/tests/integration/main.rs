@@ -33,7 +33,7 @@ pub(crate) fn graph(c: &PolicyConfig, seed: f32) -> GraphInput {
         (3, 5, Relation::ChildOf),
         (4, 5, Relation::ChildOf),
     ];
-    GraphInput { nodes, edges }
+    GraphInput { nodes, edges, objects: Vec::new() }
 }
 
 #[test]
@@ -338,6 +338,7 @@ fn rgcn_messages_on_a_four_node_graph_match_the_hand_computation() {
     let g = GraphInput {
         nodes: vec![node(Level::Object), node(Level::Object), node(Level::Object), node(Level::Group)],
         edges: vec![(0, 1, Relation::Near), (2, 1, Relation::Near), (1, 3, Relation::ChildOf), (3, 0, Relation::ParentOf), (2, 2, Relation::Near)],
+        objects: Vec::new(),
     };
     let h = t(&[1., 0., 0., 1., 1., 1., 2., 0.], (4, 2));
     let m: Vec<Vec<f32>> = layer.messages(&h, &adjacency(&g, &dev).unwrap()).unwrap().to_vec2().unwrap();

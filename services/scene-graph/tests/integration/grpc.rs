@@ -6,7 +6,7 @@ use std::sync::{Arc, OnceLock};
 
 use proto::scenegraph as pb;
 use proto::scenegraph::scene_graph_client::SceneGraphClient;
-use scenegraph::{GraphConfig, GraphService, TextEncoder};
+use scenegraph::{Embedder, GraphConfig, GraphService, TextEncoder};
 use tokio::sync::oneshot;
 
 fn encoder() -> Arc<TextEncoder> {
@@ -117,6 +117,47 @@ async fn observations_run_perception_on_the_server() {
     handle.await.unwrap();
 }
 
+/// Objects are marked as carrying their category's vector; once the client names the
+/// category known, they come without it, and filled in from the first reply they are the
+/// subgraph whole.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn objects_come_without_the_vector_the_client_holds() {
+    let (mut c, stop, handle) = start().await;
+    let id = c.create_graph(pb::CreateGraphRequest { episode_id: "e4".into(), noise: "off".into(), seed: 1 }).await.unwrap().into_inner().graph_id;
+    let step = |known: &[&str]| pb::IntegrateRequest {
+        graph_id: id,
+        pose: pose(),
+        input: batch(vec![det("Toaster", 1.0, 0.9, 2.0), det("Toaster", 3.0, 0.9, 1.0), det("Bed", 4.0, 0.5, 4.0)]),
+        instruction: "Toaster".into(),
+        known_categories: known.iter().map(|k| k.to_string()).collect(),
+        ..Default::default()
+    };
+    let nodes = |r: pb::IntegrateResponse| r.subgraph.unwrap().nodes.into_iter().map(|s| s.node.unwrap()).collect::<Vec<_>>();
+    // Seen once before, so that the objects are confirmed and in the subgraph.
+    c.integrate(pb::IntegrateRequest { instruction: String::new(), ..step(&[]) }).await.unwrap();
+    let first = nodes(c.integrate(step(&[])).await.unwrap().into_inner());
+    for n in &first {
+        let object = n.level == pb::Level::Object as i32;
+        assert_eq!(n.category_embedding, object, "{}: only objects carry their category's vector", n.label);
+        assert_eq!(n.embedding.len(), 384);
+        if object {
+            assert_eq!(n.embedding, encoder().embed(&n.category).unwrap().to_vec(), "{}", n.label);
+        }
+    }
+    assert_eq!(first.iter().filter(|n| n.category == "Toaster").count(), 2);
+    let toaster = first.iter().find(|n| n.category == "Toaster").unwrap().embedding.clone();
+    // The same observation again, the toaster's vector held: the toasters come without it.
+    let second = nodes(c.integrate(step(&["Toaster"])).await.unwrap().into_inner());
+    assert!(second.iter().filter(|n| n.category == "Toaster").all(|n| n.category_embedding && n.embedding.is_empty()));
+    assert!(second.iter().filter(|n| n.category != "Toaster").all(|n| n.embedding.len() == 384), "the bed, the groups and the room go whole");
+    let mut filled = second.clone();
+    filled.iter_mut().filter(|n| n.embedding.is_empty()).for_each(|n| n.embedding = toaster.clone());
+    let whole = c.subgraph(pb::SubgraphRequest { graph_id: id, instruction: "Toaster".into(), top_k: 0 }).await.unwrap().into_inner();
+    assert_eq!(filled, whole.nodes.into_iter().map(|s| s.node.unwrap()).collect::<Vec<_>>());
+    stop.send(()).unwrap();
+    handle.await.unwrap();
+}
+
 /// A plan's summaries ride with the next integration: recorded before it, as SetSummary
 /// records them, except those of an object or of a node that is gone.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -167,6 +208,7 @@ async fn bad_input_is_refused_naming_the_field_and_changes_nothing() {
         (pb::IntegrateRequest { graph_id: id, pose: pose(), input: None, ..Default::default() }, "`input`"),
         (pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Bed", 4.0, 0.5, 4.0)]), instruction: "x".repeat(513), ..Default::default() }, "`instruction`"),
         (pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Bed", 4.0, 0.5, 4.0)]), summaries: vec![summary(group, "a"), summary(group, &"x".repeat(257))], ..Default::default() }, "`summaries[1].summary`"),
+        (pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Bed", 4.0, 0.5, 4.0)]), known_categories: vec!["Toaster".into(), "Unicorn".into()], ..Default::default() }, "`known_categories[1]`"),
         // A valid summary does not make a bad integration half happen.
         (pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Hovercraft", 1.0, 0.9, 2.0)]), summaries: vec![summary(group, "counter")], ..Default::default() }, "`detections[0].category`"),
     ];
