@@ -1,7 +1,9 @@
 //! Records the git commit the binary was built from, for result provenance.
 
 fn main() {
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    // Read when the script runs (as in services/proto/build.rs): a compiled script shared
+    // by two checkouts would otherwise ask the other checkout's git.
+    let root = std::path::PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").expect("cargo sets CARGO_MANIFEST_DIR")).join("../..");
     // The index changes on every add and commit; the sources' mtimes say the tree moved.
     for f in [".git/HEAD", ".git/refs/heads", ".git/packed-refs", ".git/index", "services", "proto", "Cargo.toml", "Cargo.lock"] {
         let p = root.join(f);
