@@ -3,7 +3,7 @@
 //! [`RemotePolicy`] drives a policy server's sessions, and [`RemoteGraph`] builds an
 //! episode's graph on a scene-graph server. Every call has a deadline.
 
-use std::collections::{HashMap, HashSet};
+use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -90,20 +90,20 @@ pub struct RemotePolicy {
     deadline: Duration,
     client: Option<PolicyClient<Channel>>,
     session: Option<u64>,
-    /// The categories whose vectors the session has been sent ([`RemotePolicy::act_cells`]).
-    sent: HashSet<Category>,
+    /// The vectors the session has been sent, by category ([`RemotePolicy::act_cells`]).
+    sent: HashMap<Category, Arc<[f32]>>,
 }
 
 impl RemotePolicy {
     /// Connects on first use (in the runtime of the caller that first acts).
     pub fn new(addr: &str, deadline: Duration) -> RemotePolicy {
-        RemotePolicy { addr: addr.to_string(), replicas: None, deadline, client: None, session: None, sent: HashSet::new() }
+        RemotePolicy { addr: addr.to_string(), replicas: None, deadline, client: None, session: None, sent: HashMap::new() }
     }
 
     /// Picks its replica when it first acts, so that making an agent (to check a
     /// request, say) does not take a turn of the rotation.
     pub fn balanced(replicas: Arc<Replicas>, deadline: Duration) -> RemotePolicy {
-        RemotePolicy { addr: String::new(), replicas: Some(replicas), deadline, client: None, session: None, sent: HashSet::new() }
+        RemotePolicy { addr: String::new(), replicas: Some(replicas), deadline, client: None, session: None, sent: HashMap::new() }
     }
 
     fn req<T>(&self, msg: T) -> tonic::Request<T> {
@@ -174,34 +174,33 @@ impl RemotePolicy {
     /// its category and position.
     pub async fn act_cells(&mut self, cells: &[CellStats], reach: &[f32], table: &dyn CategoryTable, graph: &GraphInput, waypoint: &WaypointInput, memory: Memory, sample: bool) -> Result<(usize, Vec<f32>), ServiceError> {
         self.open().await?;
+        // The vectors this step sends: those of categories the session has not been sent.
         let mut added: Vec<(Category, Arc<[f32]>, f32)> = Vec::new();
-        let add = |c: Category, added: &mut Vec<(Category, Arc<[f32]>, f32)>| -> Result<Arc<[f32]>, ServiceError> {
-            if let Some((_, e, _)) = added.iter().find(|(k, ..)| *k == c) {
-                return Ok(e.clone());
-            }
-            let (e, r) = table.entry(c).map_err(|e| ServiceError::Internal(e.to_string()))?;
-            if !self.sent.contains(&c) {
-                added.push((c, e.clone(), r));
-            }
-            Ok(e)
-        };
+        let entry = |c: Category| table.entry(c).map_err(|e| ServiceError::Internal(e.to_string()));
         for &(c, _) in cells.iter().flat_map(|cell| &cell.coverage) {
-            if !self.sent.contains(&c) {
-                add(c, &mut added)?;
+            if !self.sent.contains_key(&c) && !added.iter().any(|(k, ..)| *k == c) {
+                let (e, r) = entry(c)?;
+                added.push((c, e, r));
             }
         }
         let mut by_category = vec![false; graph.nodes.len()];
         for ((node, known), by) in graph.nodes.iter().zip(&graph.objects).zip(&mut by_category) {
-            if let Some((c, _)) = known {
-                let e = table.entry(*c).map_err(|e| ServiceError::Internal(e.to_string()))?;
-                if node.x.len() >= e.0.len() && e.0.iter().zip(&node.x).all(|(a, b)| a.to_bits() == b.to_bits()) {
-                    add(*c, &mut added)?;
-                    *by = true;
+            let Some((c, _)) = known else { continue };
+            let same = |e: &[f32]| node.x.len() >= e.len() && e.iter().zip(&node.x).all(|(a, b)| a.to_bits() == b.to_bits());
+            *by = match (self.sent.get(c), added.iter().find(|(k, ..)| k == c)) {
+                (Some(e), _) | (None, Some((_, e, _))) => same(e),
+                (None, None) => {
+                    let (e, r) = entry(*c)?;
+                    let same = same(&e);
+                    if same {
+                        added.push((*c, e, r));
+                    }
+                    same
                 }
-            }
+            };
         }
         let out = self.act(policy::grpc::input_to_wire_cells(cells, reach, &added, graph, &by_category, waypoint, memory), sample).await?;
-        self.sent.extend(added.iter().map(|(c, ..)| *c));
+        self.sent.extend(added.into_iter().map(|(c, e, _)| (c, e)));
         Ok(out)
     }
 }
