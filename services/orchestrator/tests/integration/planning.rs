@@ -177,6 +177,68 @@ async fn over_grpc_the_agent_acts_exactly_as_in_process() {
     }
 }
 
+/// A scene-graph server that leaves out every object's vector, named known or not.
+struct Forgetful(scenegraph::grpc::SceneGraphGrpc);
+
+#[tonic::async_trait]
+impl proto::scenegraph::scene_graph_server::SceneGraph for Forgetful {
+    async fn create_graph(&self, r: tonic::Request<proto::scenegraph::CreateGraphRequest>) -> Result<tonic::Response<proto::scenegraph::CreateGraphResponse>, tonic::Status> {
+        self.0.create_graph(r).await
+    }
+    async fn integrate(&self, r: tonic::Request<proto::scenegraph::IntegrateRequest>) -> Result<tonic::Response<proto::scenegraph::IntegrateResponse>, tonic::Status> {
+        let mut reply = self.0.integrate(r).await?;
+        for n in reply.get_mut().subgraph.iter_mut().flat_map(|s| s.nodes.iter_mut()).filter_map(|s| s.node.as_mut()) {
+            if n.category_embedding {
+                n.embedding.clear();
+            }
+        }
+        Ok(reply)
+    }
+    async fn subgraph(&self, r: tonic::Request<proto::scenegraph::SubgraphRequest>) -> Result<tonic::Response<proto::scenegraph::SubgraphResponse>, tonic::Status> {
+        self.0.subgraph(r).await
+    }
+    async fn snapshot(&self, r: tonic::Request<proto::scenegraph::SnapshotRequest>) -> Result<tonic::Response<proto::scenegraph::SnapshotResponse>, tonic::Status> {
+        self.0.snapshot(r).await
+    }
+    async fn set_summary(&self, r: tonic::Request<proto::scenegraph::SetSummaryRequest>) -> Result<tonic::Response<proto::scenegraph::SetSummaryResponse>, tonic::Status> {
+        self.0.set_summary(r).await
+    }
+    async fn drop_graph(&self, r: tonic::Request<proto::scenegraph::DropGraphRequest>) -> Result<tonic::Response<proto::scenegraph::DropGraphResponse>, tonic::Status> {
+        self.0.drop_graph(r).await
+    }
+}
+
+/// A reply that leaves out an object's vector the client was never sent is an error
+/// naming the node, not a node without an embedding.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_subgraph_without_a_vector_the_client_never_had_is_an_error_naming_the_node() {
+    use proto::scenegraph::scene_graph_server::SceneGraphServer;
+    let s = setup();
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = format!("http://{}", listener.local_addr().unwrap());
+    let graphs = Arc::new(scenegraph::GraphService::new(s.enc.clone(), scenegraph::GraphConfig::default()));
+    let service = Forgetful(scenegraph::grpc::SceneGraphGrpc::new(graphs, scenegraph::GraphConfig::default().min_observations));
+    tokio::spawn(tonic::transport::Server::builder().add_service(SceneGraphServer::new(service)).serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)));
+    let mut graph = orchestrator::remote::GraphServer::new(&addr, Duration::from_secs(30)).create(&scenegraph::NoiseConfig::off(), 0).await.unwrap();
+    let scene = s.sim.scenes_store().get("FloorPlan26").unwrap();
+    let state = sim::State { cell: 0, yaw: 0, pitch: 1 };
+    let (features, _) = s.sim.observe_state(&scene, state, domain::ObserveOptions { resolution: 64, frame: false }).unwrap();
+    let pose = scene.world.grid.pose(state);
+    // The objects are confirmed, and in the subgraph, from their second sighting on.
+    let mut error = None;
+    for _ in 0..3 {
+        match graph.step(&features, &pose, "Toaster").await {
+            Ok(sub) => assert!(sub.nodes.iter().all(|n| n.node.level != scenegraph::Level::Object), "an object reached the client without its vector"),
+            Err(e) => {
+                error = Some(e.to_string());
+                break;
+            }
+        }
+    }
+    let error = error.expect("the objects' replies were refused");
+    assert!(error.contains("subgraph.nodes[") && error.contains("node.embedding") && error.contains("never brought"), "{error}");
+}
+
 /// A job for Toaster over an empty graph.
 /// The policy's, the scene graph's and the planner's clients, like the simulator's, end
 /// a call at its deadline when the connection is cut after the response's headers
