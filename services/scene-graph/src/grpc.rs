@@ -112,11 +112,8 @@ impl SceneGraphGrpc {
     /// Marks the objects whose embedding is, bit for bit, their category's vector, and
     /// leaves out the embeddings of those whose category the client holds (`known`).
     fn by_category<'a>(&self, nodes: impl Iterator<Item = &'a mut pb::Node>, known: &[Category]) -> crate::Result<()> {
-        for n in nodes {
+        for n in nodes.filter(|n| n.level == pb::Level::Object as i32) {
             let Ok(c) = n.category.parse::<Category>() else { continue };
-            if n.level != pb::Level::Object as i32 {
-                continue;
-            }
             let e = self.inner.embedder().embed(c.name())?;
             if e.len() == n.embedding.len() && e.iter().zip(&n.embedding).all(|(a, b)| a.to_bits() == b.to_bits()) {
                 n.category_embedding = true;
