@@ -286,15 +286,7 @@ fn cells_from_wire(field: &str, w: pb::VisualCells, embed_dim: usize) -> Result<
     }
     let category = |f: String, name: &str| name.parse::<Category>().map_err(|_| invalid(f, format!("unknown category {name:?}")));
     let number = |f: String, v: f32| if v.is_finite() { Ok(v) } else { Err(invalid(f, "must be finite")) };
-    let mut cells = Vec::with_capacity(w.cells.len());
-    for (i, c) in w.cells.into_iter().enumerate() {
-        let f = format!("{field}.cells[{i}]");
-        let mut coverage = Vec::with_capacity(c.coverage.len());
-        for (j, cv) in c.coverage.iter().enumerate() {
-            coverage.push((category(format!("{f}.coverage[{j}].category"), &cv.category)?, number(format!("{f}.coverage[{j}].fraction"), cv.fraction)?));
-        }
-        cells.push(CellStats { coverage, depth_mean: number(format!("{f}.depth_mean"), c.depth_mean)?, depth_min: number(format!("{f}.depth_min"), c.depth_min)? });
-    }
+    let cells = w.cells.into_iter().enumerate().map(|(i, c)| sim::grpc::cell_from_wire(|| format!("{field}.cells[{i}]"), c).map_err(sim::grpc::to_status)).collect::<Result<Vec<_>, Status>>()?;
     if !w.reach.is_empty() {
         finite(&format!("{field}.reach"), &w.reach, CELLS)?;
     }

@@ -61,12 +61,12 @@ impl GraphService {
         Ok(f(&mut s))
     }
 
-    /// Graphs held now.
     /// The text encoder every graph of the service embeds with.
     pub fn embedder(&self) -> &Arc<dyn Embedder> {
         &self.embedder
     }
 
+    /// Graphs held now.
     pub fn len(&self) -> usize {
         self.graphs.lock().expect("graphs lock").len()
     }

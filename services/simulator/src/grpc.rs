@@ -135,12 +135,26 @@ pub fn features_to_wire(f: &Features) -> pb::Features {
     }
 }
 
+/// One cell of an observation's 7×7 grid on the wire.
 pub fn cell_to_wire(c: &CellStats) -> pb::CellStats {
     pb::CellStats {
         coverage: c.coverage.iter().map(|(cat, fr)| pb::CategoryCoverage { category: cat.name().to_string(), fraction: *fr }).collect(),
         depth_mean: c.depth_mean,
         depth_min: c.depth_min,
     }
+}
+
+/// One cell from the wire, checked: an unknown category or a number that is not finite
+/// is an error naming its field (`{field}.coverage[1].category`). `field` is called only
+/// to name one, so a good cell costs no formatting.
+pub fn cell_from_wire(field: impl Fn() -> String, c: pb::CellStats) -> Result<CellStats> {
+    let finite = |v: f32, name: &dyn Fn() -> String| if v.is_finite() { Ok(v) } else { Err(ServiceError::invalid(format!("{}.{}", field(), name()), "must be finite")) };
+    let mut coverage = Vec::with_capacity(c.coverage.len());
+    for (j, cv) in c.coverage.into_iter().enumerate() {
+        let category = cv.category.parse::<Category>().map_err(|_| ServiceError::invalid(format!("{}.coverage[{j}].category", field()), format!("unknown category {:?}", cv.category)))?;
+        coverage.push((category, finite(cv.fraction, &|| format!("coverage[{j}].fraction"))?));
+    }
+    Ok(CellStats { coverage, depth_mean: finite(c.depth_mean, &|| "depth_mean".into())?, depth_min: finite(c.depth_min, &|| "depth_min".into())? })
 }
 
 pub fn features_from_wire(f: pb::Features) -> Result<Features> {
@@ -154,17 +168,7 @@ pub fn features_from_wire(f: pb::Features) -> Result<Features> {
             Ok(Detection { instance: d.instance, category: d.category.parse()?, pixels: d.pixels, bbox, centroid, depth_mean: d.depth_mean, extent })
         })
         .collect::<Result<Vec<_>>>()?;
-    let cells = f
-        .cells
-        .into_iter()
-        .map(|c| {
-            Ok(CellStats {
-                coverage: c.coverage.into_iter().map(|cv| Ok((cv.category.parse::<Category>()?, cv.fraction))).collect::<Result<Vec<_>>>()?,
-                depth_mean: c.depth_mean,
-                depth_min: c.depth_min,
-            })
-        })
-        .collect::<Result<Vec<_>>>()?;
+    let cells = f.cells.into_iter().enumerate().map(|(i, c)| cell_from_wire(|| format!("features.cells[{i}]"), c)).collect::<Result<Vec<_>>>()?;
     let pairs = |v: Vec<f32>, field: &str| -> Result<Vec<[f32; 2]>> {
         if v.len() % 2 != 0 {
             return Err(ServiceError::invalid(field, "odd number of coordinates"));

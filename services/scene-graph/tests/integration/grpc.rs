@@ -209,6 +209,7 @@ async fn bad_input_is_refused_naming_the_field_and_changes_nothing() {
         (pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Bed", 4.0, 0.5, 4.0)]), instruction: "x".repeat(513), ..Default::default() }, "`instruction`"),
         (pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Bed", 4.0, 0.5, 4.0)]), summaries: vec![summary(group, "a"), summary(group, &"x".repeat(257))], ..Default::default() }, "`summaries[1].summary`"),
         (pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Bed", 4.0, 0.5, 4.0)]), known_categories: vec!["Toaster".into(), "Unicorn".into()], ..Default::default() }, "`known_categories[1]`"),
+        (pb::IntegrateRequest { graph_id: id, pose: pose(), input: Some(pb::integrate_request::Input::Observation(proto::sim::Features { cells: vec![proto::sim::CellStats::default(), proto::sim::CellStats { depth_min: f32::NAN, ..Default::default() }], ..Default::default() })), ..Default::default() }, "`features.cells[1].depth_min`"),
         // A valid summary does not make a bad integration half happen.
         (pb::IntegrateRequest { graph_id: id, pose: pose(), input: batch(vec![det("Hovercraft", 1.0, 0.9, 2.0)]), summaries: vec![summary(group, "counter")], ..Default::default() }, "`detections[0].category`"),
     ];
