@@ -35,9 +35,24 @@ pub struct Checkpoint {
     pub training: Value,
 }
 
-/// `models/` of this checkout, or `$SAGENAV_MODELS`.
+/// Where the committed checkpoints are: `$SAGENAV_MODELS`; else the first `models/`
+/// holding a `policy/` directory in the working directory or above it, then beside the
+/// executable or above it; else `models/` of the checkout this crate was built in. A
+/// binary copied elsewhere, or whose checkout is gone, still finds the `models/` of the
+/// checkout it is run from.
 pub fn models_dir() -> PathBuf {
-    std::env::var_os("SAGENAV_MODELS").map(PathBuf::from).unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).ancestors().nth(2).expect("services/policy is two levels down").join("models"))
+    if let Some(dir) = std::env::var_os("SAGENAV_MODELS") {
+        return PathBuf::from(dir);
+    }
+    let cwd = std::env::current_dir().ok();
+    let exe = std::env::current_exe().ok();
+    let found = [cwd.as_deref(), exe.as_deref().and_then(Path::parent)]
+        .into_iter()
+        .flatten()
+        .flat_map(Path::ancestors)
+        .map(|d| d.join("models"))
+        .find(|m| m.join("policy").is_dir());
+    found.unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).ancestors().nth(2).expect("services/policy is two levels down").join("models"))
 }
 
 /// Where a variant's checkpoint lives: `models/policy/<benchmark>[-zeroshot]-<tag>`.

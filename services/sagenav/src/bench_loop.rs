@@ -45,7 +45,7 @@ pub struct LoopBenchArgs {
     /// How long the slow planner takes per plan, milliseconds.
     #[arg(long, default_value_t = 2000)]
     pub slow_ms: u64,
-    /// Checkpoint directory (default: the full iTHOR model, or fresh weights if absent).
+    /// Checkpoint directory (default: the full iTHOR model; an error if it is absent).
     #[arg(long)]
     pub checkpoint: Option<std::path::PathBuf>,
     /// Play the episodes once, untimed and with plans computed in line, before the
@@ -76,7 +76,7 @@ const CONDITIONS: [&str; 3] = ["normal", "slow", "down"];
 
 pub fn loop_bench(a: LoopBenchArgs) -> anyhow::Result<()> {
     anyhow::ensure!(a.rounds >= 1, "--rounds must be at least 1 (got 0)");
-    let (net, weights) = crate::bench_policy::load_or_fresh(a.checkpoint.as_deref(), a.weights)?;
+    let (net, weights) = crate::bench_policy::load_or_fresh(a.checkpoint.as_deref(), a.weights, false)?;
     let net = Arc::new(net);
     let sim = sim::SimulatorService::default();
     let enc: Arc<dyn Embedder> = Arc::new(TextEncoder::load_warm().context("loading MiniLM (run `sagenav models fetch`)")?);

@@ -87,17 +87,18 @@ fn row(transport: &str, batch: usize, mut lat: Vec<f64>) -> serde_json::Value {
     })
 }
 
-/// The checkpoint asked for, or else the full iTHOR model, or else (speed does not
-/// depend on the weights' values) fresh weights of the default network, rounded to f16
-/// as a checkpoint stores them; and what it was. The network runs as a loaded checkpoint
+/// The checkpoint asked for, or else the full iTHOR model, or else, where `fresh_ok`
+/// (a network's speed does not depend on its weights' values), fresh weights of the
+/// default network, rounded to f16 as a checkpoint stores them; and what it was. Without
+/// `fresh_ok` a missing default checkpoint is an error: what episodes do depends on it. The network runs as a loaded checkpoint
 /// does, on f16 weights, or with `Weights::F32` on the same values in f32.
-pub fn load_or_fresh(checkpoint: Option<&std::path::Path>, weights: Weights) -> anyhow::Result<(policy::Policy, String)> {
+pub fn load_or_fresh(checkpoint: Option<&std::path::Path>, weights: Weights, fresh_ok: bool) -> anyhow::Result<(policy::Policy, String)> {
     let dev = candle::Device::Cpu;
     let dir = checkpoint.map(std::path::Path::to_path_buf).unwrap_or_else(|| policy::checkpoint::default_dir("ithor", policy::Without::default(), false));
     let (config, vars, what) = match policy::checkpoint::load(&dir, &dev) {
         Ok(ck) if weights == Weights::F16 => return Ok((ck.policy, format!("{} (sha256 {})", dir.display(), &ck.sha256[..12]))),
         Ok(ck) => (ck.policy.config.clone(), ck.vars, format!("{} (sha256 {}), in f32", dir.display(), &ck.sha256[..12])),
-        Err(e) if checkpoint.is_none() => {
+        Err(e) if checkpoint.is_none() && fresh_ok => {
             eprintln!("{e}; measuring fresh weights of the default network");
             let (net, vars) = policy::fresh(policy::PolicyConfig { embed_dim: 384, ..Default::default() }, &dev, 0)?;
             for var in vars.all_vars() {
@@ -105,6 +106,7 @@ pub fn load_or_fresh(checkpoint: Option<&std::path::Path>, weights: Weights) -> 
             }
             (net.config, vars, "fresh".to_string())
         }
+        Err(e) if checkpoint.is_none() => anyhow::bail!("{e}; set SAGENAV_MODELS to the checkout's models/ or pass --checkpoint"),
         Err(e) => return Err(e.into()),
     };
     let mut net = policy::Policy::new(config, candle_nn::VarBuilder::from_varmap(&vars, candle::DType::F32, &dev))?;
@@ -168,7 +170,7 @@ fn export(path: &std::path::Path, net: &policy::Policy, inputs: &[Recorded]) -> 
 }
 
 pub fn policy_bench(a: PolicyBenchArgs) -> anyhow::Result<()> {
-    let (net, weights) = load_or_fresh(a.checkpoint.as_deref(), a.weights)?;
+    let (net, weights) = load_or_fresh(a.checkpoint.as_deref(), a.weights, true)?;
     let net = Arc::new(net);
     // Real inputs: the first steps of expert-driven validation episodes.
     let sim = sim::SimulatorService::default();

@@ -38,7 +38,7 @@ pub struct TrainBenchArgs {
 
 pub fn train_bench(a: TrainBenchArgs) -> anyhow::Result<()> {
     anyhow::ensure!(a.episodes > 0 && a.batch > 0, "--episodes and --batch must be at least 1");
-    let (loaded, weights) = crate::bench_policy::load_or_fresh(a.checkpoint.as_deref(), crate::bench_policy::Weights::F32)?;
+    let (loaded, weights) = crate::bench_policy::load_or_fresh(a.checkpoint.as_deref(), crate::bench_policy::Weights::F32, true)?;
     let mut config = loaded.config.clone();
     if let Some(w) = &a.without {
         config.without = policy::Without::parse(w).map_err(|e| anyhow::anyhow!("--without: {e}"))?;

@@ -438,6 +438,31 @@ fn up_serves_the_dashboard_with_episodes_running() {
     again.wait().unwrap();
 }
 
+/// A binary run from inside a checkout reads that checkout's `models/`, found above the
+/// working directory, not the one it was built in; a checkpoint there that does not load
+/// stops `bench loop` with an error naming it, instead of measuring fresh weights.
+#[test]
+fn the_checkpoints_are_found_above_the_working_directory() {
+    let root = std::env::temp_dir().join(format!("sagenav-models-{}", std::process::id()));
+    let full = root.join("models/policy/ithor-full");
+    std::fs::create_dir_all(&full).unwrap();
+    std::fs::write(full.join("config.json"), "{ not json").unwrap();
+    let below = root.join("a/b");
+    std::fs::create_dir_all(&below).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_sagenav"))
+        .args(["bench", "loop", "--backend", "heuristic", "--episodes", "1", "--rounds", "1", "--warm", "false", "--json"])
+        .current_dir(&below)
+        .env_remove("SAGENAV_MODELS")
+        .env("SAGENAV__STORE__PATH", db())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "measured something: {}", String::from_utf8_lossy(&out.stdout));
+    assert!(stderr.contains(&full.display().to_string()) && stderr.contains("config.json"), "{stderr}");
+    assert!(stderr.contains("SAGENAV_MODELS"), "{stderr}");
+    let _ = std::fs::remove_dir_all(&root);
+}
+
 /// `bench loop` over both transports and the three planner conditions: a row each, an
 /// episode's setup timed apart from its steps, and with `--steps` every timed step in a
 /// CSV file whose rows add up to the rows' step counts.
