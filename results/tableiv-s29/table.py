@@ -2,14 +2,15 @@
 """Table IV over training seeds (session 29): per-seed SR from each eval's JSON, and the
 SR difference to the full network paired over the same 1,000 test episodes, from
 successes.csv (one column per evaluation, one row per episode, exported from the run's
-SQLite store). Run from this directory: python3 table.py"""
-import csv, json, math, os, statistics
+SQLite store). python3 table.py [DIR] reads DIR (default: this directory); the seeds are
+those DIR holds evaluations for."""
+import csv, glob, json, math, os, re, statistics, sys
 
-HERE = os.path.dirname(os.path.abspath(__file__))
+HERE = sys.argv[1] if len(sys.argv) > 1 else os.path.dirname(os.path.abspath(__file__))
 ROWS = [(1, "no-hgp-hsge-gafn", "no H-GP, HSGE, GAFN"), (2, "no-hsge-gafn", "no HSGE, GAFN"),
         (3, "no-hgp-gafn", "no H-GP, GAFN"), (4, "no-hgp", "no H-GP"), (5, "no-hsge", "no HSGE"),
         (6, "no-gafn", "no GAFN"), (7, "full", "full")]
-SEEDS = (1, 2, 3)
+SEEDS = sorted({int(re.match(r"ev-s(\d+)-", os.path.basename(p)).group(1)) for p in glob.glob(os.path.join(HERE, "ev-s*-*.json"))})
 
 def load(seed, name):
     path = os.path.join(HERE, f"ev-s{seed}-{name}.json")
@@ -34,6 +35,8 @@ for i, name, label in ROWS:
         a = d["all"]; lo, hi = a["sr_ci95"]
         cells.append(f"{a['sr']:.1f} [{lo:.1f}, {hi:.1f}] / {a['spl']:.2f}")
         sr.append(a["sr"]); spl.append(a["spl"])
+    if not sr:
+        print(f"| {i} | {label} | " + " | ".join(cells) + " | — | — |"); continue
     print(f"| {i} | {label} | " + " | ".join(cells) +
           f" | {statistics.mean(sr):.1f} ({min(sr):.1f}–{max(sr):.1f}) | {statistics.mean(spl):.2f} |")
 
@@ -48,6 +51,8 @@ for i, name, _ in ROWS[:-1]:
             cells.append("—"); continue
         cells.append(interval([a[e] - f[e] for e in sorted(a)]))
         seeds.append((a, f))
+    if not seeds:
+        print(f"| {i} | " + " | ".join(cells) + " | — |"); continue
     ids = sorted(seeds[0][0])
     mean_diff = [statistics.mean(a[e] for a, _ in seeds) - statistics.mean(f[e] for _, f in seeds) for e in ids]
-    print(f"| {i} | " + " | ".join(cells) + f" | {interval(mean_diff)} ({len(seeds)} seeds) |")
+    print(f"| {i} | " + " | ".join(cells) + f" | {interval(mean_diff)} ({len(seeds)} seed{'s' if len(seeds) > 1 else ''}) |")
