@@ -89,9 +89,10 @@ fn row(transport: &str, batch: usize, mut lat: Vec<f64>) -> serde_json::Value {
 
 /// The checkpoint asked for, or else the full iTHOR model, or else, where `fresh_ok`
 /// (a network's speed does not depend on its weights' values), fresh weights of the
-/// default network, rounded to f16 as a checkpoint stores them; and what it was. Without
-/// `fresh_ok` a missing default checkpoint is an error: what episodes do depends on it. The network runs as a loaded checkpoint
-/// does, on f16 weights, or with `Weights::F32` on the same values in f32.
+/// default network, rounded to f16 as a checkpoint stores them; and what it was.
+/// Without `fresh_ok` a default checkpoint that does not load is an error: what
+/// episodes do depends on it. The network runs as a loaded checkpoint does, on f16
+/// weights, or with `Weights::F32` on the same values in f32.
 pub fn load_or_fresh(checkpoint: Option<&std::path::Path>, weights: Weights, fresh_ok: bool) -> anyhow::Result<(policy::Policy, String)> {
     let dev = candle::Device::Cpu;
     let dir = checkpoint.map(std::path::Path::to_path_buf).unwrap_or_else(|| policy::checkpoint::default_dir("ithor", policy::Without::default(), false));
