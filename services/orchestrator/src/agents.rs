@@ -132,8 +132,10 @@ pub struct SageNavAgent {
     /// Greedy, but an action drawn from the policy at a pose already stood in more than
     /// this many times this episode (0: never; [`SageNavAgent::with_escape`]).
     escape_after: u32,
-    /// Frontier waypoints past the plan ([`SageNavAgent::with_exploration`]).
+    /// Frontier waypoints past the plan ([`SageNavAgent::with_exploration`]), and the
+    /// rules they follow ([`SageNavAgent::with_frontiers`]).
     explore: bool,
+    frontiers: crate::navigator::Frontiers,
     /// This episode's poses and how often the agent has stood in each.
     visits: std::collections::HashMap<(i32, i32, u16, i16), u32>,
     /// The blocked-move memory, held turns and the turn cap, and what they remember.
@@ -177,7 +179,7 @@ impl SageNavAgent {
 
     #[allow(clippy::too_many_arguments)]
     pub fn with_policy(net: PolicyHandle, encoder: Arc<dyn Embedder>, planner: Arc<dyn PlanSource>, timing: Timing, without: Without, noise: NoiseConfig, sample: bool, seed: u64) -> Self {
-        SageNavAgent { net, encoder, planner, timing, without, noise, sample, stop_gate: StopGate::Off, vetoed: 0, eager_stop: StopGate::Off, eager: 0, escape_after: 0, explore: false, visits: Default::default(), rules: MoveRules::default(), give_up_waypoints: false, retry_given_up: false, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), graph_server: None, stages: None, first: None }
+        SageNavAgent { net, encoder, planner, timing, without, noise, sample, stop_gate: StopGate::Off, vetoed: 0, eager_stop: StopGate::Off, eager: 0, escape_after: 0, explore: false, frontiers: Default::default(), visits: Default::default(), rules: MoveRules::default(), give_up_waypoints: false, retry_given_up: false, seed, rng: ChaCha8Rng::seed_from_u64(seed), episode: None, step_plans: Vec::new(), graph_server: None, stages: None, first: None }
     }
 
     /// Makes the episode's navigator (its graph on the graph server, if one is set) and
@@ -187,7 +189,7 @@ impl SageNavAgent {
             return Ok(());
         }
         let seed = sim::fnv1a(episode.id.as_bytes());
-        let mut nav = Navigator::new(self.encoder.clone(), episode.target, self.noise.clone(), seed, self.without, self.timing.clone())?.with_exploration(self.explore).with_waypoint_give_up(self.give_up_waypoints).with_retry(self.retry_given_up);
+        let mut nav = Navigator::new(self.encoder.clone(), episode.target, self.noise.clone(), seed, self.without, self.timing.clone())?.with_exploration(self.explore).with_frontiers(self.frontiers).with_waypoint_give_up(self.give_up_waypoints).with_retry(self.retry_given_up);
         // A policy server builds F_v from the cells it is sent.
         nav = nav.with_dense_visual(matches!(self.net, PolicyHandle::Local(_)));
         if let Some(server) = &mut self.graph_server {
@@ -204,6 +206,13 @@ impl SageNavAgent {
     /// Runs every episode's navigator with its exploration ([`Navigator::with_exploration`]).
     pub fn with_exploration(mut self, on: bool) -> Self {
         self.explore = on;
+        self
+    }
+
+    /// The rules every episode's frontiers follow ([`Navigator::with_frontiers`]; the
+    /// default is [`crate::navigator::Frontiers::V2`]).
+    pub fn with_frontiers(mut self, frontiers: crate::navigator::Frontiers) -> Self {
+        self.frontiers = frontiers;
         self
     }
 

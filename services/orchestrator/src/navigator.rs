@@ -34,6 +34,40 @@ pub const FRONTIER_MIN_M: f32 = 2.0;
 /// plan's waypoints this close to one given up on ([`Navigator::with_waypoint_give_up`]).
 pub const FRONTIER_GIVEN_UP_M: f32 = 1.0;
 
+/// The rules the exploration's frontiers follow ([`Navigator::with_frontiers`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Frontiers {
+    /// Session 18's: the walk to a frontier stops at every cell where a wall was seen,
+    /// and a frontier reached is dropped and may be chosen again.
+    V1,
+    /// Session 42's, the default: the walk crosses free floor where a wall was also
+    /// seen (a door's cells: [`policy::SpatialMemory::frontier`]), and a frontier
+    /// reached while it is still one is spent and not chosen again.
+    #[default]
+    V2,
+}
+
+impl Frontiers {
+    /// The CLI's and the provenance's name: `1` or `2`.
+    pub fn tag(self) -> u8 {
+        match self {
+            Frontiers::V1 => 1,
+            Frontiers::V2 => 2,
+        }
+    }
+}
+
+impl std::str::FromStr for Frontiers {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "1" => Ok(Frontiers::V1),
+            "2" => Ok(Frontiers::V2),
+            other => Err(format!("--frontiers takes 1 or 2, got {other:?}")),
+        }
+    }
+}
+
 /// Distance on the floor (x, z) between two positions.
 fn floor_distance(a: [f32; 3], b: [f32; 3]) -> f32 {
     ((a[0] - b[0]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
@@ -128,6 +162,11 @@ pub struct Navigator {
     visited: BTreeSet<u64>,
     frontier: Option<Frontier>,
     given_up: Vec<[f32; 3]>,
+    /// [`Navigator::with_frontiers`], and the frontiers reached (within
+    /// [`WAYPOINT_REACHED_M`]) while still frontiers: standing there did not reveal what
+    /// lies beyond, so with [`Frontiers::V2`] they are not chosen again.
+    frontiers: Frontiers,
+    spent: Vec<[f32; 3]>,
     /// [`Navigator::with_retry`]: once nothing is left to head for, what was given up is
     /// tried again.
     retry: bool,
@@ -169,6 +208,8 @@ impl Navigator {
             visited: BTreeSet::new(),
             frontier: None,
             given_up: Vec::new(),
+            frontiers: Frontiers::default(),
+            spent: Vec::new(),
             retry: false,
             pending: None,
             asked_on: BTreeSet::new(),
@@ -213,6 +254,19 @@ impl Navigator {
     pub fn with_exploration(mut self, on: bool) -> Self {
         self.explore = on;
         self
+    }
+
+    /// The rules the frontiers follow ([`Frontiers`]; the default is
+    /// [`Frontiers::V2`]). On 100 RoboTHOR val episodes the waypoint teacher, driving,
+    /// succeeded in 74 with `V1` and 87 with `V2` (README *Results*, session 42).
+    pub fn with_frontiers(mut self, frontiers: Frontiers) -> Self {
+        self.frontiers = frontiers;
+        self
+    }
+
+    /// The rules the frontiers follow.
+    pub fn frontiers(&self) -> Frontiers {
+        self.frontiers
     }
 
     /// Gives up on a waypoint that brings no progress: once [`DEADLOCK_STEPS`] pass
@@ -337,7 +391,11 @@ impl Navigator {
         let dist = |p: [f32; 3]| floor_distance(p, [pose.x, 0.0, pose.z]);
         if let Some(f) = &mut self.frontier {
             let d = dist(f.at);
-            if d <= WAYPOINT_REACHED_M || !self.memory.is_frontier(f.at[0], f.at[2]) {
+            let open = self.memory.is_frontier(f.at[0], f.at[2]);
+            if d <= WAYPOINT_REACHED_M || !open {
+                if open && self.frontiers == Frontiers::V2 {
+                    self.spent.push(f.at);
+                }
                 self.frontier = None;
             } else if d < f.best - PROGRESS_M {
                 (f.best, f.stalled) = (d, 0);
@@ -362,9 +420,8 @@ impl Navigator {
 
     /// The nearest frontier not given up on ([`SpatialMemory::frontier`]).
     fn nearest_frontier(&self, pose: &Pose) -> Option<Frontier> {
-        let given_up = &self.given_up;
-        let skip = |x: f32, z: f32| given_up.iter().any(|&g| floor_distance(g, [x, 0.0, z]) < FRONTIER_GIVEN_UP_M);
-        self.memory.frontier(pose, FRONTIER_MIN_M, skip).map(|(x, z)| {
+        let skip = |x: f32, z: f32| self.given_up.iter().chain(&self.spent).any(|&g| floor_distance(g, [x, 0.0, z]) < FRONTIER_GIVEN_UP_M);
+        self.memory.frontier(pose, FRONTIER_MIN_M, self.frontiers == Frontiers::V2, skip).map(|(x, z)| {
             let at = [x, 0.0, z];
             Frontier { at, best: floor_distance(at, [pose.x, 0.0, pose.z]), stalled: 0 }
         })

@@ -198,6 +198,12 @@ impl<'a> EpisodeEnv<'a> {
         self
     }
 
+    /// Runs the navigator's frontiers with `frontiers` ([`Navigator::with_frontiers`]).
+    pub fn with_frontiers(mut self, frontiers: crate::navigator::Frontiers) -> Self {
+        self.nav = self.nav.with_frontiers(frontiers);
+        self
+    }
+
     /// Labels with `teacher` (the oracle by default).
     pub fn with_teacher(mut self, teacher: Teacher) -> Self {
         self.teacher = teacher;

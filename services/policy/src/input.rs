@@ -404,7 +404,12 @@ impl SpatialMemory {
     /// rays, at least `min_m` from `pose`, reached by a breadth-first walk over free
     /// cells from the agent's own. Cells for which `skip` holds are passed over. `None`
     /// when the known free space has no such edge left. World coordinates `(x, z)`.
-    pub fn frontier(&self, pose: &Pose, min_m: f32, skip: impl Fn(f32, f32) -> bool) -> Option<(f32, f32)> {
+    ///
+    /// With `through_walls` the walk also crosses free floor where a wall was seen.
+    /// Looking through a door, the upper part of each column sees the wall above it, so
+    /// the door's own cells are marked wall as well as free, and a walk that stops at
+    /// walls never leaves the room (the rooms beyond were seen only through doors).
+    pub fn frontier(&self, pose: &Pose, min_m: f32, through_walls: bool, skip: impl Fn(f32, f32) -> bool) -> Option<(f32, f32)> {
         let start = grid_key(pose.x, pose.z);
         let mut seen = rustc_hash::FxHashSet::default();
         let mut queue = std::collections::VecDeque::from([start]);
@@ -417,7 +422,7 @@ impl SpatialMemory {
             }
             for d in NEIGHBOURS {
                 let n = (k.0 + d.0, k.1 + d.1);
-                if self.free(n) && seen.insert(n) {
+                if self.passable(n, through_walls) && seen.insert(n) {
                     queue.push_back(n);
                 }
             }
@@ -439,6 +444,13 @@ impl SpatialMemory {
     fn free(&self, k: (i32, i32)) -> bool {
         let b = self.get(k);
         b & SEEN_FREE != 0 && b & (SEEN_WALL | BLOCKED) == 0
+    }
+
+    /// What the frontier's walk crosses: floor seen free with no failed move into it,
+    /// and, unless `through_walls`, no wall seen there.
+    fn passable(&self, k: (i32, i32), through_walls: bool) -> bool {
+        let b = self.get(k);
+        b & SEEN_FREE != 0 && b & BLOCKED == 0 && (through_walls || b & SEEN_WALL == 0)
     }
 
     fn unknown(&self, k: (i32, i32)) -> bool {
@@ -496,13 +508,13 @@ mod tests {
     fn the_frontier_is_the_nearest_open_edge_of_the_seen_floor_beyond_the_minimum() {
         let m = corridor();
         let here = pose(0.0, 0.0, 90);
-        let (x, z) = m.frontier(&here, 2.0, |_, _| false).expect("the corridor's open end");
+        let (x, z) = m.frontier(&here, 2.0, false, |_, _| false).expect("the corridor's open end");
         assert_eq!(x, 3.0, "the far end of the seen floor");
         assert!(z.abs() <= 0.5, "inside the corridor: {z}");
         assert!(m.is_frontier(x, z));
         // Nearer edges (beside the agent) are inside the minimum; a skipped end leaves none.
-        assert_eq!(m.frontier(&here, 2.0, |x, _| x > 2.5), None);
-        assert!(m.frontier(&here, 0.0, |_, _| false).is_some_and(|(x, _)| x < 1.0), "without a minimum the nearest edge is beside the agent");
+        assert_eq!(m.frontier(&here, 2.0, false, |x, _| x > 2.5), None);
+        assert!(m.frontier(&here, 0.0, false, |_, _| false).is_some_and(|(x, _)| x < 1.0), "without a minimum the nearest edge is beside the agent");
         // Walls seen across the open end close it.
         let mut closed = m.clone();
         let wall = (-3..=3).map(|j| [3.25, j as f32 * 0.25]).collect();
@@ -524,7 +536,43 @@ mod tests {
         }
         assert!(!m.is_frontier(0.75, 0.0), "beside the one unknown cell");
         assert!(m.is_frontier(2.0, 0.0), "the square's edge");
-        assert_eq!(m.frontier(&p, 0.5, |_, _| false).map(|(x, z)| x.abs().max(z.abs())), Some(2.0), "the gap is passed over for the edge");
+        assert_eq!(m.frontier(&p, 0.5, false, |_, _| false).map(|(x, z)| x.abs().max(z.abs())), Some(2.0), "the gap is passed over for the edge");
+    }
+
+    /// A room whose one door was seen through: the floor beyond is free, and the door's
+    /// cells were marked wall as well (the wall above the door, seen by the same columns).
+    #[test]
+    fn the_walk_through_walls_leaves_a_room_by_a_door_marked_wall() {
+        let mut m = SpatialMemory::new();
+        let here = pose(0.0, 0.0, 90);
+        // The room: free floor for |x|, |z| ≤ 1 m, walled at x = ±1.25 and z = ±1.25.
+        for i in -4..=4 {
+            for j in -4..=4 {
+                m.cells.insert((i, j), SEEN_FREE);
+            }
+        }
+        for k in -5..=5 {
+            for wall in [(5, k), (-5, k), (k, 5), (k, -5)] {
+                m.cells.insert(wall, SEEN_WALL);
+            }
+        }
+        // The door in the wall at x = 1.25 (z from −0.25 to 0.25), free and marked wall,
+        // and 0.75 m of free floor seen through it.
+        for j in -1..=1 {
+            m.cells.insert((5, j), SEEN_FREE | SEEN_WALL);
+            for i in 6..=8 {
+                m.cells.insert((i, j), SEEN_FREE);
+            }
+        }
+        assert_eq!(m.frontier(&here, 1.0, false, |_, _| false), None, "the walk that stops at walls never leaves the room");
+        let (x, z) = m.frontier(&here, 1.0, true, |_, _| false).expect("the floor beyond the door");
+        assert!(x > 1.25 && z.abs() <= 0.25, "beyond the door: ({x}, {z})");
+        assert!(m.is_frontier(x, z));
+        // A wall cell that no ray passed (not seen free) still stops the walk.
+        for j in -1..=1 {
+            m.cells.insert((5, j), SEEN_WALL);
+        }
+        assert_eq!(m.frontier(&here, 1.0, true, |_, _| false), None);
     }
 
     #[test]

@@ -191,6 +191,11 @@ pub struct EvalArgs {
     /// checkpoint was trained, its config's `explore`), `on` or `off`.
     #[arg(long, value_enum, default_value = "auto")]
     pub explore: Explore,
+    /// sage-nav: the frontiers' rules with exploration on: `2` (the walk to a frontier
+    /// crosses a door's cells, marked wall by the wall above the door; a frontier
+    /// reached while still one is not chosen again) or `1` (before session 42).
+    #[arg(long, default_value = "2")]
+    pub frontiers: orchestrator::navigator::Frontiers,
     /// sage-nav: detector noise, `off` or `default`.
     #[arg(long, default_value = "default")]
     pub noise: String,
@@ -341,6 +346,10 @@ pub fn run_eval(a: &EvalArgs, progress: bool) -> anyhow::Result<orchestrator::Ev
             if explore {
                 // As escape_after: runs without it keep their identity.
                 provenance["explore"] = true.into();
+                if a.frontiers != orchestrator::navigator::Frontiers::V1 {
+                    // Runs from before the rules' second version keep theirs.
+                    provenance["frontiers"] = a.frontiers.tag().into();
+                }
             }
             if a.blocked_memory {
                 provenance["blocked_memory"] = true.into();
@@ -361,7 +370,7 @@ pub fn run_eval(a: &EvalArgs, progress: bool) -> anyhow::Result<orchestrator::Ev
                 provenance["retry_given_up"] = true.into();
             }
             let timing = orchestrator::Timing::Steps(a.plan_latency_steps);
-            let mut agent = SageNavAgent::with_policy(net, enc, planner, timing, without, noise_cfg, a.sample, seed).with_stop_gate(a.stop_gate).with_escape(a.escape_after).with_blocked_memory(a.blocked_memory).with_held_turns(a.hold_turns).with_eager_stop(a.eager_stop).with_turn_cap(a.turn_cap).with_waypoint_give_up(a.give_up_waypoints).with_retry_given_up(a.retry_given_up).with_exploration(explore);
+            let mut agent = SageNavAgent::with_policy(net, enc, planner, timing, without, noise_cfg, a.sample, seed).with_stop_gate(a.stop_gate).with_escape(a.escape_after).with_blocked_memory(a.blocked_memory).with_held_turns(a.hold_turns).with_eager_stop(a.eager_stop).with_turn_cap(a.turn_cap).with_waypoint_give_up(a.give_up_waypoints).with_retry_given_up(a.retry_given_up).with_exploration(explore).with_frontiers(a.frontiers);
             if let Some(addr) = &a.remote.scene_graph_addr {
                 agent = agent.with_graph_server(orchestrator::remote::GraphServer::new(addr, deadline));
             }

@@ -241,6 +241,8 @@ pub fn train(mut a: TrainArgs) -> anyhow::Result<()> {
         "command": command,
         "resumed_at_episodes": resumed_at,
         "stage": if a3c.is_some() { "dagger+a3c" } else { "dagger" },
+        // The exploration's frontier rules its episodes ran with (`eval --frontiers`).
+        "frontiers": a.explore.then(|| orchestrator::navigator::Frontiers::default().tag()),
         "a3c": a3c,
         "reports": reports,
         "train_seconds": (train_s * 10.0).round() / 10.0,

@@ -169,6 +169,7 @@ pub fn up(a: UpArgs) -> anyhow::Result<()> {
     // As `eval` records it: only when on.
     if explore {
         provenance["explore"] = true.into();
+        provenance["frontiers"] = orchestrator::navigator::Frontiers::default().tag().into();
     }
     if orchestrator::DEFAULT_BLOCKED_MEMORY {
         provenance["blocked_memory"] = true.into();

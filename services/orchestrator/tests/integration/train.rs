@@ -229,6 +229,40 @@ fn exploration_lets_the_waypoint_teacher_find_more_targets_sooner() {
     assert!(on_steps < off_steps, "and searches less: {on_steps} steps against {off_steps}");
 }
 
+/// The frontiers' second rules (session 42). In these four apartments the start room's
+/// only doors were seen through, so their cells were marked wall (the wall above a
+/// door) as well as free: the first rules' walk never left the room, and the teacher
+/// went back and forth between two frontiers beside furniture, or turned with none.
+/// With the second, the walk crosses the doors and the teacher finds the target.
+#[test]
+fn the_frontier_walk_crosses_doors_seen_through() {
+    use orchestrator::navigator::Frontiers;
+    use orchestrator::train::Teacher;
+    let (sim, enc, planner) = parts();
+    let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Robothor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
+    let ids = ["robothor-val-0006", "robothor-val-0007", "robothor-val-0015", "robothor-val-0111"];
+    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default(), explore: true };
+    // Episodes whose target got into the graph within 150 steps.
+    let found = |frontiers: Frontiers| {
+        ids.iter()
+            .filter(|id| {
+                let ep = eps.iter().find(|e| e.id == **id).expect("a val episode");
+                let mut env = EpisodeEnv::new(h, ep).unwrap().with_default_navigation().with_frontiers(frontiers).with_teacher(Teacher::Waypoint);
+                while !env.done && env.t < 150 {
+                    let s = env.observe().unwrap();
+                    if s.target_seen {
+                        return true;
+                    }
+                    env.step(s.expert);
+                }
+                false
+            })
+            .count()
+    };
+    let (v1, v2) = (found(Frontiers::V1), found(Frontiers::V2));
+    assert!(v2 >= 3 && v2 > v1, "the target seen within 150 steps in {v2} of {} episodes with the second rules, {v1} with the first", ids.len());
+}
+
 #[test]
 fn the_reward_pays_for_progress_and_success_and_charges_for_time() {
     let (sim, enc, planner) = parts();
