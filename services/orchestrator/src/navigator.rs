@@ -258,7 +258,7 @@ impl Navigator {
 
     /// The rules the frontiers follow ([`Frontiers`]; the default is
     /// [`Frontiers::V2`]). On 100 RoboTHOR val episodes the waypoint teacher, driving,
-    /// succeeded in 74 with `V1` and 87 with `V2` (README *Results*, session 42).
+    /// succeeded in 74 with `V1` and 97 with `V2` (README *Results*, session 42).
     pub fn with_frontiers(mut self, frontiers: Frontiers) -> Self {
         self.frontiers = frontiers;
         self

@@ -417,7 +417,8 @@ impl SpatialMemory {
         while let Some(k) = queue.pop_front() {
             let (x, z) = (k.0 as f32 * domain::GRID_STEP, k.1 as f32 * domain::GRID_STEP);
             let far = ((x - pose.x).powi(2) + (z - pose.z).powi(2)).sqrt() >= min_m;
-            if far && self.edge(k) && !skip(x, z) {
+            // The walk may cross cells marked wall; a frontier itself is free floor.
+            if far && self.free(k) && self.edge(k) && !skip(x, z) {
                 return Some((x, z));
             }
             for d in NEIGHBOURS {
