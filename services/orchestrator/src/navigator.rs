@@ -264,11 +264,6 @@ impl Navigator {
         self
     }
 
-    /// The rules the frontiers follow.
-    pub fn frontiers(&self) -> Frontiers {
-        self.frontiers
-    }
-
     /// Gives up on a waypoint that brings no progress: once [`DEADLOCK_STEPS`] pass
     /// without the agent coming [`PROGRESS_M`] closer to the active waypoint, that
     /// waypoint is dropped and remembered, the next one (or the exploration's frontier)
