@@ -283,9 +283,41 @@ pub fn run_episode(
     beta: f32,
     gate: StopGate,
     rng: &mut ChaCha8Rng,
+    record: Option<&mut EpisodeRecord>,
+) -> Result<Outcome, ServiceError> {
+    run_episode_as(h, net, ep, teacher, beta, Rollout::Gate(gate), rng, record)
+}
+
+/// How [`run_episode_as`] takes the policy's own actions.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub enum Rollout {
+    /// The greedy action through this stop gate, and the navigator's training defaults.
+    Gate(StopGate),
+    /// As evaluation's default navigation does, but greedy everywhere: the navigator
+    /// gives waypoints up and tries them again ([`EpisodeEnv::with_default_navigation`]),
+    /// and the greedy action is taken among those [`allowed_actions`] lets through (the
+    /// blocked-move memory, held turns, the turn cap, the stop gate and the eager stop).
+    /// The escape's draws are left out. The rules see the expert's steps too.
+    Evaluation,
+}
+
+/// [`run_episode`], with the policy's actions taken as `rollout` says.
+#[allow(clippy::too_many_arguments)]
+pub fn run_episode_as(
+    h: Harness<'_>,
+    net: &Policy,
+    ep: &Episode,
+    teacher: Teacher,
+    beta: f32,
+    rollout: Rollout,
+    rng: &mut ChaCha8Rng,
     mut record: Option<&mut EpisodeRecord>,
 ) -> Result<Outcome, ServiceError> {
     let mut env = EpisodeEnv::new(h, ep)?.with_teacher(teacher);
+    let mut rules = (rollout == Rollout::Evaluation).then(crate::agents::MoveRules::defaults);
+    if rules.is_some() {
+        env = env.with_default_navigation();
+    }
     if let Some(r) = record.as_deref_mut() {
         r.goal = env.goal();
     }
@@ -294,11 +326,17 @@ pub fn run_episode(
         let seen = env.observe()?;
         let out = net.step((&seen.visual, &seen.graph, &seen.waypoint, seen.memory), &state, false).map_err(internal)?;
         state = out.state;
+        let pose = env.pose();
+        let allowed = rules.as_mut().map(|r| allowed_actions(r, &pose, &seen.stop));
         let mut action = if rng.random::<f32>() < beta {
             seen.expert
         } else {
             let probs = policy::probabilities(&out.logits).map_err(internal)?;
-            Action::ALL[gate.choose(&probs, &seen.stop, None).action]
+            match (rollout, &allowed) {
+                (Rollout::Gate(gate), _) => Action::ALL[gate.choose(&probs, &seen.stop, None).action],
+                (Rollout::Evaluation, Some(ok)) => Action::ALL[policy::stop::pick(&masked(&probs, ok), None)],
+                (Rollout::Evaluation, None) => unreachable!("rules are made for Rollout::Evaluation"),
+            }
         };
         // While recording, a premature Done is labelled and overridden by the expert's
         // action instead of ending the episode: otherwise the data would hold few states
@@ -309,6 +347,9 @@ pub fn run_episode(
         let expert = seen.expert.index();
         if let Some(r) = record.as_deref_mut() {
             r.steps.push(StepRecord { cells: seen.cells, reach: seen.reach, graph: seen.graph, waypoint: seen.waypoint, memory: seen.memory, expert });
+        }
+        if let Some(r) = rules.as_mut() {
+            r.took(action.index(), &pose);
         }
         env.step(action);
     }
@@ -409,12 +450,22 @@ pub struct DaggerConfig {
     pub teacher: Teacher,
     /// How the policy's own rollouts and validation take its Done (as `eval --stop-gate`).
     pub stop_gate: StopGate,
+    /// The policy's own rollouts and validation run under evaluation's navigation
+    /// ([`Rollout::Evaluation`]) instead of through `stop_gate` alone.
+    pub rules: bool,
     pub seed: u64,
+}
+
+impl DaggerConfig {
+    /// How the policy's own actions are taken in rollouts and validation.
+    pub fn rollout(&self) -> Rollout {
+        if self.rules { Rollout::Evaluation } else { Rollout::Gate(self.stop_gate) }
+    }
 }
 
 impl Default for DaggerConfig {
     fn default() -> Self {
-        DaggerConfig { max_episodes: 2000, seconds: 3600.0, beta_half_life: 150.0, lr: 1e-3, batch_episodes: 4, buffer_steps: 60_000, unroll_steps: DEFAULT_UNROLL, validate_every: 200, replay: 2.0, learners: 2, teacher: Teacher::Oracle, stop_gate: StopGate::Off, seed: 1 }
+        DaggerConfig { max_episodes: 2000, seconds: 3600.0, beta_half_life: 150.0, lr: 1e-3, batch_episodes: 4, buffer_steps: 60_000, unroll_steps: DEFAULT_UNROLL, validate_every: 200, replay: 2.0, learners: 2, teacher: Teacher::Oracle, stop_gate: StopGate::Off, rules: false, seed: 1 }
     }
 }
 
@@ -695,7 +746,7 @@ pub fn dagger(
             let _updates_paused = opt.lock().expect("optimizer lock");
             frozen_copy(net, vars).map_err(internal)?
         };
-        let outcomes = evaluate_policy(h, &copy, val, cfg.stop_gate, cfg.seed)?;
+        let outcomes = evaluate_policy_as(h, &copy, val, cfg.rollout(), cfg.seed)?;
         let sr = outcomes.iter().filter(|o| o.success).count() as f32 / outcomes.len().max(1) as f32;
         let mut b = best.lock().expect("best lock");
         if b.as_ref().is_none_or(|(s, _)| sr > *s) {
@@ -728,7 +779,7 @@ pub fn dagger(
                 copy_weights(vars, &rollout_vars).map_err(internal)?;
             }
             rollout.freeze().map_err(internal)?;
-            let o = run_episode(h, &rollout, ep, cfg.teacher, beta(n), cfg.stop_gate, &mut rng, Some(&mut rec))?;
+            let o = run_episode_as(h, &rollout, ep, cfg.teacher, beta(n), cfg.rollout(), &mut rng, Some(&mut rec))?;
             {
                 let mut w = window.lock().expect("window lock");
                 w.rollout_s += t.elapsed().as_secs_f64();
@@ -816,8 +867,13 @@ pub fn dagger(
 
 /// Success rate of the policy alone (β = 0, greedy, through `gate`) over `episodes`.
 pub fn evaluate_policy(h: Harness<'_>, net: &Policy, episodes: &[Episode], gate: StopGate, seed: u64) -> Result<Vec<Outcome>, ServiceError> {
+    evaluate_policy_as(h, net, episodes, Rollout::Gate(gate), seed)
+}
+
+/// [`evaluate_policy`], with the policy's actions taken as `rollout` says.
+pub fn evaluate_policy_as(h: Harness<'_>, net: &Policy, episodes: &[Episode], rollout: Rollout, seed: u64) -> Result<Vec<Outcome>, ServiceError> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    episodes.iter().map(|ep| run_episode(h, net, ep, Teacher::Oracle, 0.0, gate, &mut rng, None)).collect()
+    episodes.iter().map(|ep| run_episode_as(h, net, ep, Teacher::Oracle, 0.0, rollout, &mut rng, None)).collect()
 }
 
 /// Settings of the A3C stage (DESIGN.md §7).

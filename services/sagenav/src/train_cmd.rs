@@ -9,7 +9,7 @@ use std::time::Instant;
 use anyhow::Context;
 use clap::Args;
 use domain::{Benchmark, Split};
-use orchestrator::train::{dagger, evaluate_policy, DaggerConfig, Harness, RESUME_FILE};
+use orchestrator::train::{dagger, evaluate_policy_as, DaggerConfig, Harness, RESUME_FILE};
 use planner::{LlmCache, Planner, PlannerConfig};
 use policy::{PolicyConfig, Without};
 use scenegraph::{Embedder, TextEncoder};
@@ -68,6 +68,14 @@ pub struct TrainArgs {
     /// validation still runs the policy through the stop gate only.
     #[arg(long)]
     pub a3c_rules: bool,
+    /// Imitation's own rollouts and its validation run under evaluation's navigation
+    /// (the navigator's waypoint give-up and retry; the blocked-move memory, held turns,
+    /// the turn cap, the stop gate and the eager stop), greedy, without the escape's
+    /// draws. `--stop-gate` is then not used. Without it they take the greedy action
+    /// through `--stop-gate` alone.
+    #[arg(long)]
+    #[serde(default)]
+    pub dagger_rules: bool,
     /// A3C worker threads.
     #[arg(long, default_value_t = 2)]
     pub workers: usize,
@@ -192,6 +200,7 @@ pub fn train(mut a: TrainArgs) -> anyhow::Result<()> {
         learners: a.learners,
         teacher: a.teacher,
         stop_gate: a.stop_gate,
+        rules: a.dagger_rules,
         seed: a.seed,
         ..DaggerConfig::default()
     };
@@ -231,7 +240,7 @@ pub fn train(mut a: TrainArgs) -> anyhow::Result<()> {
     };
     let train_s = base_seconds + t0.elapsed().as_secs_f64();
     let t1 = Instant::now();
-    let outcomes = evaluate_policy(h, &net, &val_eps, a.stop_gate, a.seed)?;
+    let outcomes = evaluate_policy_as(h, &net, &val_eps, cfg.rollout(), a.seed)?;
     let val_s = t1.elapsed().as_secs_f64();
     let sr = outcomes.iter().filter(|o| o.success).count() as f64 / outcomes.len().max(1) as f64;
     let out = json!({
@@ -243,6 +252,8 @@ pub fn train(mut a: TrainArgs) -> anyhow::Result<()> {
         "stage": if a3c.is_some() { "dagger+a3c" } else { "dagger" },
         // The exploration's frontier rules its episodes ran with (`eval --frontiers`).
         "frontiers": a.explore.then(|| orchestrator::navigator::Frontiers::default().tag()),
+        // Imitation's rollouts and validation ran under evaluation's navigation.
+        "dagger_rules": a.dagger_rules.then_some(true),
         "a3c": a3c,
         "reports": reports,
         "train_seconds": (train_s * 10.0).round() / 10.0,

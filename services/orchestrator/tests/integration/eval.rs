@@ -92,6 +92,35 @@ async fn the_sage_nav_agent_acts_as_the_training_loop_does() {
     assert!(got.iter().any(|&(steps, _)| steps > 1), "the agent took more than one step somewhere");
 }
 
+/// `train --dagger-rules`: imitation's rollouts under [`Rollout::Evaluation`] end every
+/// episode as the evaluated agent does with its default navigation and no escape, step
+/// for step. The network prefers turning left everywhere, so the turn cap and the held
+/// turns decide its moves; through the stop gate alone it ends the episodes otherwise.
+#[tokio::test]
+async fn dagger_rollouts_under_the_rules_act_as_the_evaluated_agent_does() {
+    use orchestrator::train::{evaluate_policy_as, Rollout};
+    use std::sync::Arc;
+    let sim = SimulatorService::default();
+    let enc: Arc<dyn scenegraph::Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
+    let planner = Arc::new(planner::Planner::new(None, enc.clone(), Arc::new(planner::LlmCache::memory()), planner::PlannerConfig::default()));
+    let (net, vm) = policy::fresh(crate::small_policy(enc.dim()), &candle::Device::Cpu, 0).unwrap();
+    let bias = candle::Tensor::new(&[0.0f32, 3.0, 0.0, 0.0, 0.0, 0.0], &candle::Device::Cpu).unwrap();
+    vm.data().lock().unwrap()["pi.bias"].set(&bias).unwrap();
+    let net = Arc::new(net);
+    let eps = stratified_subset(&load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), 3);
+    let h = orchestrator::train::Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default(), explore: false };
+    let ruled = evaluate_policy_as(h, &net, &eps, Rollout::Evaluation, DEFAULT_SEED).unwrap();
+    let gated = evaluate_policy_as(h, &net, &eps, Rollout::Gate(policy::StopGate::REACH), DEFAULT_SEED).unwrap();
+    let mut agent = orchestrator::SageNavAgent::new(net.clone(), enc.clone(), planner.clone(), orchestrator::Timing::default(), Default::default(), scenegraph::NoiseConfig::default_level(), false, DEFAULT_SEED).with_default_navigation().with_escape(0);
+    let r = evaluate(&sim, &mut agent, &eps, options(Benchmark::Ithor), |_, _| {}).await.unwrap();
+    let got: Vec<(u32, bool)> = r.metrics.iter().map(|m| (m.steps, m.success)).collect();
+    let want: Vec<(u32, bool)> = ruled.iter().map(|o| (o.steps, o.success)).collect();
+    assert_eq!(got, want);
+    assert!(agent.capped_turns() > 0, "the turn cap decided some of the moves");
+    let bare: Vec<(u32, bool)> = gated.iter().map(|o| (o.steps, o.success)).collect();
+    assert_ne!(bare, want, "through the stop gate alone the episodes end otherwise");
+}
+
 /// `with_escape`: a greedy network that prefers turning left everywhere never leaves its
 /// cell. With the escape, its actions at poses it has stood in before are drawn from the
 /// same probabilities, which moves it; and the draws are seeded, so a second run of the
