@@ -56,28 +56,51 @@ async fn two_runs_agree_outside_timing() {
     assert_eq!(runs[0], runs[1]);
 }
 
+/// What the tests of a learned agent with a chosen bias share: the simulator, the text
+/// encoder, a planner without an LLM, a small fresh network whose action logits carry
+/// `bias`, and `n` stratified iTHOR val episodes.
+struct BiasedRig {
+    sim: SimulatorService,
+    enc: std::sync::Arc<dyn scenegraph::Embedder>,
+    planner: std::sync::Arc<planner::Planner>,
+    net: std::sync::Arc<policy::Policy>,
+    eps: Vec<domain::Episode>,
+}
+
+impl BiasedRig {
+    fn new(bias: [f32; 6], n: usize) -> Self {
+        use std::sync::Arc;
+        let sim = SimulatorService::default();
+        let enc: Arc<dyn scenegraph::Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
+        let planner = Arc::new(planner::Planner::new(None, enc.clone(), Arc::new(planner::LlmCache::memory()), planner::PlannerConfig::default()));
+        let (net, vm) = policy::fresh(crate::small_policy(enc.dim()), &candle::Device::Cpu, 0).unwrap();
+        vm.data().lock().unwrap()["pi.bias"].set(&candle::Tensor::new(&bias, &candle::Device::Cpu).unwrap()).unwrap();
+        let eps = stratified_subset(&load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), n);
+        BiasedRig { sim, enc, planner, net: Arc::new(net), eps }
+    }
+
+    fn harness(&self) -> orchestrator::train::Harness<'_> {
+        orchestrator::train::Harness { sim: &self.sim, encoder: &self.enc, planner: &self.planner, without: Default::default(), explore: false }
+    }
+
+    /// The evaluated agent on this network, with its defaults.
+    fn agent(&self) -> orchestrator::SageNavAgent {
+        orchestrator::SageNavAgent::new(self.net.clone(), self.enc.clone(), self.planner.clone(), orchestrator::Timing::default(), Default::default(), scenegraph::NoiseConfig::default_level(), false, DEFAULT_SEED)
+    }
+}
+
 /// The learned agent, evaluated through the task like the reference agents, sees exactly
 /// what training's control loop sees: on the same weights its episodes end as
 /// `train::evaluate_policy`'s do, step for step, with the stop gate off and on.
 #[tokio::test]
 async fn the_sage_nav_agent_acts_as_the_training_loop_does() {
-    use std::sync::Arc;
-    let sim = SimulatorService::default();
-    let enc: Arc<dyn scenegraph::Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
-    let planner = Arc::new(planner::Planner::new(None, enc.clone(), Arc::new(planner::LlmCache::memory()), planner::PlannerConfig::default()));
-    let cfg = crate::small_policy(enc.dim());
-    let (net, vm) = policy::fresh(cfg, &candle::Device::Cpu, 0).unwrap();
     // A network that wants to stop everywhere: Done's logit raised well above the rest.
-    let bias = candle::Tensor::new(&[0.0f32, 0.0, 0.0, 0.0, 0.0, 20.0], &candle::Device::Cpu).unwrap();
-    vm.data().lock().unwrap()["pi.bias"].set(&bias).unwrap();
-    let net = Arc::new(net);
-    let eps = stratified_subset(&load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), 4);
-    let h = orchestrator::train::Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default(), explore: false };
+    let rig = BiasedRig::new([0.0, 0.0, 0.0, 0.0, 0.0, 20.0], 4);
     let mut runs = Vec::new();
     for gate in [policy::StopGate::Off, policy::StopGate::REACH] {
-        let trained = orchestrator::train::evaluate_policy(h, &net, &eps, gate, DEFAULT_SEED).unwrap();
-        let mut agent = orchestrator::SageNavAgent::new(net.clone(), enc.clone(), planner.clone(), orchestrator::Timing::default(), Default::default(), scenegraph::NoiseConfig::default_level(), false, DEFAULT_SEED).with_stop_gate(gate);
-        let r = evaluate(&sim, &mut agent, &eps, options(Benchmark::Ithor), |_, _| {}).await.unwrap();
+        let trained = orchestrator::train::evaluate_policy(rig.harness(), &rig.net, &rig.eps, gate, DEFAULT_SEED).unwrap();
+        let mut agent = rig.agent().with_stop_gate(gate);
+        let r = evaluate(&rig.sim, &mut agent, &rig.eps, options(Benchmark::Ithor), |_, _| {}).await.unwrap();
         assert_eq!(r.agent, "sage-nav");
         let got: Vec<(u32, bool)> = r.metrics.iter().map(|m| (m.steps, m.success)).collect();
         let want: Vec<(u32, bool)> = trained.iter().map(|o| (o.steps, o.success)).collect();
@@ -88,8 +111,7 @@ async fn the_sage_nav_agent_acts_as_the_training_loop_does() {
     assert_eq!(*off_vetoed, 0, "the gate off refuses nothing");
     assert!(off.iter().all(|&(steps, _)| steps == 1), "ungated, this network stops at once: {off:?}");
     assert!(*gated_vetoed > 0, "the gate refused its unbacked Done");
-    let got = gated;
-    assert!(got.iter().any(|&(steps, _)| steps > 1), "the agent took more than one step somewhere");
+    assert!(gated.iter().any(|&(steps, _)| steps > 1), "the agent took more than one step somewhere");
 }
 
 /// `train --dagger-rules`: imitation's rollouts under [`Rollout::Evaluation`] end every
@@ -99,20 +121,11 @@ async fn the_sage_nav_agent_acts_as_the_training_loop_does() {
 #[tokio::test]
 async fn dagger_rollouts_under_the_rules_act_as_the_evaluated_agent_does() {
     use orchestrator::train::{evaluate_policy_as, Rollout};
-    use std::sync::Arc;
-    let sim = SimulatorService::default();
-    let enc: Arc<dyn scenegraph::Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
-    let planner = Arc::new(planner::Planner::new(None, enc.clone(), Arc::new(planner::LlmCache::memory()), planner::PlannerConfig::default()));
-    let (net, vm) = policy::fresh(crate::small_policy(enc.dim()), &candle::Device::Cpu, 0).unwrap();
-    let bias = candle::Tensor::new(&[0.0f32, 3.0, 0.0, 0.0, 0.0, 0.0], &candle::Device::Cpu).unwrap();
-    vm.data().lock().unwrap()["pi.bias"].set(&bias).unwrap();
-    let net = Arc::new(net);
-    let eps = stratified_subset(&load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), 3);
-    let h = orchestrator::train::Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default(), explore: false };
-    let ruled = evaluate_policy_as(h, &net, &eps, Rollout::Evaluation, DEFAULT_SEED).unwrap();
-    let gated = evaluate_policy_as(h, &net, &eps, Rollout::Gate(policy::StopGate::REACH), DEFAULT_SEED).unwrap();
-    let mut agent = orchestrator::SageNavAgent::new(net.clone(), enc.clone(), planner.clone(), orchestrator::Timing::default(), Default::default(), scenegraph::NoiseConfig::default_level(), false, DEFAULT_SEED).with_default_navigation().with_escape(0);
-    let r = evaluate(&sim, &mut agent, &eps, options(Benchmark::Ithor), |_, _| {}).await.unwrap();
+    let rig = BiasedRig::new([0.0, 3.0, 0.0, 0.0, 0.0, 0.0], 3);
+    let ruled = evaluate_policy_as(rig.harness(), &rig.net, &rig.eps, Rollout::Evaluation, DEFAULT_SEED).unwrap();
+    let gated = evaluate_policy_as(rig.harness(), &rig.net, &rig.eps, Rollout::Gate(policy::StopGate::REACH), DEFAULT_SEED).unwrap();
+    let mut agent = rig.agent().with_default_navigation().with_escape(0);
+    let r = evaluate(&rig.sim, &mut agent, &rig.eps, options(Benchmark::Ithor), |_, _| {}).await.unwrap();
     let got: Vec<(u32, bool)> = r.metrics.iter().map(|m| (m.steps, m.success)).collect();
     let want: Vec<(u32, bool)> = ruled.iter().map(|o| (o.steps, o.success)).collect();
     assert_eq!(got, want);
@@ -127,27 +140,17 @@ async fn dagger_rollouts_under_the_rules_act_as_the_evaluated_agent_does() {
 /// same episodes ends exactly as the first.
 #[tokio::test]
 async fn the_escape_breaks_a_greedy_cycle_and_stays_deterministic() {
-    use std::sync::Arc;
-    let sim = SimulatorService::default();
-    let enc: Arc<dyn scenegraph::Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
-    let planner = Arc::new(planner::Planner::new(None, enc.clone(), Arc::new(planner::LlmCache::memory()), planner::PlannerConfig::default()));
-    let (net, vm) = policy::fresh(crate::small_policy(enc.dim()), &candle::Device::Cpu, 0).unwrap();
     // RotateLeft about 0.8 likely everywhere: the greedy choice, but not the only draw.
-    let bias = candle::Tensor::new(&[0.0f32, 3.0, 0.0, 0.0, 0.0, 0.0], &candle::Device::Cpu).unwrap();
-    vm.data().lock().unwrap()["pi.bias"].set(&bias).unwrap();
-    let net = Arc::new(net);
-    let eps = stratified_subset(&load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), 3);
+    let rig = BiasedRig::new([0.0, 3.0, 0.0, 0.0, 0.0, 0.0], 3);
     let run = |after: u32| {
-        let (sim, eps, net, enc, planner) = (&sim, &eps, net.clone(), enc.clone(), planner.clone());
+        let rig = &rig;
         async move {
-            let mut agent = orchestrator::SageNavAgent::new(net, enc, planner, orchestrator::Timing::default(), Default::default(), scenegraph::NoiseConfig::default_level(), false, DEFAULT_SEED)
-                .with_stop_gate(policy::StopGate::REACH)
-                .with_escape(after);
-            evaluate(sim, &mut agent, eps, options(Benchmark::Ithor), |_, _| {}).await.unwrap().metrics
+            let mut agent = rig.agent().with_stop_gate(policy::StopGate::REACH).with_escape(after);
+            evaluate(&rig.sim, &mut agent, &rig.eps, options(Benchmark::Ithor), |_, _| {}).await.unwrap().metrics
         }
     };
     let greedy = run(0).await;
-    for (m, ep) in greedy.iter().zip(eps.iter()) {
+    for (m, ep) in greedy.iter().zip(rig.eps.iter()) {
         assert_eq!((m.path_m, m.steps), (0.0, ep.t_max), "greedy, it turns in place until the clock runs out: {m:?}");
     }
     let escaped = run(1).await;
