@@ -56,10 +56,9 @@ async fn two_runs_agree_outside_timing() {
     assert_eq!(runs[0], runs[1]);
 }
 
-/// What the tests of a learned agent with a chosen bias share: the simulator, the text
-/// encoder, a planner without an LLM, a small fresh network whose action logits carry
-/// `bias`, and `n` stratified iTHOR val episodes.
-struct BiasedRig {
+/// What the tests of a learned agent share: the simulator, the text encoder, a planner
+/// without an LLM, the network, and `n` stratified iTHOR val episodes.
+struct Rig {
     sim: SimulatorService,
     enc: std::sync::Arc<dyn scenegraph::Embedder>,
     planner: std::sync::Arc<planner::Planner>,
@@ -67,16 +66,26 @@ struct BiasedRig {
     eps: Vec<domain::Episode>,
 }
 
-impl BiasedRig {
-    fn new(bias: [f32; 6], n: usize) -> Self {
+impl Rig {
+    /// `net` is given the text encoder's width.
+    fn new(net: impl FnOnce(usize) -> std::sync::Arc<policy::Policy>, n: usize) -> Self {
         use std::sync::Arc;
         let sim = SimulatorService::default();
         let enc: Arc<dyn scenegraph::Embedder> = Arc::new(scenegraph::TextEncoder::load_default().unwrap());
         let planner = Arc::new(planner::Planner::new(None, enc.clone(), Arc::new(planner::LlmCache::memory()), planner::PlannerConfig::default()));
-        let (net, vm) = policy::fresh(crate::small_policy(enc.dim()), &candle::Device::Cpu, 0).unwrap();
-        vm.data().lock().unwrap()["pi.bias"].set(&candle::Tensor::new(&bias, &candle::Device::Cpu).unwrap()).unwrap();
         let eps = stratified_subset(&load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, DEFAULT_SEED).unwrap(), n);
-        BiasedRig { sim, enc, planner, net: Arc::new(net), eps }
+        let net = net(enc.dim());
+        Rig { sim, enc, planner, net, eps }
+    }
+
+    /// A small fresh network whose action logits carry `bias`.
+    fn biased(bias: [f32; 6], n: usize) -> Self {
+        let net = move |dim| {
+            let (net, vm) = policy::fresh(crate::small_policy(dim), &candle::Device::Cpu, 0).unwrap();
+            vm.data().lock().unwrap()["pi.bias"].set(&candle::Tensor::new(&bias, &candle::Device::Cpu).unwrap()).unwrap();
+            std::sync::Arc::new(net)
+        };
+        Rig::new(net, n)
     }
 
     fn harness(&self) -> orchestrator::train::Harness<'_> {
@@ -95,7 +104,7 @@ impl BiasedRig {
 #[tokio::test]
 async fn the_sage_nav_agent_acts_as_the_training_loop_does() {
     // A network that wants to stop everywhere: Done's logit raised well above the rest.
-    let rig = BiasedRig::new([0.0, 0.0, 0.0, 0.0, 0.0, 20.0], 4);
+    let rig = Rig::biased([0.0, 0.0, 0.0, 0.0, 0.0, 20.0], 4);
     let mut runs = Vec::new();
     for gate in [policy::StopGate::Off, policy::StopGate::REACH] {
         let trained = orchestrator::train::evaluate_policy(rig.harness(), &rig.net, &rig.eps, gate, DEFAULT_SEED).unwrap();
@@ -121,7 +130,7 @@ async fn the_sage_nav_agent_acts_as_the_training_loop_does() {
 #[tokio::test]
 async fn dagger_rollouts_under_the_rules_act_as_the_evaluated_agent_does() {
     use orchestrator::train::{evaluate_policy_as, Rollout};
-    let rig = BiasedRig::new([0.0, 3.0, 0.0, 0.0, 0.0, 0.0], 3);
+    let rig = Rig::biased([0.0, 3.0, 0.0, 0.0, 0.0, 0.0], 3);
     let ruled = evaluate_policy_as(rig.harness(), &rig.net, &rig.eps, Rollout::Evaluation, DEFAULT_SEED).unwrap();
     let gated = evaluate_policy_as(rig.harness(), &rig.net, &rig.eps, Rollout::Gate(policy::StopGate::REACH), DEFAULT_SEED).unwrap();
     let mut agent = rig.agent().with_default_navigation().with_escape(0);
@@ -134,6 +143,31 @@ async fn dagger_rollouts_under_the_rules_act_as_the_evaluated_agent_does() {
     assert_ne!(bare, want, "through the stop gate alone the episodes end otherwise");
 }
 
+/// `train --dagger-rules` gives waypoints up as evaluation does: with the shipped iTHOR
+/// weights, whose actions follow the waypoint they are given, the ruled rollouts end as
+/// the evaluated agent's episodes do, and otherwise than an agent that never gives a
+/// waypoint up (so these episodes reach the give-up).
+#[tokio::test]
+async fn dagger_rollouts_under_the_rules_give_waypoints_up_as_the_evaluated_agent_does() {
+    use orchestrator::train::{evaluate_policy_as, Rollout};
+    let rig = Rig::new(|_| crate::shipped_ithor_policy(), 20);
+    let ruled = evaluate_policy_as(rig.harness(), &rig.net, &rig.eps, Rollout::Evaluation, DEFAULT_SEED).unwrap();
+    let want: Vec<(u32, bool)> = ruled.iter().map(|o| (o.steps, o.success)).collect();
+    let run = |keep: bool| {
+        let rig = &rig;
+        async move {
+            let mut agent = rig.agent().with_default_navigation().with_escape(0);
+            if keep {
+                agent = agent.with_waypoint_give_up(false).with_retry_given_up(false);
+            }
+            let r = evaluate(&rig.sim, &mut agent, &rig.eps, options(Benchmark::Ithor), |_, _| {}).await.unwrap();
+            r.metrics.iter().map(|m| (m.steps, m.success)).collect::<Vec<(u32, bool)>>()
+        }
+    };
+    assert_eq!(run(false).await, want);
+    assert_ne!(run(true).await, want, "never giving a waypoint up, some episode ends otherwise");
+}
+
 /// `with_escape`: a greedy network that prefers turning left everywhere never leaves its
 /// cell. With the escape, its actions at poses it has stood in before are drawn from the
 /// same probabilities, which moves it; and the draws are seeded, so a second run of the
@@ -141,7 +175,7 @@ async fn dagger_rollouts_under_the_rules_act_as_the_evaluated_agent_does() {
 #[tokio::test]
 async fn the_escape_breaks_a_greedy_cycle_and_stays_deterministic() {
     // RotateLeft about 0.8 likely everywhere: the greedy choice, but not the only draw.
-    let rig = BiasedRig::new([0.0, 3.0, 0.0, 0.0, 0.0, 0.0], 3);
+    let rig = Rig::biased([0.0, 3.0, 0.0, 0.0, 0.0, 0.0], 3);
     let run = |after: u32| {
         let rig = &rig;
         async move {
