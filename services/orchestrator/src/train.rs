@@ -314,7 +314,11 @@ pub fn run_episode_as(
     mut record: Option<&mut EpisodeRecord>,
 ) -> Result<Outcome, ServiceError> {
     let mut env = EpisodeEnv::new(h, ep)?.with_teacher(teacher);
-    let mut rules = (rollout == Rollout::Evaluation).then(crate::agents::MoveRules::defaults);
+    // Under the rules, the stop gate is the one `allowed_actions` applies.
+    let (gate, mut rules) = match rollout {
+        Rollout::Gate(gate) => (gate, None),
+        Rollout::Evaluation => (StopGate::REACH, Some(crate::agents::MoveRules::defaults())),
+    };
     if rules.is_some() {
         env = env.with_default_navigation();
     }
@@ -332,11 +336,10 @@ pub fn run_episode_as(
             seen.expert
         } else {
             let probs = policy::probabilities(&out.logits).map_err(internal)?;
-            match (rollout, &allowed) {
-                (Rollout::Gate(gate), _) => Action::ALL[gate.choose(&probs, &seen.stop, None).action],
-                (Rollout::Evaluation, Some(ok)) => Action::ALL[policy::stop::pick(&masked(&probs, ok), None)],
-                (Rollout::Evaluation, None) => unreachable!("rules are made for Rollout::Evaluation"),
-            }
+            Action::ALL[match &allowed {
+                Some(ok) => policy::stop::pick(&masked(&probs, ok), None),
+                None => gate.choose(&probs, &seen.stop, None).action,
+            }]
         };
         // While recording, a premature Done is labelled and overridden by the expert's
         // action instead of ending the episode: otherwise the data would hold few states
