@@ -107,6 +107,56 @@ impl std::str::FromStr for Teacher {
     }
 }
 
+/// Which validation score picks the weights an imitation run keeps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Select {
+    /// Success rate (the committed checkpoints were kept so). With a few dozen
+    /// validation episodes it often ties, and the first of the tied is kept.
+    #[default]
+    Sr,
+    /// Step SPL, which also counts how direct the successes were.
+    Spl,
+}
+
+impl Select {
+    /// Whether a validation scoring `new` beats the best so far.
+    pub fn better(self, new: ValScore, best: Option<ValScore>) -> bool {
+        let Some(best) = best else { return true };
+        match self {
+            Select::Sr => new.sr > best.sr,
+            Select::Spl => new.spl > best.spl,
+        }
+    }
+}
+
+impl std::str::FromStr for Select {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "sr" => Ok(Select::Sr),
+            "spl" => Ok(Select::Spl),
+            other => Err(format!("--select takes sr or spl, got {other:?}")),
+        }
+    }
+}
+
+/// A validation's success rate and step SPL, as fractions.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct ValScore {
+    pub sr: f32,
+    pub spl: f32,
+}
+
+impl ValScore {
+    /// The score of `outcomes`, the episodes of `episodes` in order.
+    pub fn of(episodes: &[Episode], outcomes: &[Outcome]) -> ValScore {
+        let n = outcomes.len().max(1) as f32;
+        let spl: f32 = episodes.iter().zip(outcomes).map(|(ep, o)| crate::metrics::EpisodeMetrics::new(ep, o.success, o.steps, 0.0, 0.0).spl).sum();
+        ValScore { sr: outcomes.iter().filter(|o| o.success).count() as f32 / n, spl: spl / n }
+    }
+}
+
 /// Turns in place (45° each) that make one full look around.
 pub const SCAN_TURNS: u32 = 8;
 
@@ -456,6 +506,8 @@ pub struct DaggerConfig {
     /// The policy's own rollouts and validation run under evaluation's navigation
     /// ([`Rollout::Evaluation`]) instead of through `stop_gate` alone.
     pub rules: bool,
+    /// Which validation score picks the weights kept.
+    pub select: Select,
     pub seed: u64,
 }
 
@@ -468,7 +520,7 @@ impl DaggerConfig {
 
 impl Default for DaggerConfig {
     fn default() -> Self {
-        DaggerConfig { max_episodes: 2000, seconds: 3600.0, beta_half_life: 150.0, lr: 1e-3, batch_episodes: 4, buffer_steps: 60_000, unroll_steps: DEFAULT_UNROLL, validate_every: 200, replay: 2.0, learners: 2, teacher: Teacher::Oracle, stop_gate: StopGate::Off, rules: false, seed: 1 }
+        DaggerConfig { max_episodes: 2000, seconds: 3600.0, beta_half_life: 150.0, lr: 1e-3, batch_episodes: 4, buffer_steps: 60_000, unroll_steps: DEFAULT_UNROLL, validate_every: 200, replay: 2.0, learners: 2, teacher: Teacher::Oracle, stop_gate: StopGate::Off, rules: false, select: Select::Sr, seed: 1 }
     }
 }
 
@@ -484,8 +536,11 @@ pub struct DaggerReport {
     pub mean_loss: f32,
     /// Success of the episodes collected since the last report (β-mixed actions).
     pub rollout_success: f32,
-    /// Success of the policy alone on the validation episodes.
+    /// Success of the policy alone on the validation episodes …
     pub val_sr: f32,
+    /// … and its step SPL (absent from runs made before it was reported).
+    #[serde(default)]
+    pub val_spl: f32,
     pub rollout_steps_per_s: f64,
     pub train_steps_per_s: f64,
 }
@@ -502,8 +557,11 @@ pub struct Progress {
     pub trained_steps: usize,
     /// Wall clock spent so far, over every run of it (the budget counts it all).
     pub seconds: f64,
-    /// The best validation SR so far (its weights are saved as `best.*`).
+    /// The best validation's SR and step SPL so far (its weights are saved as
+    /// `best.*`); the SPL is absent from states saved before it was reported.
     pub best_val_sr: Option<f32>,
+    #[serde(default)]
+    pub best_val_spl: Option<f32>,
     pub reports: Vec<DaggerReport>,
     /// The collector's generator position (a `u128`, in decimal): β's draws go on
     /// where they stopped.
@@ -643,7 +701,7 @@ struct Window {
 /// threads take gradient steps on minibatches drawn from all of it, `replay` steps
 /// trained per step collected. Every
 /// `validate_every` episodes the collector measures the policy alone on `val`; the
-/// weights with the best validation SR are restored at the end. `on_report` sees each
+/// weights with the best validation (by `cfg.select`) are restored at the end. `on_report` sees each
 /// report as it is made; `save` gets the run's state after every validation and at the
 /// end (`finished`), and `resume` starts from such a state: the weights, Adam's moments,
 /// the counts (so β and the budget go on), the best validation and the reports. The
@@ -675,7 +733,7 @@ pub fn dagger(
         if let Some(sr) = start.best_val_sr {
             let (_, best_vars) = policy::fresh(net.config.clone(), net.device(), 0).map_err(internal)?;
             set_weights(&best_vars, &r.part("best")).map_err(internal)?;
-            best_start = Some((sr, best_vars));
+            best_start = Some((ValScore { sr, spl: start.best_val_spl.unwrap_or(0.0) }, best_vars));
         }
         start.resumed_at.push(start.episodes);
     }
@@ -688,12 +746,12 @@ pub fn dagger(
     let learner_failed = AtomicBool::new(false);
     let updates = AtomicUsize::new(start.updates);
     let reports = Mutex::new(start.reports.clone());
-    let best: Mutex<Option<(f32, candle_nn::VarMap)>> = Mutex::new(best_start);
+    let best: Mutex<Option<(ValScore, candle_nn::VarMap)>> = Mutex::new(best_start);
     let saves = AtomicUsize::new(start.saves);
     let t0 = Instant::now();
     // The budget and the reports count the time of every run of this one.
     let elapsed = || start.seconds + t0.elapsed().as_secs_f64();
-    let report = |episodes: usize, steps: usize, beta: f32, val_sr: f32| {
+    let report = |episodes: usize, steps: usize, beta: f32, val: ValScore| {
         let mut w = window.lock().expect("window lock");
         let r = DaggerReport {
             seconds: elapsed(),
@@ -703,7 +761,8 @@ pub fn dagger(
             beta,
             mean_loss: (w.loss_sum / w.loss_steps.max(1) as f64) as f32,
             rollout_success: w.rollout_successes as f32 / w.rollout_episodes.max(1) as f32,
-            val_sr,
+            val_sr: val.sr,
+            val_spl: val.spl,
             rollout_steps_per_s: w.rollout_steps as f64 / w.rollout_s.max(1e-9),
             train_steps_per_s: w.loss_steps as f64 / w.train_s.max(1e-9),
         };
@@ -720,10 +779,10 @@ pub fn dagger(
             tensors.extend(o.state().map_err(internal)?);
             (o.steps(), trained.load(Ordering::Relaxed))
         };
-        let best_val_sr = match best.lock().expect("best lock").as_ref() {
-            Some((sr, w)) => {
+        let best_val = match best.lock().expect("best lock").as_ref() {
+            Some((score, w)) => {
                 tensors_of(w, "best", &mut tensors).map_err(internal)?;
-                Some(*sr)
+                Some(*score)
             }
             None => None,
         };
@@ -733,7 +792,8 @@ pub fn dagger(
             updates,
             trained_steps: trained,
             seconds: elapsed(),
-            best_val_sr,
+            best_val_sr: best_val.map(|v| v.sr),
+            best_val_spl: best_val.map(|v| v.spl),
             reports: reports.lock().expect("reports lock").clone(),
             rng_word_pos: rng_word_pos.to_string(),
             resumed_at: start.resumed_at.clone(),
@@ -744,18 +804,18 @@ pub fn dagger(
     };
     // Validation runs on a frozen copy taken under the optimizer's lock, so the weights
     // validated (and kept, if best) are one consistent set while the learners go on.
-    let validate = || -> Result<f32, ServiceError> {
+    let validate = || -> Result<ValScore, ServiceError> {
         let (copy, copy_vars) = {
             let _updates_paused = opt.lock().expect("optimizer lock");
             frozen_copy(net, vars).map_err(internal)?
         };
         let outcomes = evaluate_policy_as(h, &copy, val, cfg.rollout(), cfg.seed)?;
-        let sr = outcomes.iter().filter(|o| o.success).count() as f32 / outcomes.len().max(1) as f32;
+        let score = ValScore::of(val, &outcomes);
         let mut b = best.lock().expect("best lock");
-        if b.as_ref().is_none_or(|(s, _)| sr > *s) {
-            *b = Some((sr, copy_vars));
+        if cfg.select.better(score, b.as_ref().map(|(s, _)| *s)) {
+            *b = Some((score, copy_vars));
         }
-        Ok(sr)
+        Ok(score)
     };
     let collector = || -> Result<u128, ServiceError> {
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
@@ -802,13 +862,13 @@ pub fn dagger(
                 }
             }
             if cfg.validate_every > 0 && n % cfg.validate_every == 0 {
-                let sr = validate()?;
-                report(n, steps, beta(n), sr);
+                let score = validate()?;
+                report(n, steps, beta(n), score);
                 snapshot(n, steps, rng.get_word_pos(), false)?;
             }
         }
-        let sr = validate()?;
-        report(n, steps, beta(n), sr);
+        let score = validate()?;
+        report(n, steps, beta(n), score);
         Ok(rng.get_word_pos())
     };
     let all_vars = vars.all_vars();
@@ -1188,5 +1248,36 @@ mod tests {
         assert_eq!(with_rules[0][MOVE], 0.0, "a forbidden action gets no gradient: {with_rules:?}");
         assert!(with_rules[0][LEFT].abs() > 1e-4, "the allowed ones still learn: {with_rules:?}");
         assert!(with_rules[1].iter().all(|g| g.abs() < 1e-7), "a forced Done teaches the policy nothing: {with_rules:?}");
+    }
+
+    /// Two validations over the same two episodes: the first succeeds once, directly;
+    /// the second twice, the long way round. SR prefers the second, SPL the first.
+    #[test]
+    fn the_validation_score_and_the_selection_by_sr_or_spl() {
+        let ep = |id: &str, optimal: u32| Episode {
+            id: id.into(),
+            scene: "FloorPlan1".into(),
+            room_type: domain::RoomType::Kitchen,
+            target: domain::Category::Toaster,
+            start: pose(1.0, 1.0, 0),
+            t_max: 100,
+            optimal_actions: optimal,
+            geodesic_m: 1.0,
+            unseen: false,
+        };
+        let eps = [ep("a", 9), ep("b", 4)];
+        let out = |id: &str, success: bool, steps: u32| Outcome { episode: id.into(), success, steps };
+        // l = optimal + 1 (Done): a's l is 10, b's 5.
+        let direct = ValScore::of(&eps, &[out("a", true, 10), out("b", false, 100)]);
+        let long_way = ValScore::of(&eps, &[out("a", true, 40), out("b", true, 20)]);
+        assert_eq!(direct, ValScore { sr: 0.5, spl: 0.5 });
+        assert_eq!(long_way, ValScore { sr: 1.0, spl: (0.25 + 0.25) / 2.0 });
+        assert!(Select::Sr.better(long_way, Some(direct)) && !Select::Sr.better(direct, Some(long_way)));
+        assert!(Select::Spl.better(direct, Some(long_way)) && !Select::Spl.better(long_way, Some(direct)));
+        // A tie keeps the first; the first validation is always kept.
+        assert!(!Select::Sr.better(direct, Some(direct)) && !Select::Spl.better(direct, Some(direct)));
+        assert!(Select::Spl.better(ValScore::default(), None));
+        assert_eq!("spl".parse::<Select>(), Ok(Select::Spl));
+        assert!("SPL%".parse::<Select>().unwrap_err().contains("--select"));
     }
 }

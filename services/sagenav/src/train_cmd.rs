@@ -54,6 +54,11 @@ pub struct TrainArgs {
     /// Validate every this many collected episodes (the best weights are kept).
     #[arg(long, default_value_t = 200)]
     pub validate_every: usize,
+    /// Which validation score picks the weights kept: `sr` (success rate; the committed
+    /// checkpoints before session 45 were kept so) or `spl` (step SPL).
+    #[arg(long, default_value = "sr")]
+    #[serde(default)]
+    pub select: orchestrator::train::Select,
     /// Validation episodes run by the policy alone (a stratified subset of val).
     #[arg(long, default_value_t = 40)]
     pub val_episodes: usize,
@@ -201,6 +206,7 @@ pub fn train(mut a: TrainArgs) -> anyhow::Result<()> {
         teacher: a.teacher,
         stop_gate: a.stop_gate,
         rules: a.dagger_rules,
+        select: a.select,
         seed: a.seed,
         ..DaggerConfig::default()
     };
@@ -218,8 +224,8 @@ pub fn train(mut a: TrainArgs) -> anyhow::Result<()> {
         resume,
         |r| {
             eprintln!(
-                "[{:>6.0} s] episodes {:>5}  steps {:>6}  updates {:>5}  β {:.2}  loss {:.3}  rollout success {:.2}  val SR {:.1}%  rollout {:.0} steps/s  train {:.0} steps/s",
-                r.seconds, r.episodes, r.steps_collected, r.updates, r.beta, r.mean_loss, r.rollout_success, r.val_sr * 100.0, r.rollout_steps_per_s, r.train_steps_per_s
+                "[{:>6.0} s] episodes {:>5}  steps {:>6}  updates {:>5}  β {:.2}  loss {:.3}  rollout success {:.2}  val SR {:.1}%  SPL {:.1}  rollout {:.0} steps/s  train {:.0} steps/s",
+                r.seconds, r.episodes, r.steps_collected, r.updates, r.beta, r.mean_loss, r.rollout_success, r.val_sr * 100.0, r.val_spl * 100.0, r.rollout_steps_per_s, r.train_steps_per_s
             );
         },
         |state| orchestrator::train::save_resume(&dir, &saved_args, state),
@@ -242,7 +248,8 @@ pub fn train(mut a: TrainArgs) -> anyhow::Result<()> {
     let t1 = Instant::now();
     let outcomes = evaluate_policy_as(h, &net, &val_eps, cfg.rollout(), a.seed)?;
     let val_s = t1.elapsed().as_secs_f64();
-    let sr = outcomes.iter().filter(|o| o.success).count() as f64 / outcomes.len().max(1) as f64;
+    let score = orchestrator::train::ValScore::of(&val_eps, &outcomes);
+    let sr = score.sr as f64;
     let out = json!({
         "benchmark": a.benchmark.name(),
         "variant": without.tag(),
@@ -259,13 +266,15 @@ pub fn train(mut a: TrainArgs) -> anyhow::Result<()> {
         "train_seconds": (train_s * 10.0).round() / 10.0,
         "val_episodes": outcomes.len(),
         "val_sr": (sr * 1e4).round() / 100.0,
+        "val_spl": (score.spl as f64 * 1e4).round() / 100.0,
+        "select": a.select,
         "val_seconds": (val_s * 10.0).round() / 10.0,
         "val_steps_per_s": (outcomes.iter().map(|o| o.steps as f64).sum::<f64>() / val_s.max(1e-9)).round(),
     });
     policy::checkpoint::save(&dir, &config, &vars, out.clone())?;
-    let mut csv = String::from("seconds,episodes,steps,updates,beta,mean_loss,rollout_success,val_sr\n");
+    let mut csv = String::from("seconds,episodes,steps,updates,beta,mean_loss,rollout_success,val_sr,val_spl\n");
     for r in &reports {
-        csv.push_str(&format!("{:.1},{},{},{},{:.4},{:.5},{:.4},{:.4}\n", r.seconds, r.episodes, r.steps_collected, r.updates, r.beta, r.mean_loss, r.rollout_success, r.val_sr));
+        csv.push_str(&format!("{:.1},{},{},{},{:.4},{:.5},{:.4},{:.4},{:.4}\n", r.seconds, r.episodes, r.steps_collected, r.updates, r.beta, r.mean_loss, r.rollout_success, r.val_sr, r.val_spl));
     }
     std::fs::write(dir.join("curve.csv"), csv)?;
     std::fs::write(dir.join("curve.svg"), learning_curve_svg(&reports))?;
@@ -275,12 +284,12 @@ pub fn train(mut a: TrainArgs) -> anyhow::Result<()> {
     if a.json {
         println!("{}", serde_json::to_string(&out)?);
     } else {
-        println!("{} {}: trained {:.0} s; val SR {:.2}% over {} episodes", a.benchmark, without.tag(), train_s, sr * 100.0, outcomes.len());
+        println!("{} {}: trained {:.0} s; val SR {:.2}%, step SPL {:.2} over {} episodes", a.benchmark, without.tag(), train_s, sr * 100.0, score.spl * 100.0, outcomes.len());
     }
     Ok(())
 }
 
-/// The learning curve as SVG: validation SR and mean training loss against episodes.
+/// The learning curve as SVG: validation SR and step SPL and mean training loss against episodes.
 fn learning_curve_svg(reports: &[orchestrator::train::DaggerReport]) -> String {
     let (w, h, pad) = (640.0, 360.0, 48.0);
     let max_ep = reports.iter().map(|r| r.episodes).max().unwrap_or(1).max(1) as f64;
@@ -293,8 +302,9 @@ fn learning_curve_svg(reports: &[orchestrator::train::DaggerReport]) -> String {
             "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"12\">\n",
             "<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n",
             "<line x1=\"{p}\" y1=\"{b}\" x2=\"{r}\" y2=\"{b}\" stroke=\"black\"/><line x1=\"{p}\" y1=\"{p}\" x2=\"{p}\" y2=\"{b}\" stroke=\"black\"/>\n",
-            "<text x=\"{p}\" y=\"{t}\">validation SR (0–100%, blue) and training loss (0–{ml:.2}, orange) against episodes collected (0–{me})</text>\n",
+            "<text x=\"{p}\" y=\"{t}\">validation SR (0–100%, blue), step SPL (0–100, green) and training loss (0–{ml:.2}, orange) against episodes collected (0–{me})</text>\n",
             "<polyline fill=\"none\" stroke=\"#1f77b4\" stroke-width=\"2\" points=\"{sr}\"/>\n",
+            "<polyline fill=\"none\" stroke=\"#2ca02c\" stroke-width=\"2\" points=\"{spl}\"/>\n",
             "<polyline fill=\"none\" stroke=\"#ff7f0e\" stroke-width=\"2\" points=\"{loss}\"/>\n",
             "</svg>\n"
         ),
@@ -307,6 +317,7 @@ fn learning_curve_svg(reports: &[orchestrator::train::DaggerReport]) -> String {
         ml = max_loss,
         me = max_ep,
         sr = line(&|r| r.val_sr as f64),
+        spl = line(&|r| r.val_spl as f64),
         loss = line(&|r| r.mean_loss as f64 / max_loss),
     )
 }
