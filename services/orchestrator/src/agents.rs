@@ -437,7 +437,7 @@ fn move_key(p: &domain::Pose) -> (i32, i32, u16) {
 }
 
 /// A grid pose as a key: the cell (0.25 m) and the heading.
-fn pose_key(p: &domain::Pose) -> (i32, i32, u16, i16) {
+pub(crate) fn pose_key(p: &domain::Pose) -> (i32, i32, u16, i16) {
     let (i, j) = p.grid();
     (i, j, p.yaw, p.pitch)
 }

@@ -349,6 +349,11 @@ pub enum Rollout {
     /// blocked-move memory, held turns, the turn cap, the stop gate and the eager stop).
     /// The escape's draws are left out. The rules see the expert's steps too.
     Evaluation,
+    /// [`Rollout::Evaluation`] with evaluation's escape as well
+    /// ([`crate::agents::SageNavAgent::with_escape`]): at a pose stood in more than
+    /// `after` times (0: never) the action is drawn, with the draws the evaluated agent
+    /// of this `seed` makes in the same episode. Training's validation under `--val-escape`.
+    Escaping { after: u32, seed: u64 },
 }
 
 /// [`run_episode`], with the policy's actions taken as `rollout` says.
@@ -367,7 +372,12 @@ pub fn run_episode_as(
     // Under the rules, the stop gate is the one `allowed_actions` applies.
     let (gate, mut rules) = match rollout {
         Rollout::Gate(gate) => (gate, None),
-        Rollout::Evaluation => (StopGate::REACH, Some(crate::agents::MoveRules::defaults())),
+        Rollout::Evaluation | Rollout::Escaping { .. } => (StopGate::REACH, Some(crate::agents::MoveRules::defaults())),
+    };
+    // The escape's visit counts and its draws, seeded per episode as the agent's are.
+    let mut escape = match rollout {
+        Rollout::Escaping { after, seed } => Some((after, HashMap::new(), ChaCha8Rng::seed_from_u64(seed ^ sim::fnv1a(ep.id.as_bytes())))),
+        _ => None,
     };
     if rules.is_some() {
         env = env.with_default_navigation();
@@ -382,13 +392,20 @@ pub fn run_episode_as(
         state = out.state;
         let pose = env.pose();
         let allowed = rules.as_mut().map(|r| allowed_actions(r, &pose, &seen.stop));
+        // As the agent does: a draw at every step where the escape holds, whoever acts.
+        let u = escape.as_mut().and_then(|(after, visits, draws)| {
+            let stood = visits.entry(crate::agents::pose_key(&pose)).or_insert(0u32);
+            *stood += 1;
+            (*after > 0 && *stood > *after).then(|| draws.random::<f32>())
+        });
         let mut action = if rng.random::<f32>() < beta {
             seen.expert
         } else {
             let probs = policy::probabilities(&out.logits).map_err(internal)?;
-            Action::ALL[match &allowed {
-                Some(ok) => policy::stop::pick(&masked(&probs, ok), None),
-                None => gate.choose(&probs, &seen.stop, None).action,
+            Action::ALL[match (&allowed, u) {
+                (Some(ok), None) => policy::stop::pick(&masked(&probs, ok), None),
+                (Some(ok), Some(u)) => escaped_choice(&probs, ok, &seen.stop, u),
+                (None, _) => gate.choose(&probs, &seen.stop, None).action,
             }]
         };
         // While recording, a premature Done is labelled and overridden by the expert's
@@ -407,6 +424,18 @@ pub fn run_episode_as(
         env.step(action);
     }
     Ok(Outcome { episode: ep.id.clone(), success: env.success, steps: env.t })
+}
+
+/// A drawn action under evaluation's rules, drawn as the evaluated agent draws it: from
+/// the probabilities without the moves the rules forbid, through the stop gate, whose
+/// veto of a drawn Done draws again among the rest; the eager stop's Done overrides it.
+fn escaped_choice(probs: &[f32], allowed: &[bool; policy::ACTIONS], stop: &StopEvidence, u: f32) -> usize {
+    if crate::agents::DEFAULT_EAGER_STOP.allows_done(stop) {
+        return policy::stop::DONE;
+    }
+    let mut moves = *allowed;
+    moves[policy::stop::DONE] = true;
+    StopGate::REACH.choose(&masked(probs, &moves), stop, Some(u)).action
 }
 
 /// Summed cross-entropy of the policy against the expert over one episode's steps,
@@ -508,6 +537,10 @@ pub struct DaggerConfig {
     pub rules: bool,
     /// Which validation score picks the weights kept.
     pub select: Select,
+    /// With `rules`, validation also escapes as evaluation does after this many visits
+    /// to a pose ([`Rollout::Escaping`], its draws seeded as `eval`'s default seed's);
+    /// 0 leaves the escape out, as before session 46.
+    pub val_escape: u32,
     pub seed: u64,
 }
 
@@ -516,11 +549,20 @@ impl DaggerConfig {
     pub fn rollout(&self) -> Rollout {
         if self.rules { Rollout::Evaluation } else { Rollout::Gate(self.stop_gate) }
     }
+
+    /// How validation takes the policy's actions: as [`DaggerConfig::rollout`], with the
+    /// escape under `val_escape`.
+    pub fn validation(&self) -> Rollout {
+        match self.rollout() {
+            Rollout::Evaluation if self.val_escape > 0 => Rollout::Escaping { after: self.val_escape, seed: crate::DEFAULT_SEED },
+            r => r,
+        }
+    }
 }
 
 impl Default for DaggerConfig {
     fn default() -> Self {
-        DaggerConfig { max_episodes: 2000, seconds: 3600.0, beta_half_life: 150.0, lr: 1e-3, batch_episodes: 4, buffer_steps: 60_000, unroll_steps: DEFAULT_UNROLL, validate_every: 200, replay: 2.0, learners: 2, teacher: Teacher::Oracle, stop_gate: StopGate::Off, rules: false, select: Select::Sr, seed: 1 }
+        DaggerConfig { max_episodes: 2000, seconds: 3600.0, beta_half_life: 150.0, lr: 1e-3, batch_episodes: 4, buffer_steps: 60_000, unroll_steps: DEFAULT_UNROLL, validate_every: 200, replay: 2.0, learners: 2, teacher: Teacher::Oracle, stop_gate: StopGate::Off, rules: false, select: Select::Sr, val_escape: 0, seed: 1 }
     }
 }
 
@@ -809,7 +851,7 @@ pub fn dagger(
             let _updates_paused = opt.lock().expect("optimizer lock");
             frozen_copy(net, vars).map_err(internal)?
         };
-        let outcomes = evaluate_policy_as(h, &copy, val, cfg.rollout(), cfg.seed)?;
+        let outcomes = evaluate_policy_as(h, &copy, val, cfg.validation(), cfg.seed)?;
         let score = ValScore::of(val, &outcomes);
         let mut b = best.lock().expect("best lock");
         if cfg.select.better(score, b.as_ref().map(|(s, _)| *s)) {

@@ -81,6 +81,14 @@ pub struct TrainArgs {
     #[arg(long)]
     #[serde(default)]
     pub dagger_rules: bool,
+    /// With `--dagger-rules`, validation also escapes the greedy policy's cycles as
+    /// `eval` does by default (`eval --escape-after 3`): at a pose stood in more than N
+    /// times the action is drawn, with `eval`'s draws, so training's validation scores
+    /// what `eval` would. 0 (the default, and every checkpoint before session 46) leaves
+    /// the escape out.
+    #[arg(long, default_value_t = 0)]
+    #[serde(default)]
+    pub val_escape: u32,
     /// A3C worker threads.
     #[arg(long, default_value_t = 2)]
     pub workers: usize,
@@ -155,6 +163,7 @@ pub fn train(mut a: TrainArgs) -> anyhow::Result<()> {
     };
     let without = Without::parse(&a.without).map_err(anyhow::Error::msg)?;
     anyhow::ensure!(a.unroll > 0, "--unroll must be at least 1 step");
+    anyhow::ensure!(a.val_escape == 0 || a.dagger_rules, "--val-escape {}: the escape is part of evaluation's navigation; give --dagger-rules with it", a.val_escape);
     let sim = SimulatorService::default();
     let enc: Arc<dyn Embedder> = Arc::new(TextEncoder::load_default().context("loading MiniLM (run `sagenav models fetch`)")?);
     let planner = Planner::new(None, enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
@@ -207,6 +216,7 @@ pub fn train(mut a: TrainArgs) -> anyhow::Result<()> {
         stop_gate: a.stop_gate,
         rules: a.dagger_rules,
         select: a.select,
+        val_escape: a.val_escape,
         seed: a.seed,
         ..DaggerConfig::default()
     };
@@ -246,7 +256,7 @@ pub fn train(mut a: TrainArgs) -> anyhow::Result<()> {
     };
     let train_s = base_seconds + t0.elapsed().as_secs_f64();
     let t1 = Instant::now();
-    let outcomes = evaluate_policy_as(h, &net, &val_eps, cfg.rollout(), a.seed)?;
+    let outcomes = evaluate_policy_as(h, &net, &val_eps, cfg.validation(), a.seed)?;
     let val_s = t1.elapsed().as_secs_f64();
     let score = orchestrator::train::ValScore::of(&val_eps, &outcomes);
     let sr = score.sr as f64;
@@ -261,6 +271,8 @@ pub fn train(mut a: TrainArgs) -> anyhow::Result<()> {
         "frontiers": a.explore.then(|| orchestrator::navigator::Frontiers::default().tag()),
         // Imitation's rollouts and validation ran under evaluation's navigation.
         "dagger_rules": a.dagger_rules.then_some(true),
+        // Validation escaped the greedy policy's cycles as `eval` does.
+        "val_escape": (a.val_escape > 0).then_some(a.val_escape),
         "a3c": a3c,
         "reports": reports,
         "train_seconds": (train_s * 10.0).round() / 10.0,

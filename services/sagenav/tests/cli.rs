@@ -494,3 +494,14 @@ fn bench_loop_reports_every_condition_and_writes_its_steps() {
     }
     let _ = std::fs::remove_file(&csv);
 }
+
+/// `train --val-escape` belongs to evaluation's navigation: without `--dagger-rules` it is
+/// refused before anything is loaded or written, naming both flags.
+#[test]
+fn train_refuses_the_validation_escape_without_the_rules() {
+    let out_dir = std::env::temp_dir().join(format!("sagenav-val-escape-{}", std::process::id()));
+    let out = sagenav(&["train", "--benchmark", "ithor", "--val-escape", "3", "--out", out_dir.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("--val-escape 3") && err.contains("--dagger-rules"), "{err}");
+    assert!(!out_dir.exists(), "nothing was written");
+}

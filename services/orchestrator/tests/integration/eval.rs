@@ -168,6 +168,30 @@ async fn dagger_rollouts_under_the_rules_give_waypoints_up_as_the_evaluated_agen
     assert_ne!(run(true).await, want, "never giving a waypoint up, some episode ends otherwise");
 }
 
+/// `train --val-escape N`: validation under [`Rollout::Escaping`] ends every episode as
+/// `eval`'s default agent with that escape does, step for step: on a network that keeps
+/// turning and on the shipped iTHOR weights, with the default escape and with one that
+/// draws at every pose stood in twice. Without the escape some of the latter's episodes
+/// end otherwise, so the draws decide something there.
+#[tokio::test]
+async fn validation_with_the_escape_ends_episodes_as_the_evaluated_agent_does() {
+    use orchestrator::train::{evaluate_policy_as, Outcome, Rollout};
+    let ends = |o: Vec<Outcome>| o.iter().map(|o| (o.steps, o.success)).collect::<Vec<(u32, bool)>>();
+    for (shipped, rig) in [(false, Rig::biased([0.0, 3.0, 0.0, 0.0, 0.0, 0.0], 3)), (true, Rig::new(|_| crate::shipped_ithor_policy(), 20))] {
+        let greedy = ends(evaluate_policy_as(rig.harness(), &rig.net, &rig.eps, Rollout::Evaluation, 4).unwrap());
+        for after in [1, orchestrator::DEFAULT_ESCAPE_AFTER] {
+            let validated = ends(evaluate_policy_as(rig.harness(), &rig.net, &rig.eps, Rollout::Escaping { after, seed: DEFAULT_SEED }, 4).unwrap());
+            let mut agent = rig.agent().with_default_navigation().with_escape(after);
+            let r = evaluate(&rig.sim, &mut agent, &rig.eps, options(Benchmark::Ithor), |_, _| {}).await.unwrap();
+            let evaluated: Vec<(u32, bool)> = r.metrics.iter().map(|m| (m.steps, m.success)).collect();
+            assert_eq!(validated, evaluated, "escape after {after}");
+            if shipped && after == 1 {
+                assert_ne!(greedy, evaluated, "without the escape some episode ends otherwise");
+            }
+        }
+    }
+}
+
 /// `with_escape`: a greedy network that prefers turning left everywhere never leaves its
 /// cell. With the escape, its actions at poses it has stood in before are drawn from the
 /// same probabilities, which moves it; and the draws are seeded, so a second run of the
