@@ -81,7 +81,7 @@ impl Agent for RandomAgent {
         "random"
     }
     fn reset(&mut self, episode: &Episode) {
-        self.rng = ChaCha8Rng::seed_from_u64(self.seed ^ sim::fnv1a(episode.id.as_bytes()));
+        self.rng = episode_rng(self.seed, episode);
     }
     async fn act(&mut self, _sim: &dyn Simulator, _session: SessionId, _episode: &Episode) -> Result<Action> {
         Ok(Action::ALL[self.rng.random_range(0..Action::ALL.len())])
@@ -137,7 +137,7 @@ pub struct SageNavAgent {
     explore: bool,
     frontiers: crate::navigator::Frontiers,
     /// This episode's poses and how often the agent has stood in each.
-    visits: std::collections::HashMap<(i32, i32, u16, i16), u32>,
+    visits: Visits,
     /// The blocked-move memory, held turns and the turn cap, and what they remember.
     rules: MoveRules,
     /// Run each episode's navigator with [`Navigator::with_waypoint_give_up`].
@@ -437,9 +437,34 @@ fn move_key(p: &domain::Pose) -> (i32, i32, u16) {
 }
 
 /// A grid pose as a key: the cell (0.25 m) and the heading.
-pub(crate) fn pose_key(p: &domain::Pose) -> (i32, i32, u16, i16) {
+fn pose_key(p: &domain::Pose) -> (i32, i32, u16, i16) {
     let (i, j) = p.grid();
     (i, j, p.yaw, p.pitch)
+}
+
+/// An agent's draws for one episode, from its seed and the episode (so an episode's
+/// draws do not depend on the ones run before it).
+pub(crate) fn episode_rng(seed: u64, episode: &Episode) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(seed ^ sim::fnv1a(episode.id.as_bytes()))
+}
+
+/// The poses of one episode and how often each has been stood in: where the escape
+/// ([`SageNavAgent::with_escape`]) draws.
+#[derive(Debug, Default)]
+pub(crate) struct Visits(std::collections::HashMap<(i32, i32, u16, i16), u32>);
+
+impl Visits {
+    /// Counts a step at `pose`; whether the pose has now been stood in more than `after`
+    /// times (never, with `after` 0).
+    pub(crate) fn trapped(&mut self, pose: &domain::Pose, after: u32) -> bool {
+        let stood = self.0.entry(pose_key(pose)).or_insert(0);
+        *stood += 1;
+        after > 0 && *stood > after
+    }
+
+    pub(crate) fn clear(&mut self) {
+        self.0.clear();
+    }
 }
 
 const MOVE_AHEAD: usize = 0;
@@ -476,7 +501,7 @@ impl Agent for SageNavAgent {
         "sage-nav"
     }
     fn reset(&mut self, episode: &Episode) {
-        self.rng = ChaCha8Rng::seed_from_u64(self.seed ^ sim::fnv1a(episode.id.as_bytes()));
+        self.rng = episode_rng(self.seed, episode);
         // An episode not finished leaves its session and graph to the servers' idle eviction.
         self.episode = None;
         self.first = None;
@@ -512,9 +537,7 @@ impl Agent for SageNavAgent {
         };
         self.step_plans.push(inputs.plan);
         let t2 = Instant::now();
-        let stood = self.visits.entry(pose_key(&obs.pose)).or_insert(0);
-        *stood += 1;
-        let trapped = self.escape_after > 0 && *stood > self.escape_after;
+        let trapped = self.visits.trapped(&obs.pose, self.escape_after);
         let sample = self.sample || trapped;
         let u = sample.then(|| self.rng.random::<f32>());
         let mut probs = match (&mut self.net, state) {

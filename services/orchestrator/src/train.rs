@@ -376,7 +376,7 @@ pub fn run_episode_as(
     };
     // The escape's visit counts and its draws, seeded per episode as the agent's are.
     let mut escape = match rollout {
-        Rollout::Escaping { after, seed } => Some((after, HashMap::new(), ChaCha8Rng::seed_from_u64(seed ^ sim::fnv1a(ep.id.as_bytes())))),
+        Rollout::Escaping { after, seed } => Some((after, crate::agents::Visits::default(), crate::agents::episode_rng(seed, ep))),
         _ => None,
     };
     if rules.is_some() {
@@ -393,11 +393,7 @@ pub fn run_episode_as(
         let pose = env.pose();
         let allowed = rules.as_mut().map(|r| allowed_actions(r, &pose, &seen.stop));
         // As the agent does: a draw at every step where the escape holds, whoever acts.
-        let u = escape.as_mut().and_then(|(after, visits, draws)| {
-            let stood = visits.entry(crate::agents::pose_key(&pose)).or_insert(0u32);
-            *stood += 1;
-            (*after > 0 && *stood > *after).then(|| draws.random::<f32>())
-        });
+        let u = escape.as_mut().and_then(|(after, visits, draws)| visits.trapped(&pose, *after).then(|| draws.random::<f32>()));
         let mut action = if rng.random::<f32>() < beta {
             seen.expert
         } else {
@@ -539,7 +535,7 @@ pub struct DaggerConfig {
     pub select: Select,
     /// With `rules`, validation also escapes as evaluation does after this many visits
     /// to a pose ([`Rollout::Escaping`], its draws seeded as `eval`'s default seed's);
-    /// 0 leaves the escape out, as before session 46.
+    /// 0 leaves the escape out, as every committed checkpoint was validated.
     pub val_escape: u32,
     pub seed: u64,
 }

@@ -84,8 +84,8 @@ pub struct TrainArgs {
     /// With `--dagger-rules`, validation also escapes the greedy policy's cycles as
     /// `eval` does by default (`eval --escape-after 3`): at a pose stood in more than N
     /// times the action is drawn, with `eval`'s draws, so training's validation scores
-    /// what `eval` would. 0 (the default, and every checkpoint before session 46) leaves
-    /// the escape out.
+    /// what `eval` would. 0 (the default, and how every committed checkpoint was
+    /// validated) leaves the escape out.
     #[arg(long, default_value_t = 0)]
     #[serde(default)]
     pub val_escape: u32,
