@@ -12,29 +12,20 @@
 //!
 //! `cargo run --release -p sagenav-orchestrator --example teacher_instances -- robothor val 500`
 
-use std::sync::Arc;
+mod common;
 
-use domain::{Action, Benchmark, Split};
-use orchestrator::train::{EpisodeEnv, Harness, Teacher};
-use planner::{LlmCache, Planner, PlannerConfig};
-use scenegraph::Embedder;
+use domain::Action;
+use orchestrator::train::{EpisodeEnv, Teacher};
 use sim::oracle::DistanceField;
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let benchmark: Benchmark = args.first().map_or("robothor", String::as_str).parse().expect("benchmark: ithor or robothor");
-    let split: Split = args.get(1).map_or("val", String::as_str).parse().expect("split: val or test");
-    let n: usize = args.get(2).map_or(Ok(100), |s| s.parse()).expect("episodes: a count");
-    let enc: Arc<dyn Embedder> = Arc::new(scenegraph::TextEncoder::load_default().expect("MiniLM: run `sagenav models fetch`"));
-    let planner = Planner::new(None, enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
-    let sim = sim::SimulatorService::default();
-    let all = orchestrator::load_episodes(sim.scenes_store(), benchmark, split, orchestrator::DEFAULT_SEED).expect("episodes");
-    let eps = orchestrator::stratified_subset(&all, n.min(all.len()));
-    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default(), explore: benchmark == Benchmark::Robothor };
+    let parts = common::Parts::from_args(&args);
+    let (benchmark, split, eps, h) = (parts.benchmark, parts.split, &parts.episodes, parts.harness());
     let (mut multi, mut compared, mut differ, mut episodes_differ, mut other_instance, mut steps) = (0usize, 0u64, 0u64, 0usize, 0u64, 0u64);
     // The teacher's steps by where its label comes from: no waypoint yet (a left turn), toward a waypoint, the target in the graph.
     let (mut no_waypoint, mut toward_waypoint, mut after_sighting) = (0u64, 0u64, 0u64);
-    for ep in &eps {
+    for ep in eps {
         let mut env = EpisodeEnv::new(h, ep).expect("episode").with_default_navigation().with_teacher(Teacher::Waypoint);
         let scene = env.scene().clone();
         let world = &scene.world;

@@ -8,29 +8,18 @@
 //! (`FRONTIERS`: the navigator's frontier rules, `2` by default or `1`). Set `TRACE` to
 //! an episode id to print its steps on stderr.
 
-use std::sync::Arc;
+mod common;
 
-use domain::{Benchmark, Split};
-use orchestrator::train::{EpisodeEnv, Harness, Teacher};
-use planner::{LlmCache, Planner, PlannerConfig};
-use scenegraph::Embedder;
+use orchestrator::train::{EpisodeEnv, Teacher};
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let benchmark: Benchmark = args.first().map_or("robothor", String::as_str).parse().expect("benchmark: ithor or robothor");
-    let split: Split = args.get(1).map_or("val", String::as_str).parse().expect("split: val or test");
-    let n: usize = args.get(2).map_or(Ok(100), |s| s.parse()).expect("episodes: a count");
+    let parts = common::Parts::from_args(&args);
+    let (benchmark, split, eps, h) = (parts.benchmark, parts.split, &parts.episodes, parts.harness());
     let frontiers: orchestrator::navigator::Frontiers = args.get(3).map_or("2", String::as_str).parse().expect("frontiers: 1 or 2");
-    let explore = benchmark == Benchmark::Robothor;
-    let enc: Arc<dyn Embedder> = Arc::new(scenegraph::TextEncoder::load_default().expect("MiniLM: run `sagenav models fetch`"));
-    let planner = Planner::new(None, enc.clone(), Arc::new(LlmCache::memory()), PlannerConfig::default());
-    let sim = sim::SimulatorService::default();
-    let all = orchestrator::load_episodes(sim.scenes_store(), benchmark, split, orchestrator::DEFAULT_SEED).expect("episodes");
-    let eps = orchestrator::stratified_subset(&all, n.min(all.len()));
-    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default(), explore };
     let (mut succ, mut spl, mut steps_s, mut before_s, mut opt_s, mut turns_s) = (0usize, 0f64, 0u64, 0u64, 0u64, 0u64);
     let trace = std::env::var("TRACE").ok();
-    for ep in &eps {
+    for ep in eps {
         let mut env = EpisodeEnv::new(h, ep).expect("episode").with_default_navigation().with_frontiers(frontiers).with_teacher(Teacher::Waypoint);
         let (mut first_seen, mut turns) = (None, 0u64);
         while !env.done {
