@@ -84,14 +84,26 @@ pub fn generate_episodes(
     seed: u64,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<Vec<Episode>, ServiceError> {
-    let scenes = split_scenes(benchmark, split);
-    let n = per_scene(benchmark, split);
+    episodes_over(store, benchmark, &split.to_string(), &split_scenes(benchmark, split), per_scene(benchmark, split), seed, &mut progress)
+}
+
+/// Episodes over the generated apartments `FloorPlan_Gen{k}` for `k` in `apartments`
+/// ([`sim::generated_apartments`]), `per_apartment` each, drawn as RoboTHOR's are and
+/// numbered `robothor-gen-NNNN`. They belong to no split: training may add them, and an
+/// evaluation may use those a training run did not.
+pub fn generated_episodes(store: &SceneStore, apartments: std::ops::RangeInclusive<u32>, per_apartment: usize, seed: u64, mut progress: impl FnMut(usize, usize)) -> Result<Vec<Episode>, ServiceError> {
+    let names: Vec<String> = sim::generated_apartments(*apartments.end()).into_iter().skip(apartments.start().saturating_sub(1) as usize).collect();
+    episodes_over(store, Benchmark::Robothor, "gen", &names, per_apartment, seed, &mut progress)
+}
+
+/// `n` episodes per scene of `scenes`, ids `{benchmark}-{label}-{number}`.
+fn episodes_over(store: &SceneStore, benchmark: Benchmark, label: &str, scenes: &[String], n: usize, seed: u64, progress: &mut dyn FnMut(usize, usize)) -> Result<Vec<Episode>, ServiceError> {
     let mut out = Vec::with_capacity(scenes.len() * n);
     for (k, name) in scenes.iter().enumerate() {
         let scene = store.get(name)?;
-        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ sim::fnv1a(format!("{benchmark}/{split}/{name}").as_bytes()));
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ sim::fnv1a(format!("{benchmark}/{label}/{name}").as_bytes()));
         for ep in scene_episodes(&scene, benchmark, n, &mut rng) {
-            let id = format!("{benchmark}-{split}-{:04}", out.len());
+            let id = format!("{benchmark}-{label}-{:04}", out.len());
             out.push(Episode { id, ..ep });
         }
         progress(k + 1, scenes.len());

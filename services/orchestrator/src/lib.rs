@@ -11,6 +11,7 @@ pub mod balance;
 pub mod episodes;
 pub mod explore;
 pub mod failure;
+pub mod map_path;
 pub mod eval;
 pub mod metrics;
 pub mod navigator;

@@ -310,6 +310,11 @@ impl Navigator {
         self.without
     }
 
+    /// The agent's own map so far.
+    pub fn memory(&self) -> &SpatialMemory {
+        &self.memory
+    }
+
     /// The active waypoint's position: the plan's next, or the frontier being explored.
     pub fn waypoint(&self) -> Option<[f32; 3]> {
         if self.without.hgp {

@@ -93,6 +93,12 @@ pub enum Teacher {
     /// labels follow from the agent's inputs everywhere, not only for the first turn.
     /// Without H-GP (`--without hgp`) there is no waypoint, so it scans as `Scan` does.
     Waypoint,
+    /// The waypoint teacher over the agent's own map instead of the true one: the
+    /// shortest path to the active waypoint through the space the agent has seen (as
+    /// the world's geometry allows there) and open floor wherever it has not looked
+    /// ([`crate::map_path`]). Until the target is seen, its labels depend only on what
+    /// the agent has observed; after that it is the waypoint teacher.
+    Map,
 }
 
 impl std::str::FromStr for Teacher {
@@ -102,7 +108,8 @@ impl std::str::FromStr for Teacher {
             "oracle" => Ok(Teacher::Oracle),
             "scan" => Ok(Teacher::Scan),
             "waypoint" => Ok(Teacher::Waypoint),
-            other => Err(format!("--teacher takes oracle, scan or waypoint, got {other:?}")),
+            "map" => Ok(Teacher::Map),
+            other => Err(format!("--teacher takes oracle, scan, waypoint or map, got {other:?}")),
         }
     }
 }
@@ -272,10 +279,11 @@ impl<'a> EpisodeEnv<'a> {
             Teacher::Oracle => oracle,
             Teacher::Scan if oracle == Action::Done || self.seen || self.turns_unseen >= SCAN_TURNS => oracle,
             Teacher::Scan => Action::RotateLeft,
-            Teacher::Waypoint if oracle == Action::Done || self.seen => oracle,
+            Teacher::Waypoint | Teacher::Map if oracle == Action::Done || self.seen => oracle,
             // Without H-GP there is never a waypoint: the teacher scans, as `Scan` does.
-            Teacher::Waypoint if self.nav.without().hgp && self.turns_unseen >= SCAN_TURNS => oracle,
+            Teacher::Waypoint | Teacher::Map if self.nav.without().hgp && self.turns_unseen >= SCAN_TURNS => oracle,
             Teacher::Waypoint => self.toward_waypoint(),
+            Teacher::Map => self.toward_waypoint_on_map(),
         };
         Ok(Seen { visual, cells, reach, stop, graph, waypoint, memory, expert, oracle, target_seen: self.seen })
     }
@@ -293,6 +301,22 @@ impl<'a> EpisodeEnv<'a> {
             Some(Action::Done) | None => Action::RotateLeft,
             Some(a) => a,
         }
+    }
+
+    /// The two waypoint teachers' labels for the state [`Self::observe`] just saw, over
+    /// the true map and over the agent's own, while they head for a waypoint (before
+    /// the target is seen, with a waypoint to head for); `None` otherwise.
+    pub fn waypoint_labels(&mut self) -> Option<(Action, Action)> {
+        let heading = !self.seen && self.nav.waypoint().is_some() && self.field.distance(self.s) != Some(0);
+        heading.then(|| (self.toward_waypoint(), self.toward_waypoint_on_map()))
+    }
+
+    /// The next action of the shortest path to the navigator's active waypoint over the
+    /// agent's own map ([`crate::map_path::first_action`]); a left turn while there is
+    /// none or it cannot be reached.
+    fn toward_waypoint_on_map(&self) -> Action {
+        let Some(p) = self.nav.waypoint() else { return Action::RotateLeft };
+        crate::map_path::first_action(&self.scene.world, self.nav.memory(), self.s, (p[0], p[2]), crate::navigator::WAYPOINT_REACHED_M).unwrap_or(Action::RotateLeft)
     }
 
     /// Takes an action; returns the reward

@@ -431,6 +431,13 @@ impl SpatialMemory {
         None
     }
 
+    /// The grid cell `(i, j)` (world position `(i, j) · GRID_STEP`) as the map holds it;
+    /// `None` while nothing was seen there.
+    pub fn cell(&self, i: i32, j: i32) -> Option<EgoCell> {
+        let b = self.get((i, j));
+        (b & (SEEN_FREE | SEEN_WALL | BLOCKED) != 0).then_some(EgoCell { free: b & SEEN_FREE != 0, wall: b & SEEN_WALL != 0, blocked: b & BLOCKED != 0, visits: b >> VISIT_SHIFT })
+    }
+
     /// Whether the cell at `(x, z)` is still a frontier ([`Self::frontier`]).
     pub fn is_frontier(&self, x: f32, z: f32) -> bool {
         let k = grid_key(x, z);

@@ -140,6 +140,11 @@ pub struct EvalArgs {
     /// Evaluate a fresh episode list generated with this seed (also seeds the agent).
     #[arg(long)]
     pub seed: Option<u64>,
+    /// RoboTHOR: evaluate on the generated apartments `FloorPlan_GenA` to
+    /// `FloorPlan_GenB` (`A-B`; in no split, 20 episodes each, drawn with --seed) instead
+    /// of --split's episodes. `train --generated-apartments N` trains on 1 to N.
+    #[arg(long, value_parser = parse_apartments)]
+    pub generated: Option<(u32, u32)>,
     /// Keep only episodes whose target is one of the six zero-shot unseen categories.
     #[arg(long)]
     pub zero_shot: bool,
@@ -281,7 +286,16 @@ pub fn eval(a: EvalArgs) -> anyhow::Result<()> {
 pub fn run_eval(a: &EvalArgs, progress: bool) -> anyhow::Result<orchestrator::EvalReport> {
     let seed = a.seed.unwrap_or(DEFAULT_SEED);
     let service = SimulatorService::default();
-    let mut episodes = load_episodes_with_progress(service.scenes_store(), a.benchmark, a.split, seed)?;
+    let mut episodes = match a.generated {
+        Some(_) if a.benchmark != Benchmark::Robothor => bail!("--generated: generated apartments are RoboTHOR-like; use it with --benchmark robothor"),
+        Some((first, last)) => {
+            let pb = progress_bar(u64::from(last - first + 1), "generating episodes");
+            let eps = orchestrator::episodes::generated_episodes(service.scenes_store(), first..=last, crate::train_cmd::GENERATED_EPISODES_PER_APARTMENT, seed, |done, _| pb.set_position(done as u64))?;
+            pb.finish_and_clear();
+            eps
+        }
+        None => load_episodes_with_progress(service.scenes_store(), a.benchmark, a.split, seed)?,
+    };
     if a.zero_shot {
         episodes.retain(|e| e.unseen);
     }
@@ -379,7 +393,7 @@ pub fn run_eval(a: &EvalArgs, progress: bool) -> anyhow::Result<orchestrator::Ev
     };
     let options = EvalOptions {
         benchmark: a.benchmark.to_string(),
-        split: a.split.to_string(),
+        split: a.generated.map_or_else(|| a.split.to_string(), |(first, last)| format!("generated {first}-{last}")),
         seed,
         zero_shot: a.zero_shot,
         commit: COMMIT.to_string(),
@@ -407,6 +421,17 @@ pub fn run_eval(a: &EvalArgs, progress: bool) -> anyhow::Result<orchestrator::Ev
         eprintln!("resumed run {}: {} of {} episodes were already in {}", report.run.as_deref().unwrap_or("?"), report.resumed, episodes.len(), a.db.display());
     }
     Ok(report)
+}
+
+/// `A-B`: generated apartments A to B, `1 ≤ A ≤ B ≤ sim::MAX_GENERATED`.
+fn parse_apartments(s: &str) -> Result<(u32, u32), String> {
+    let (a, b) = s.split_once('-').ok_or_else(|| format!("expected FIRST-LAST (e.g. 2001-2100), got {s:?}"))?;
+    let num = |t: &str| t.trim().parse::<u32>().map_err(|e| format!("{t:?}: {e}"));
+    let (a, b) = (num(a)?, num(b)?);
+    if a == 0 || a > b || b > sim::MAX_GENERATED {
+        return Err(format!("expected 1 ≤ FIRST ≤ LAST ≤ {}, got {a}-{b}", sim::MAX_GENERATED));
+    }
+    Ok((a, b))
 }
 
 fn load_episodes_with_progress(store: &SceneStore, b: Benchmark, s: Split, seed: u64) -> anyhow::Result<Vec<domain::Episode>> {

@@ -16,6 +16,10 @@ use scenegraph::{Embedder, TextEncoder};
 use serde_json::json;
 use sim::SimulatorService;
 
+/// Episodes drawn in each generated apartment (`--generated-apartments`): few, so that a
+/// run's episodes spread over many layouts.
+pub const GENERATED_EPISODES_PER_APARTMENT: usize = 20;
+
 #[derive(Args, serde::Serialize, serde::Deserialize)]
 pub struct TrainArgs {
     #[arg(long, default_value = "ithor")]
@@ -120,6 +124,12 @@ pub struct TrainArgs {
     /// trained so, before the gate existed).
     #[arg(long, default_value = "reach", value_parser = policy::StopGate::parse)]
     pub stop_gate: policy::StopGate,
+    /// RoboTHOR: add this many generated apartments (`FloorPlan_Gen1`…, from the same
+    /// generator as every RoboTHOR-like apartment, in no split) to the 60 Train ones,
+    /// 20 episodes each. Validation still runs on val. 0: the benchmark's Train split only.
+    #[arg(long, default_value_t = 0)]
+    #[serde(default)]
+    pub generated_apartments: u32,
     /// Train on the zero-shot split: the six unseen categories are never targets, in
     /// training or in validation (which picks the weights kept).
     #[arg(long)]
@@ -185,6 +195,14 @@ pub fn train(mut a: TrainArgs) -> anyhow::Result<()> {
     let base_seconds = resume.as_ref().map_or(0.0, |r| r.progress.seconds);
     let saved_args = json!({ "command": command, "options": &a });
     let mut train_eps = orchestrator::load_episodes(sim.scenes_store(), a.benchmark, Split::Train, a.seed)?;
+    if a.generated_apartments > 0 {
+        anyhow::ensure!(a.benchmark == Benchmark::Robothor, "--generated-apartments: generated apartments are RoboTHOR-like; use it with --benchmark robothor");
+        anyhow::ensure!(a.generated_apartments <= sim::MAX_GENERATED, "--generated-apartments: at most {}, got {}", sim::MAX_GENERATED, a.generated_apartments);
+        let pb = crate::commands::progress_bar(u64::from(a.generated_apartments), "generating apartments");
+        train_eps.extend(orchestrator::episodes::generated_episodes(sim.scenes_store(), 1..=a.generated_apartments, GENERATED_EPISODES_PER_APARTMENT, a.seed, |done, _| pb.set_position(done as u64))?);
+        pb.finish_and_clear();
+        eprintln!("training on {} episodes: the Train split's and {} generated apartments'", train_eps.len(), a.generated_apartments);
+    }
     if a.zero_shot {
         train_eps.retain(|e| !e.unseen);
     }

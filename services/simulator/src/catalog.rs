@@ -24,6 +24,12 @@ pub enum SceneKind {
 /// Parses a THOR scene name, rejecting anything outside the catalogue.
 pub fn parse_scene(name: &str) -> Result<SceneKind, ServiceError> {
     let unknown = || ServiceError::NotFound { kind: "scene", name: name.to_string() };
+    if let Some(k) = name.strip_prefix(GENERATED_PREFIX) {
+        return match k.parse::<u32>() {
+            Ok(n) if (1..=MAX_GENERATED).contains(&n) && k == n.to_string() => Ok(SceneKind::Robothor),
+            _ => Err(unknown()),
+        };
+    }
     if let Some(rest) = name.strip_prefix("FloorPlan_") {
         return if robothor_scenes().iter().any(|s| s == name) && !rest.is_empty() {
             Ok(SceneKind::Robothor)
@@ -66,6 +72,19 @@ pub fn robothor_scenes() -> Vec<String> {
         v.push(format!("FloorPlan_Test{a}"));
     }
     v
+}
+
+/// Name prefix of the generated apartments: `FloorPlan_Gen1` to `FloorPlan_Gen100000`.
+pub const GENERATED_PREFIX: &str = "FloorPlan_Gen";
+/// The most generated apartments there are names for.
+pub const MAX_GENERATED: u32 = 100_000;
+
+/// The first `n` generated apartments: RoboTHOR-like apartments from the same generator,
+/// each seeded by its name, that belong to no split. Training may add them to the 60
+/// Train apartments (`sagenav train --generated-apartments`), as ProcTHOR's houses are
+/// added to THOR's; val and test never hold them.
+pub fn generated_apartments(n: u32) -> Vec<String> {
+    (1..=n.min(MAX_GENERATED)).map(|k| format!("{GENERATED_PREFIX}{k}")).collect()
 }
 
 /// Every scene name of a benchmark.
@@ -123,6 +142,14 @@ mod tests {
         assert_eq!(parse_scene("FloorPlan26").unwrap(), SceneKind::Ithor { room: RoomType::Kitchen, index: 26 });
         assert_eq!(parse_scene("FloorPlan430").unwrap(), SceneKind::Ithor { room: RoomType::Bathroom, index: 30 });
         assert_eq!(parse_scene("FloorPlan_Val2_3").unwrap(), SceneKind::Robothor);
+        assert_eq!(parse_scene("FloorPlan_Gen1").unwrap(), SceneKind::Robothor);
+        assert_eq!(parse_scene("FloorPlan_Gen100000").unwrap(), SceneKind::Robothor);
+        for bad in ["FloorPlan_Gen0", "FloorPlan_Gen01", "FloorPlan_Gen100001", "FloorPlan_Gen", "FloorPlan_Gen+1", "FloorPlan_Gen1 "] {
+            assert!(matches!(parse_scene(bad), Err(ServiceError::NotFound { .. })), "{bad}");
+        }
+        assert_eq!(generated_apartments(3), ["FloorPlan_Gen1", "FloorPlan_Gen2", "FloorPlan_Gen3"]);
+        let all: Vec<String> = [Split::Train, Split::Val, Split::Test].iter().flat_map(|&s| split_scenes(Benchmark::Robothor, s)).collect();
+        assert!(generated_apartments(1000).iter().all(|g| !all.contains(g)), "no split holds a generated apartment");
         for bad in ["FloorPlan31", "FloorPlan0", "FloorPlan026", "FloorPlan_Val4_1", "Kitchen", ""] {
             assert!(matches!(parse_scene(bad), Err(ServiceError::NotFound { .. })), "{bad}");
         }

@@ -17,7 +17,7 @@ mod service;
 pub mod grpc;
 pub mod fault;
 
-pub use catalog::{all_scenes, parse_scene, split_scenes, SceneKind};
+pub use catalog::{all_scenes, generated_apartments, parse_scene, split_scenes, SceneKind, GENERATED_PREFIX, MAX_GENERATED};
 pub use generate::{fnv1a, generate, WALL_HEIGHT};
 pub use scene::{Object, Part, Rect, Room, SceneSpec, Shape};
 pub use world::{Camera, NavGrid, RoomView, State, World, AGENT_RADIUS, CAMERA_HEIGHT, HEADING_DELTA};

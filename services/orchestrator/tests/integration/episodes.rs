@@ -67,6 +67,29 @@ fn another_seed_gives_fresh_episodes_over_the_same_scenes() {
 }
 
 #[test]
+fn generated_apartments_give_robothor_episodes_outside_every_split() {
+    let store = SceneStore::new();
+    let eps = orchestrator::episodes::generated_episodes(&store, 1..=3, 5, 5, |_, _| {}).unwrap();
+    assert_eq!(eps.len(), 15);
+    assert_eq!(eps, orchestrator::episodes::generated_episodes(&store, 1..=3, 5, 5, |_, _| {}).unwrap(), "deterministic");
+    let scenes: BTreeSet<&str> = eps.iter().map(|e| e.scene.as_str()).collect();
+    assert_eq!(scenes, BTreeSet::from(["FloorPlan_Gen1", "FloorPlan_Gen2", "FloorPlan_Gen3"]));
+    assert_eq!(eps[0].id, "robothor-gen-0000");
+    let later = orchestrator::episodes::generated_episodes(&store, 3..=4, 5, 5, |_, _| {}).unwrap();
+    let key = |e: &domain::Episode| (e.scene.clone(), e.start, e.target);
+    assert_eq!(later[..5].iter().map(key).collect::<Vec<_>>(), eps[10..].iter().map(key).collect::<Vec<_>>(), "an apartment's episodes do not depend on the range it is drawn in");
+    // Drawn as RoboTHOR's are: 500 steps, mostly far from the target (an apartment that
+    // cannot supply such starts relaxes the distance).
+    assert!(eps.iter().all(|e| e.t_max == 500 && e.optimal_actions > 0));
+    let far = eps.iter().filter(|e| e.optimal_actions >= orchestrator::episodes::ROBOTHOR_MIN_ACTIONS).count();
+    assert!(far * 2 >= eps.len(), "{far} of {} start far from the target", eps.len());
+    for s in [Split::Train, Split::Val, Split::Test] {
+        let split = load_episodes(&store, Benchmark::Robothor, s, DEFAULT_SEED).unwrap();
+        assert!(split.iter().all(|e| !e.scene.starts_with(sim::GENERATED_PREFIX)), "{s} holds a generated apartment");
+    }
+}
+
+#[test]
 fn stratified_subsets_are_equal_per_stratum_and_deterministic() {
     let eps = parse_episodes(&committed("robothor", "test")).unwrap();
     let sub = stratified_subset(&eps, 25);

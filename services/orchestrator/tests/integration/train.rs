@@ -194,6 +194,44 @@ fn the_waypoint_teacher_heads_for_the_active_waypoint_until_the_target_is_in_the
     assert!(successes * 4 >= episodes * 3, "the teacher succeeds on most episodes: {successes} of {episodes}");
 }
 
+/// The map teacher heads for the same waypoints over the agent's own map: on seen space
+/// its labels mostly agree with the true map's, it never repeats a failed move, and it
+/// succeeds as the waypoint teacher does.
+#[test]
+fn the_map_teacher_heads_for_the_waypoint_over_the_agents_map() {
+    use domain::Action;
+    use orchestrator::train::Teacher;
+    let (sim, enc, planner) = parts();
+    let h = Harness { sim: &sim, encoder: &enc, planner: &planner, without: Default::default(), explore: false };
+    let eps = orchestrator::load_episodes(sim.scenes_store(), Benchmark::Ithor, Split::Val, orchestrator::DEFAULT_SEED).unwrap();
+    let (mut toward, mut agree, mut successes, mut episodes) = (0, 0, 0, 0);
+    for ep in eps.iter().filter(|e| e.optimal_actions >= 6).take(12) {
+        let mut env = EpisodeEnv::new(h, ep).unwrap().with_teacher(Teacher::Map);
+        let mut failed = std::collections::HashSet::new();
+        while !env.done {
+            let seen = env.observe().unwrap();
+            if let Some((true_map, own_map)) = env.waypoint_labels() {
+                assert_eq!(seen.expert, own_map, "{}: the map teacher labels with its own map's path", ep.id);
+                toward += 1;
+                agree += usize::from(true_map == own_map);
+            }
+            let s = env.state();
+            if seen.expert == Action::MoveAhead {
+                assert!(!failed.contains(&(s.cell, s.yaw)), "{}: a failed move repeated", ep.id);
+            }
+            env.step(seen.expert);
+            if seen.expert == Action::MoveAhead && env.state() == s {
+                failed.insert((s.cell, s.yaw));
+            }
+        }
+        successes += usize::from(env.success);
+        episodes += 1;
+    }
+    assert!(toward > 0, "the teacher headed for a waypoint");
+    assert!(agree * 10 >= toward * 8, "over seen space the two maps mostly agree: {agree} of {toward}");
+    assert!(successes * 4 >= episodes * 3, "the teacher succeeds on most episodes: {successes} of {episodes}");
+}
+
 /// The navigator's exploration: in RoboTHOR's apartments the plan names only groups
 /// already seen, so without it a teacher that follows the agent's waypoints is sent
 /// round the first room's groups. With it, reached groups are not planned again, and
