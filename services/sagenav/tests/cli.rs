@@ -83,6 +83,21 @@ fn zero_shot_keeps_only_unseen_targets() {
 }
 
 #[test]
+fn generated_apartments_are_evaluated_by_range_and_bad_ranges_are_named() {
+    let v = json(&["eval", "--benchmark", "robothor", "--generated", "2001-2002", "--agent", "oracle", "--no-db", "--json"]);
+    assert_eq!(v["episodes"], 40, "20 episodes per apartment");
+    assert_eq!(v["split"], "generated 2001-2002");
+    assert_eq!(v["all"]["sr"], 100.0);
+    for bad in ["0-3", "5-4", "1-100001", "7", "a-b"] {
+        let out = sagenav(&["eval", "--benchmark", "robothor", "--generated", bad, "--agent", "oracle", "--no-db"]);
+        assert!(!out.status.success(), "{bad}");
+        assert!(String::from_utf8_lossy(&out.stderr).contains("--generated"), "{bad}: {}", String::from_utf8_lossy(&out.stderr));
+    }
+    let out = sagenav(&["eval", "--benchmark", "ithor", "--generated", "1-2", "--agent", "oracle", "--no-db"]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--generated: generated apartments are RoboTHOR-like"));
+}
+
+#[test]
 fn episodes_command_reproduces_the_committed_file() {
     let out = sagenav(&["episodes", "--benchmark", "robothor", "--split", "val"]);
     assert!(out.status.success());
