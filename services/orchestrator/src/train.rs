@@ -40,6 +40,13 @@ pub struct StepRecord {
     pub waypoint: WaypointInput,
     pub memory: Memory,
     pub expert: usize,
+    /// The action the rollout chose here (the expert's or the policy's), before a
+    /// premature Done is overridden by the expert's.
+    pub chosen: usize,
+    /// The network's own greedy action here, before any rule or gate.
+    pub greedy: usize,
+    /// Whether the target was in the agent's graph yet.
+    pub target_seen: bool,
 }
 
 /// One recorded episode: the target's embedding and the steps.
@@ -418,10 +425,11 @@ pub fn run_episode_as(
         let allowed = rules.as_mut().map(|r| allowed_actions(r, &pose, &seen.stop));
         // As the agent does: a draw at every step where the escape holds, whoever acts.
         let u = escape.as_mut().and_then(|(after, visits, draws)| visits.trapped(&pose, *after).then(|| draws.random::<f32>()));
+        let probs = policy::probabilities(&out.logits).map_err(internal)?;
+        let greedy = (0..probs.len()).fold(0, |best, a| if probs[a] > probs[best] { a } else { best });
         let mut action = if rng.random::<f32>() < beta {
             seen.expert
         } else {
-            let probs = policy::probabilities(&out.logits).map_err(internal)?;
             Action::ALL[match (&allowed, u) {
                 (Some(ok), None) => policy::stop::pick(&masked(&probs, ok), None),
                 (Some(ok), Some(u)) => escaped_choice(&probs, ok, &seen.stop, u),
@@ -431,12 +439,13 @@ pub fn run_episode_as(
         // While recording, a premature Done is labelled and overridden by the expert's
         // action instead of ending the episode: otherwise the data would hold few states
         // past the expert's typical episode length, and the policy learns to stop by the clock.
+        let chosen = action.index();
         if record.is_some() && action == Action::Done && seen.expert != Action::Done {
             action = seen.expert;
         }
         let expert = seen.expert.index();
         if let Some(r) = record.as_deref_mut() {
-            r.steps.push(StepRecord { cells: seen.cells, reach: seen.reach, graph: seen.graph, waypoint: seen.waypoint, memory: seen.memory, expert });
+            r.steps.push(StepRecord { cells: seen.cells, reach: seen.reach, graph: seen.graph, waypoint: seen.waypoint, memory: seen.memory, expert, chosen, greedy, target_seen: seen.target_seen });
         }
         if let Some(r) = rules.as_mut() {
             r.took(action.index(), &pose);
