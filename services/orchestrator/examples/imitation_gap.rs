@@ -30,6 +30,10 @@ fn main() {
     // taken, then the network's greedy action.
     let mut counts = [[[0u64; 6]; 6]; 2];
     let mut greedy = [[[0u64; 6]; 6]; 2];
+    // Before the sighting, with a waypoint: the teacher's turns by the waypoint's side
+    // (0: left, 1: right, from the sine of its bearing in the position code), and the
+    // network's greedy action.
+    let mut sided = [[[0u64; 6]; 6]; 2];
     let mut successes = 0;
     for ep in &parts.episodes {
         let mut rec = EpisodeRecord { goal: std::sync::Arc::from(Vec::new()), steps: Vec::new() };
@@ -38,11 +42,22 @@ fn main() {
         for s in &rec.steps {
             counts[usize::from(s.target_seen)][s.expert][s.chosen] += 1;
             greedy[usize::from(s.target_seen)][s.expert][s.greedy] += 1;
+            let sin_bearing = s.waypoint.x[s.waypoint.x.len() - 2];
+            if !s.target_seen && sin_bearing != 0.0 {
+                sided[usize::from(sin_bearing > 0.0)][s.expert][s.greedy] += 1;
+            }
         }
     }
     println!("{} on {:?} {} {} (escape after {after}): {successes} successes (premature Done replaced, as in training)", dir.display(), parts.benchmark, parts.split, parts.episodes.len());
     let name = |a: usize| format!("{:?}", Action::ALL[a]);
-    let phases = [("before the target is seen, taken", &counts[0]), ("after, taken", &counts[1]), ("before the target is seen, the network's greedy action", &greedy[0]), ("after, the network's greedy action", &greedy[1])];
+    let phases = [
+        ("before the target is seen, taken", &counts[0]),
+        ("after, taken", &counts[1]),
+        ("before the target is seen, the network's greedy action", &greedy[0]),
+        ("after, the network's greedy action", &greedy[1]),
+        ("before the target is seen, waypoint on the left, the network's greedy action", &sided[0]),
+        ("before the target is seen, waypoint on the right, the network's greedy action", &sided[1]),
+    ];
     for (phase, m) in phases {
         let total: u64 = m.iter().flatten().sum();
         let agree: u64 = (0..6).map(|a| m[a][a]).sum();
