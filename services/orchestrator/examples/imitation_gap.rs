@@ -34,6 +34,9 @@ fn main() {
     // (0: left, 1: right, from the sine of its bearing in the position code), and the
     // network's greedy action.
     let mut sided = [[[0u64; 6]; 6]; 2];
+    // Per phase: steps, and those where the network's greedy action is as short as the
+    // teacher's (`EpisodeEnv::equally_short`).
+    let mut short = [[0u64; 2]; 2];
     let mut successes = 0;
     for ep in &parts.episodes {
         let mut rec = EpisodeRecord { goal: std::sync::Arc::from(Vec::new()), steps: Vec::new() };
@@ -42,6 +45,8 @@ fn main() {
         for s in &rec.steps {
             counts[usize::from(s.target_seen)][s.expert][s.chosen] += 1;
             greedy[usize::from(s.target_seen)][s.expert][s.greedy] += 1;
+            short[usize::from(s.target_seen)][0] += 1;
+            short[usize::from(s.target_seen)][1] += u64::from(s.equally_short[s.greedy]);
             let sin_bearing = s.waypoint.x[s.waypoint.x.len() - 2];
             if !s.target_seen && sin_bearing != 0.0 {
                 sided[usize::from(sin_bearing > 0.0)][s.expert][s.greedy] += 1;
@@ -49,6 +54,9 @@ fn main() {
         }
     }
     println!("{} on {:?} {} {} (escape after {after}): {successes} successes (premature Done replaced, as in training)", dir.display(), parts.benchmark, parts.split, parts.episodes.len());
+    for (phase, [n, k]) in ["before the target is seen", "after"].iter().zip(short) {
+        println!("{phase}: the network's greedy action is as short as the teacher's on {k} of {n} steps ({:.1} %)", 100.0 * k as f64 / n.max(1) as f64);
+    }
     let name = |a: usize| format!("{:?}", Action::ALL[a]);
     let phases = [
         ("before the target is seen, taken", &counts[0]),

@@ -45,6 +45,9 @@ pub struct StepRecord {
     pub chosen: usize,
     /// The network's own greedy action here, before any rule or gate.
     pub greedy: usize,
+    /// The actions as short as the expert's ([`EpisodeEnv::equally_short`]; the waypoint
+    /// teacher's measure, the expert's action alone for the other teachers).
+    pub equally_short: [bool; 6],
     /// Whether the target was in the agent's graph yet.
     pub target_seen: bool,
 }
@@ -310,6 +313,38 @@ impl<'a> EpisodeEnv<'a> {
         }
     }
 
+    /// The actions as short as the waypoint teacher's label `expert` for the state
+    /// [`Self::observe`] just saw (indices into [`Action::ALL`]): every action that takes
+    /// one step off the distance the label follows (to the target once it is seen, to the
+    /// waypoint before), and either turn where the label is a turn with no direction (no
+    /// waypoint, or none that can be reached).
+    pub fn equally_short(&self, expert: Action) -> [bool; 6] {
+        let mut ok = [false; 6];
+        ok[expert.index()] = true;
+        let world = &self.scene.world;
+        let one_off = |field: &sim::oracle::DistanceField, ok: &mut [bool; 6]| match field.distance(self.s) {
+            Some(0) => ok[Action::Done.index()] = true,
+            Some(d) => {
+                for a in &Action::ALL[..5] {
+                    ok[a.index()] |= field.distance(transition(world, self.s, *a).0) == Some(d - 1);
+                }
+            }
+            None => {}
+        };
+        let oracle = self.field.distance(self.s) == Some(0);
+        let toward = self.nav.waypoint().and_then(|p| self.toward.as_ref().filter(|(q, f)| *q == p && f.distance(self.s).is_some_and(|d| d > 0)));
+        match toward {
+            _ if self.seen || oracle => one_off(&self.field, &mut ok),
+            Some((_, field)) => one_off(field, &mut ok),
+            None if matches!(expert, Action::RotateLeft | Action::RotateRight) => {
+                ok[Action::RotateLeft.index()] = true;
+                ok[Action::RotateRight.index()] = true;
+            }
+            None => {}
+        }
+        ok
+    }
+
     /// The two waypoint teachers' labels for the state [`Self::observe`] just saw, over
     /// the true map and over the agent's own, while they head for a waypoint (before
     /// the target is seen, with a waypoint to head for); `None` otherwise.
@@ -445,7 +480,12 @@ pub fn run_episode_as(
         }
         let expert = seen.expert.index();
         if let Some(r) = record.as_deref_mut() {
-            r.steps.push(StepRecord { cells: seen.cells, reach: seen.reach, graph: seen.graph, waypoint: seen.waypoint, memory: seen.memory, expert, chosen, greedy, target_seen: seen.target_seen });
+            let equally_short = if teacher == Teacher::Waypoint {
+                env.equally_short(seen.expert)
+            } else {
+                std::array::from_fn(|a| a == expert)
+            };
+            r.steps.push(StepRecord { cells: seen.cells, reach: seen.reach, graph: seen.graph, waypoint: seen.waypoint, memory: seen.memory, expert, chosen, greedy, equally_short, target_seen: seen.target_seen });
         }
         if let Some(r) = rules.as_mut() {
             r.took(action.index(), &pose);
