@@ -461,7 +461,7 @@ pub fn run_episode_as(
         // As the agent does: a draw at every step where the escape holds, whoever acts.
         let u = escape.as_mut().and_then(|(after, visits, draws)| visits.trapped(&pose, *after).then(|| draws.random::<f32>()));
         let probs = policy::probabilities(&out.logits).map_err(internal)?;
-        let greedy = (0..probs.len()).fold(0, |best, a| if probs[a] > probs[best] { a } else { best });
+        let greedy = policy::stop::pick(&probs, None);
         let mut action = if rng.random::<f32>() < beta {
             seen.expert
         } else {
